@@ -1,0 +1,56 @@
+"""parasim_jax: parachute flight dynamics and parameter estimation in JAX.
+
+The simulator implements the NPS 6-DOF G-12 model of Kothandaraman & Rotea (J. Aircraft
+42(5), 2005), Eqns 1-18. Double precision is switched on at import (ODE solutions and
+finite-difference-like optimisers need it); set ``PARASIM_JAX_X64=0`` before importing to
+keep JAX's default single precision.
+"""
+
+import os as _os
+
+import jax as _jax
+
+if _os.environ.get("PARASIM_JAX_X64", "1") != "0":
+    _jax.config.update("jax_enable_x64", True)
+
+from ._simulate import (
+    OUTPUT_NAMES as OUTPUT_NAMES,
+    OUTPUT_UNITS as OUTPUT_UNITS,
+    STATUS_MESSAGES as STATUS_MESSAGES,
+    Trajectory as Trajectory,
+    output_channels as output_channels,
+    simulate as simulate,
+)
+from .model._aero import (
+    FlightConditions as FlightConditions,
+    aero_forces_moments as aero_forces_moments,
+    drag_coefficient as drag_coefficient,
+    flight_angles as flight_angles,
+)
+from .model._atmosphere import AbstractAtmosphere as AbstractAtmosphere, ConstantDensity as ConstantDensity, ISA as ISA
+from .model._dynamics import (
+    STATE_NAMES as STATE_NAMES,
+    STATE_UNITS as STATE_UNITS,
+    apparent_mass as apparent_mass,
+    body_to_ned as body_to_ned,
+    flight_conditions as flight_conditions,
+    forces_moments as forces_moments,
+    mass_matrix_margin as mass_matrix_margin,
+    vector_field as vector_field,
+)
+from .model._effects import AbstractEffect as AbstractEffect
+from .model._system import (
+    G12 as G12,
+    ModelParams as ModelParams,
+    ParachuteSystem as ParachuteSystem,
+    rigid_body_from_components as rigid_body_from_components,
+)
+from .model._table import Table1D as Table1D
+from .model._wind import (
+    AbstractWind as AbstractWind,
+    AltitudeTableWind as AltitudeTableWind,
+    ConstantWind as ConstantWind,
+    TimeTableWind as TimeTableWind,
+)
+
+__version__ = "0.1.0"

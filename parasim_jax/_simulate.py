@@ -1,0 +1,230 @@
+"""Integration of the 12-state model with diffrax, sampled at measurement times."""
+
+from __future__ import annotations
+
+from typing import Sequence
+
+import diffrax
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ._checks import check_increasing, is_concrete
+from ._types import Array, ArrayLike, Float, Int
+from .model._atmosphere import AbstractAtmosphere, ISA
+from .model._dynamics import STATE_NAMES, body_to_ned, mass_matrix_margin, vector_field
+from .model._effects import AbstractEffect
+from .model._system import ModelParams, ParachuteSystem
+from .model._wind import AbstractWind, ConstantWind
+
+OUTPUT_NAMES = ("X", "Y", "Z", "Xdot", "Ydot", "Zdot", "phi", "theta", "psi", "p", "q", "r")
+OUTPUT_UNITS = {
+    "X": "m", "Y": "m", "Z": "m", "Xdot": "m/s", "Ydot": "m/s", "Zdot": "m/s",
+    "phi": "rad", "theta": "rad", "psi": "rad", "p": "rad/s", "q": "rad/s", "r": "rad/s",
+}
+
+# Per-trajectory status codes (an int in Trajectory.status).
+SUCCESS = 0
+MAX_STEPS_REACHED = 1
+SOLVER_FAILED = 2
+NONFINITE_STATE = 3
+ALTITUDE_OUT_OF_RANGE = 4
+MASS_MATRIX_NOT_POSITIVE = 5
+STATUS_MESSAGES = {
+    SUCCESS: "success",
+    MAX_STEPS_REACHED: "the solver reached max_steps before the last time",
+    SOLVER_FAILED: "the solver failed (step size underflow or non-finite step)",
+    NONFINITE_STATE: "the state became NaN or inf",
+    ALTITUDE_OUT_OF_RANGE: "the trajectory left the atmosphere model's altitude range",
+    MASS_MATRIX_NOT_POSITIVE: "the mass matrix of Eqns 1-2 is not positive definite for these parameters "
+    "(apparent-mass scales too large for the inertia); the trajectory was not integrated",
+}
+
+
+class Trajectory(eqx.Module):
+    """A simulated flight sampled at the requested times.
+
+    Attributes:
+        ts: sample times [s], shape ``(n,)``.
+        states: the 12 states at ``ts``, shape ``(n, 12)``, order ``STATE_NAMES``.
+        outputs: named output channels (``OUTPUT_NAMES``), each ``(n,)``: NED position of B,
+            NED ground velocity (Eqn 7), Euler angles and body rates. Effects may change them.
+        status: int status code (``STATUS_MESSAGES``); 0 is success. Under ``vmap`` one per
+            trajectory, so a failing member never breaks a batch.
+        num_steps: accepted + rejected solver steps.
+
+    ``traj["Z"]`` is ``traj.outputs["Z"]``.
+    """
+
+    ts: Float[Array, " n"]
+    states: Float[Array, "n 12"]
+    outputs: dict
+    status: Int[Array, ""]
+    num_steps: Int[Array, ""]
+
+    def __getitem__(self, name: str) -> Array:
+        try:
+            return self.outputs[name]
+        except KeyError:
+            raise KeyError(f"no output channel {name!r}; available: {sorted(self.outputs)}") from None
+
+    @property
+    def success(self) -> Array:
+        return self.status == SUCCESS
+
+    def message(self) -> str | list[str]:
+        """Plain-words status (a list for a batch)."""
+        s = np.asarray(self.status)
+        if s.ndim == 0:
+            return STATUS_MESSAGES[int(s)]
+        return [STATUS_MESSAGES[int(v)] for v in s.ravel()]
+
+
+def output_channels(states: Float[Array, "n 12"]) -> dict:
+    """The named output channels of Eqn 7 and the attitude/rate states, from saved states."""
+    dcm = jax.vmap(body_to_ned)(states[:, 6], states[:, 7], states[:, 8])
+    vel = jnp.einsum("nij,nj->ni", dcm, states[:, 0:3])
+    return {
+        "X": states[:, 9], "Y": states[:, 10], "Z": states[:, 11],
+        "Xdot": vel[:, 0], "Ydot": vel[:, 1], "Zdot": vel[:, 2],
+        "phi": states[:, 6], "theta": states[:, 7], "psi": states[:, 8],
+        "p": states[:, 3], "q": states[:, 4], "r": states[:, 5],
+    }
+
+
+class _Dynamics(eqx.Module):
+    """The vector field as a pytree (so its parameters are traced, not baked in)."""
+
+    system: ParachuteSystem
+    params: ModelParams
+    wind: AbstractWind
+    atmosphere: AbstractAtmosphere
+    effects: tuple
+    active: Array  # 0.0 freezes the state (used when the mass matrix is invalid)
+
+    def __call__(self, t, y, args):
+        return self.active * vector_field(t, y, self.system, self.params, self.wind, self.atmosphere, self.effects)
+
+
+@eqx.filter_jit
+def _solve(system, y0, ts, t0, params, wind, atmosphere, effects, solver, controller, adjoint, max_steps, dt0):
+    system = system.checked()
+    rho0 = atmosphere.density(atmosphere.altitude(y0[11]))
+    margin_ok = mass_matrix_margin(system, params, rho0) > 0
+    dyn = _Dynamics(system, params, wind, atmosphere, tuple(effects), jnp.where(margin_ok, 1.0, 0.0).astype(y0.dtype))
+    sol = diffrax.diffeqsolve(
+        diffrax.ODETerm(dyn), solver, t0=t0, t1=ts[-1], dt0=dt0, y0=y0,
+        saveat=diffrax.SaveAt(ts=ts), stepsize_controller=controller, adjoint=adjoint,
+        max_steps=max_steps, throw=False,
+    )
+    states = sol.ys
+    finite = jnp.all(jnp.isfinite(states))
+    altitudes = atmosphere.altitude(states[:, 11])
+    in_range = jnp.all(atmosphere.in_range(jnp.where(jnp.isfinite(altitudes), altitudes, 0.0)))
+    status = jnp.where(
+        ~margin_ok, MASS_MATRIX_NOT_POSITIVE,
+        jnp.where(sol.result == diffrax.RESULTS.max_steps_reached, MAX_STEPS_REACHED,
+        jnp.where(sol.result != diffrax.RESULTS.successful, SOLVER_FAILED,
+        jnp.where(~finite, NONFINITE_STATE,
+        jnp.where(~in_range, ALTITUDE_OUT_OF_RANGE, SUCCESS)))),
+    ).astype(jnp.int32)
+    outputs = output_channels(states)
+    for eff in effects:
+        outputs = eff.modify_outputs(ts, states, outputs)
+    num_steps = sol.stats["num_steps"]
+    return Trajectory(ts=ts, states=states, outputs=outputs, status=status, num_steps=num_steps)
+
+
+def _check_inputs(y0, ts, t0, atmosphere):
+    if jnp.shape(y0) != (12,):
+        raise ValueError(f"y0 must have shape (12,) = [u, v, w, p, q, r, phi, theta, psi, X, Y, Z], got {jnp.shape(y0)}")
+    if jnp.ndim(ts) != 1 or jnp.shape(ts)[0] < 1:
+        raise ValueError(f"ts must be a 1-D array of at least one sample time, got shape {jnp.shape(ts)}")
+    ts = check_increasing("ts (sample times)", ts)
+    if is_concrete((y0, atmosphere.datum_altitude)):
+        y = np.asarray(y0)
+        bad = np.flatnonzero(~np.isfinite(y))
+        if bad.size:
+            raise ValueError(f"y0 has a non-finite value in {', '.join(f'{STATE_NAMES[i]}={y[i]}' for i in bad)}")
+        h0 = float(np.asarray(atmosphere.datum_altitude)) - float(y[11])
+        if not (atmosphere.h_min <= h0 <= atmosphere.h_max):
+            raise ValueError(
+                f"initial altitude {h0:.1f} m (Z0 = {y[11]:.1f} m) is outside the atmosphere model's range "
+                f"[{atmosphere.h_min:.0f}, {atmosphere.h_max:.0f}] m"
+            )
+    else:
+        y0 = eqx.error_if(y0, ~jnp.all(jnp.isfinite(y0)), "y0 (initial state) contains NaN or inf")
+        h0 = atmosphere.altitude(y0[11])
+        y0 = eqx.error_if(y0, ~atmosphere.in_range(h0), "initial altitude is outside the atmosphere model's range")
+    if t0 is not None and is_concrete(t0) and is_concrete(ts) and float(t0) > float(np.asarray(ts)[0]):
+        raise ValueError(f"t0 = {float(t0)} s is after the first sample time ts[0] = {float(np.asarray(ts)[0])} s")
+    return y0, ts
+
+
+def simulate(
+    system: ParachuteSystem,
+    y0: ArrayLike,
+    ts: ArrayLike,
+    *,
+    params: ModelParams = ModelParams(),
+    wind: AbstractWind = ConstantWind(),
+    atmosphere: AbstractAtmosphere = ISA(),
+    effects: Sequence[AbstractEffect] = (),
+    t0: ArrayLike | None = None,
+    solver: diffrax.AbstractSolver = diffrax.Tsit5(),
+    rtol: float = 1e-6,
+    atol: float = 1e-6,
+    max_steps: int = 8192,
+    dt0: float | None = None,
+    adjoint: diffrax.AbstractAdjoint = diffrax.RecursiveCheckpointAdjoint(),
+) -> Trajectory:
+    """Simulate a parachute flight and sample it at the measurement times ``ts``.
+
+    Compiled once per shape and configuration (``eqx.filter_jit``); vmappable over any
+    array argument (parameters, initial states, wind tables). Failures are reported per
+    trajectory in ``Trajectory.status`` and never raise inside a batch.
+
+    Args:
+        system: the parachute, e.g. :func:`G12`.
+        y0: initial state at ``t0``, ``[u, v, w, p, q, r, phi, theta, psi, X, Y, Z]``
+            (m/s, rad/s, rad, m; NED, Z down so altitude = datum - Z).
+        ts: strictly increasing sample times [s].
+        params: model modification factors theta_1..theta_7 (Eqns 16-18).
+        wind: NED wind input (:class:`ConstantWind`, :class:`TimeTableWind`,
+            :class:`AltitudeTableWind` or your own :class:`AbstractWind`).
+        atmosphere: density model (default ISA at sea-level datum).
+        effects: extra physics modules (:class:`AbstractEffect`).
+        t0: initial time (default ``ts[0]``).
+        solver: a diffrax solver (default adaptive ``Tsit5``).
+        rtol, atol: step-size controller tolerances (PID controller); ignored when ``dt0``
+            is given together with a solver without error estimate.
+        max_steps: solver step budget; beyond it the status is ``MAX_STEPS_REACHED``.
+        dt0: initial step [s] (``None``: chosen automatically).
+        adjoint: diffrax adjoint for reverse-mode derivatives; use
+            ``diffrax.ForwardMode()`` with ``jax.jacfwd``.
+
+    Returns:
+        :class:`Trajectory`.
+
+    Raises:
+        ValueError: wrong shapes, a non-increasing time grid, NaN in ``y0``, an initial
+            altitude outside the atmosphere model, ``t0 > ts[0]`` (concrete inputs). For
+            traced inputs the same checks raise at run time through ``eqx.error_if``.
+    """
+    y0 = jnp.asarray(y0, dtype=float)
+    ts = jnp.asarray(ts, dtype=float)
+    if not isinstance(system, ParachuteSystem):
+        raise ValueError(f"system must be a ParachuteSystem (e.g. G12()), got {type(system).__name__}")
+    for eff in effects:
+        if not isinstance(eff, AbstractEffect):
+            raise ValueError(f"every effect must be an AbstractEffect, got {type(eff).__name__}")
+    y0, ts = _check_inputs(y0, ts, t0, atmosphere)
+    t0 = ts[0] if t0 is None else jnp.asarray(t0, dtype=ts.dtype)
+    if isinstance(solver, diffrax.AbstractAdaptiveSolver) or hasattr(solver, "error_order"):
+        controller = diffrax.PIDController(rtol=rtol, atol=atol)
+    else:
+        controller = diffrax.ConstantStepSize()
+        if dt0 is None:
+            raise ValueError(f"solver {type(solver).__name__} has no error estimate: give a fixed step dt0")
+    return _solve(system, y0, ts, t0, params, wind, atmosphere, tuple(effects), solver, controller, adjoint, max_steps, dt0)

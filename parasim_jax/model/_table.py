@@ -1,0 +1,129 @@
+"""Smooth 1-D lookup tables (cubic splines) that are safe for adaptive ODE stepping.
+
+A step-size controller stalls on kinks, so tables are C2 cubic splines with zero end
+slopes ("clamped") and are held constant outside their range, which keeps them C1 everywhere.
+Optional mirror symmetry builds even (C_d vs alpha_T) or odd (C_m vs alpha) tables from
+one-sided data, which also gives the even table a zero slope at the origin: this is what
+keeps derivatives of the drag finite at alpha_T = 0.
+"""
+
+from __future__ import annotations
+
+from typing import Literal
+
+import equinox as eqx
+import jax.numpy as jnp
+import numpy as np
+
+from .._checks import check_increasing, is_concrete
+from .._types import Array, ArrayLike, Float
+
+
+def _clamped_spline_second_derivatives(x: Array, y: Array) -> Array:
+    """Second derivatives M of the cubic spline through (x, y) with zero end slopes.
+
+    Solves the usual tridiagonal system (dense: tables are small), in JAX so that the
+    coefficients are differentiable with respect to the table values.
+    """
+    n = x.shape[0]
+    h = jnp.diff(x)
+    slope = jnp.diff(y, axis=0) / h.reshape((-1,) + (1,) * (y.ndim - 1))
+    A = jnp.zeros((n, n), dtype=x.dtype)
+    rhs = jnp.zeros_like(y)
+    # end conditions: S'(x0) = 0, S'(xn) = 0
+    A = A.at[0, 0].set(2 * h[0]).at[0, 1].set(h[0])
+    rhs = rhs.at[0].set(6 * slope[0])
+    A = A.at[n - 1, n - 2].set(h[-1]).at[n - 1, n - 1].set(2 * h[-1])
+    rhs = rhs.at[n - 1].set(-6 * slope[-1])
+    if n > 2:
+        i = jnp.arange(1, n - 1)
+        A = A.at[i, i - 1].set(h[:-1]).at[i, i].set(2 * (h[:-1] + h[1:])).at[i, i + 1].set(h[1:])
+        rhs = rhs.at[1:-1].set(6 * (slope[1:] - slope[:-1]))
+    if y.ndim == 1:
+        return jnp.linalg.solve(A, rhs)
+    return jnp.linalg.solve(A, rhs.reshape(n, -1)).reshape(y.shape)
+
+
+class Table1D(eqx.Module):
+    """A C2 cubic-spline table ``y(x)`` with zero end slopes, constant outside its range.
+
+    Attributes:
+        x: strictly increasing breakpoints, shape ``(n,)``, n >= 2.
+        y: values, shape ``(n,)`` or ``(n, k)`` for vector tables (e.g. 3 wind components).
+        m: spline second derivatives at the breakpoints (computed at construction).
+
+    Build with :meth:`from_points`, which also validates the breakpoints.
+    """
+
+    x: Float[Array, " n"]
+    y: Float[Array, " n *k"]
+    m: Float[Array, " n *k"]
+
+    @classmethod
+    def from_points(
+        cls,
+        x: ArrayLike,
+        y: ArrayLike,
+        symmetry: Literal["none", "even", "odd"] = "none",
+        name: str = "table",
+    ) -> "Table1D":
+        """Build a table from breakpoints and values.
+
+        Args:
+            x: breakpoints, strictly increasing (no duplicates).
+            y: values at the breakpoints, ``(n,)`` or ``(n, k)``.
+            symmetry: ``"even"`` or ``"odd"`` mirrors one-sided data (``x[0]`` must be 0)
+                about the origin, so ``y(-x) = y(x)`` or ``y(-x) = -y(x)``.
+            name: used in error messages.
+
+        Raises:
+            ValueError: fewer than 2 points, unsorted or duplicate breakpoints, non-finite
+                values, mismatched lengths, or symmetric data not starting at 0 (odd: y(0) != 0).
+        """
+        x = jnp.asarray(x, dtype=float)
+        y = jnp.asarray(y, dtype=float)
+        if x.ndim != 1 or x.shape[0] < 2:
+            raise ValueError(f"{name}: breakpoints must be 1-D with at least 2 points, got shape {x.shape}")
+        if y.shape[0] != x.shape[0] or y.ndim > 2:
+            raise ValueError(f"{name}: values have shape {y.shape}, expected ({x.shape[0]},) or ({x.shape[0]}, k)")
+        check_increasing(f"{name} breakpoints", x)
+        if is_concrete(y) and not np.all(np.isfinite(np.asarray(y))):
+            raise ValueError(f"{name}: values contain NaN or inf")
+        if symmetry != "none":
+            if is_concrete(x) and float(x[0]) != 0.0:
+                raise ValueError(f"{name}: {symmetry} symmetry needs the first breakpoint at 0, got {float(x[0])}")
+            if symmetry == "odd":
+                if is_concrete(y) and np.any(np.asarray(y[0]) != 0.0):
+                    raise ValueError(f"{name}: an odd table must be 0 at x = 0, got {np.asarray(y[0])}")
+                y_m = -y[:0:-1]
+            elif symmetry == "even":
+                y_m = y[:0:-1]
+            else:
+                raise ValueError(f"{name}: symmetry must be 'none', 'even' or 'odd', got {symmetry!r}")
+            x = jnp.concatenate([-x[:0:-1], x])
+            y = jnp.concatenate([y_m, y])
+        return cls(x=x, y=y, m=_clamped_spline_second_derivatives(x, y))
+
+    def __call__(self, xq: ArrayLike) -> Array:
+        """Evaluate at a scalar ``xq`` (vmap for arrays). Returns ``()`` or ``(k,)``."""
+        x, y, m = self.x, self.y, self.m
+        xq = jnp.clip(xq, x[0], x[-1])
+        # interval index by counting interior breakpoints passed: cheaper than searchsorted on CPU
+        i = jnp.sum(xq >= x[1:-1]).astype(jnp.int32)
+        x0, x1 = x[i], x[i + 1]
+        h = x1 - x0
+        t = (xq - x0) / h
+        s = 1.0 - t
+        return s * y[i] + t * y[i + 1] + (h * h / 6.0) * ((s**3 - s) * m[i] + (t**3 - t) * m[i + 1])
+
+    def derivative(self, xq: ArrayLike) -> Array:
+        """dy/dx at a scalar ``xq`` (zero outside the range)."""
+        x, y, m = self.x, self.y, self.m
+        inside = (xq >= x[0]) & (xq <= x[-1])
+        xc = jnp.clip(xq, x[0], x[-1])
+        i = jnp.sum(xc >= x[1:-1]).astype(jnp.int32)
+        h = x[i + 1] - x[i]
+        t = (xc - x[i]) / h
+        s = 1.0 - t
+        d = (y[i + 1] - y[i]) / h + h / 6.0 * (-(3 * s**2 - 1) * m[i] + (3 * t**2 - 1) * m[i + 1])
+        return jnp.where(inside, d, jnp.zeros_like(d))
