@@ -28,7 +28,7 @@ def check_positive(name: str, value, where: str = ""):
     if is_concrete(value):
         arr = np.asarray(value)
         if not np.all(np.isfinite(arr)) or np.any(arr <= 0):
-            raise ValueError(f"{label} must be finite and > 0, got {arr!r}")
+            raise ValueError(f"{label} must be finite and > 0, got {arr.tolist()}")
         return value
     value = jnp.asarray(value)
     return eqx.error_if(value, ~(jnp.isfinite(value) & (value > 0)), f"{label} must be finite and > 0")
@@ -42,7 +42,7 @@ def check_increasing(name: str, x, strict: bool = True):
             raise ValueError(f"{name} must be 1-D, got shape {arr.shape}")
         if not np.all(np.isfinite(arr)):
             bad = int(np.flatnonzero(~np.isfinite(arr))[0])
-            raise ValueError(f"{name} contains a non-finite value at index {bad}: {arr[bad]!r}")
+            raise ValueError(f"{name} contains a non-finite value at index {bad}: {float(arr[bad])}")
         d = np.diff(arr)
         bad = np.flatnonzero(d <= 0) if strict else np.flatnonzero(d < 0)
         if bad.size:
@@ -50,7 +50,7 @@ def check_increasing(name: str, x, strict: bool = True):
             kind = "strictly increasing" if strict else "non-decreasing"
             what = "duplicate" if d[i] == 0 else "decreasing"
             raise ValueError(
-                f"{name} must be {kind}: {what} values {arr[i]!r} -> {arr[i + 1]!r} at indices {i}, {i + 1}"
+                f"{name} must be {kind}: {what} values {float(arr[i])} -> {float(arr[i + 1])} at indices {i}, {i + 1}"
             )
         return x
     x = jnp.asarray(x)

@@ -177,6 +177,7 @@ def simulate(
     atol: float = 1e-6,
     max_steps: int = 8192,
     dt0: float | None = None,
+    stepsize_controller: diffrax.AbstractStepSizeController | None = None,
     adjoint: diffrax.AbstractAdjoint = diffrax.RecursiveCheckpointAdjoint(),
 ) -> Trajectory:
     """Simulate a parachute flight and sample it at the measurement times ``ts``.
@@ -197,10 +198,12 @@ def simulate(
         effects: extra physics modules (:class:`AbstractEffect`).
         t0: initial time (default ``ts[0]``).
         solver: a diffrax solver (default adaptive ``Tsit5``).
-        rtol, atol: step-size controller tolerances (PID controller); ignored when ``dt0``
-            is given together with a solver without error estimate.
+        rtol, atol: tolerances of the default PID step-size controller.
         max_steps: solver step budget; beyond it the status is ``MAX_STEPS_REACHED``.
-        dt0: initial step [s] (``None``: chosen automatically).
+        dt0: initial (or fixed) step [s] (``None``: chosen automatically).
+        stepsize_controller: a diffrax controller to use instead of
+            ``PIDController(rtol, atol)``, e.g. ``diffrax.ConstantStepSize()`` with ``dt0``
+            for fixed steps. Solvers without an error estimate default to constant steps.
         adjoint: diffrax adjoint for reverse-mode derivatives; use
             ``diffrax.ForwardMode()`` with ``jax.jacfwd``.
 
@@ -221,10 +224,12 @@ def simulate(
             raise ValueError(f"every effect must be an AbstractEffect, got {type(eff).__name__}")
     y0, ts = _check_inputs(y0, ts, t0, atmosphere)
     t0 = ts[0] if t0 is None else jnp.asarray(t0, dtype=ts.dtype)
-    if isinstance(solver, diffrax.AbstractAdaptiveSolver) or hasattr(solver, "error_order"):
+    if stepsize_controller is not None:
+        controller = stepsize_controller
+    elif isinstance(solver, diffrax.AbstractAdaptiveSolver):
         controller = diffrax.PIDController(rtol=rtol, atol=atol)
     else:
         controller = diffrax.ConstantStepSize()
-        if dt0 is None:
-            raise ValueError(f"solver {type(solver).__name__} has no error estimate: give a fixed step dt0")
+    if isinstance(controller, diffrax.ConstantStepSize) and dt0 is None:
+        raise ValueError(f"constant steps (solver {type(solver).__name__}) need a step: give dt0 [s]")
     return _solve(system, y0, ts, t0, params, wind, atmosphere, tuple(effects), solver, controller, adjoint, max_steps, dt0)

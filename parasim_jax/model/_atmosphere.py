@@ -19,7 +19,12 @@ _LAPSE = -0.0065  # K/m, troposphere (0-11 km geopotential)
 _H_TROPOPAUSE = 11000.0  # m
 _T_TROPOPAUSE = _T0 + _LAPSE * _H_TROPOPAUSE  # 216.65 K
 _P_TROPOPAUSE = _P0 * (_T_TROPOPAUSE / _T0) ** (-_G0 / (_LAPSE * _R_AIR))  # 22632.1 Pa
-_H_MIN, _H_MAX = -2000.0, 20000.0  # range of the model as implemented (ISO tables start at -2 km)
+_H_MIN, _H_MAX = -2000.0, 20000.0  # geometric range of the model as implemented (ISO tables start at -2 km)
+_R_EARTH = 6356766.0  # m, effective Earth radius for geopotential altitude (US Std. Atm. 1976)
+
+
+def _geopotential(h):
+    return _R_EARTH * h / (_R_EARTH + h)
 
 
 class AbstractAtmosphere(eqx.Module):
@@ -48,8 +53,8 @@ class AbstractAtmosphere(eqx.Module):
 class ISA(AbstractAtmosphere):
     """International Standard Atmosphere (ISO 2533:1975), troposphere and lower stratosphere.
 
-    Valid from -2,000 m to 20,000 m (geopotential altitude; at parachute altitudes the
-    difference from geometric altitude is below 0.2 %, and we ignore it). Density is
+    Valid from -2,000 m to 20,000 m geometric altitude, converted to geopotential altitude
+    ``H = r0 h / (r0 + h)`` (r0 = 6,356,766 m) for the layer formulas. Density is
     rho = p / (R T) with T = T0 + L h below 11 km (L = -6.5 K/km) and isothermal above.
     Outside the range the density is held at the boundary value (so an ODE solve never sees a
     NaN); :func:`parasim_jax.simulate` reports such a trajectory with a status code and
@@ -67,7 +72,7 @@ class ISA(AbstractAtmosphere):
     h_max: ClassVar[float] = _H_MAX
 
     def density(self, altitude: ArrayLike) -> Array:
-        h = jnp.clip(altitude, _H_MIN, _H_MAX)
+        h = _geopotential(jnp.clip(altitude, _H_MIN, _H_MAX))
         h_trop = jnp.minimum(h, _H_TROPOPAUSE)
         T_trop = _T0 + _LAPSE * h_trop
         p_trop = _P0 * (T_trop / _T0) ** (-_G0 / (_LAPSE * _R_AIR))
@@ -80,7 +85,8 @@ class ISA(AbstractAtmosphere):
         return p / (_R_AIR * T)
 
     def temperature(self, altitude: ArrayLike) -> Array:
-        h = jnp.clip(altitude, _H_MIN, _H_MAX)
+        """Air temperature [K] at ``altitude`` [m above mean sea level]."""
+        h = _geopotential(jnp.clip(altitude, _H_MIN, _H_MAX))
         return jnp.where(h > _H_TROPOPAUSE, _T_TROPOPAUSE, _T0 + _LAPSE * h) + self.temperature_offset
 
 

@@ -1,0 +1,35 @@
+import jax
+import numpy as np
+import pytest
+
+import parasim_jax as ps
+
+# U.S. Standard Atmosphere 1976 (= ISO 2533 below 32 km) tabulated density [kg/m^3] at
+# geometric altitude [m]
+ISA_TABLE = [(-1000.0, 1.3470), (0.0, 1.2250), (1000.0, 1.1117), (3000.0, 0.90925), (5000.0, 0.73643),
+             (11000.0, 0.36480), (15000.0, 0.19476), (20000.0, 0.088910)]
+
+
+@pytest.mark.parametrize("h, rho", ISA_TABLE)
+def test_isa_density_matches_published_table(h, rho):
+    assert float(ps.ISA().density(h)) == pytest.approx(rho, rel=2e-4)
+
+
+def test_isa_temperature_and_datum():
+    isa = ps.ISA(datum_altitude=1500.0)
+    assert float(isa.temperature(0.0)) == pytest.approx(288.15)
+    assert float(isa.temperature(11019.1)) == pytest.approx(216.65, abs=1e-3)  # tropopause: H = 11 km
+    assert float(isa.altitude(-500.0)) == pytest.approx(2000.0)  # Z = -500 m is 500 m above the datum
+
+
+def test_isa_is_differentiable_and_decreasing():
+    drho = jax.vmap(jax.grad(ps.ISA().density))(np.linspace(-1500, 19500, 50))
+    assert np.all(np.isfinite(drho)) and np.all(drho < 0)
+    # hydrostatic check at sea level: d(rho)/dh = -rho g / (R T) * (1 + L R / g)
+    g, R, T, L = 9.80665, 287.05287, 288.15, -0.0065
+    expected = -1.225 * g / (R * T) * (1 + L * R / g)
+    assert float(jax.grad(ps.ISA().density)(0.0)) == pytest.approx(expected, rel=1e-3)
+
+
+def test_temperature_offset_lowers_density():
+    assert float(ps.ISA(temperature_offset=15.0).density(0.0)) == pytest.approx(1.225 * 288.15 / 303.15, rel=2e-4)
