@@ -19,29 +19,37 @@ from .._checks import check_increasing, is_concrete
 from .._types import Array, ArrayLike, Float
 
 
-def _clamped_spline_second_derivatives(x: Array, y: Array) -> Array:
+def _clamped_spline_system(x, y, xp):
+    """The tridiagonal system of a cubic spline with zero end slopes, in array module ``xp``."""
+    n = x.shape[0]
+    h = xp.diff(x)
+    slope = xp.diff(y, axis=0) / h.reshape((-1,) + (1,) * (y.ndim - 1))
+    i = np.arange(1, n - 1)
+    A = xp.zeros((n, n), dtype=x.dtype)
+    rhs = xp.concatenate([6 * slope[:1], 6 * (slope[1:] - slope[:-1]), -6 * slope[-1:]], axis=0)
+    if xp is np:
+        A[0, 0], A[0, 1] = 2 * h[0], h[0]
+        A[n - 1, n - 2], A[n - 1, n - 1] = h[-1], 2 * h[-1]
+        A[i, i - 1], A[i, i], A[i, i + 1] = h[:-1], 2 * (h[:-1] + h[1:]), h[1:]
+    else:
+        A = A.at[0, 0].set(2 * h[0]).at[0, 1].set(h[0])
+        A = A.at[n - 1, n - 2].set(h[-1]).at[n - 1, n - 1].set(2 * h[-1])
+        A = A.at[i, i - 1].set(h[:-1]).at[i, i].set(2 * (h[:-1] + h[1:])).at[i, i + 1].set(h[1:])
+    return A, rhs
+
+
+def _clamped_spline_second_derivatives(x, y) -> Array:
     """Second derivatives M of the cubic spline through (x, y) with zero end slopes.
 
-    Solves the usual tridiagonal system (dense: tables are small), in JAX so that the
-    coefficients are differentiable with respect to the table values.
+    A dense solve (tables are small). Concrete tables are solved in NumPy (no JAX dispatch or
+    compilation at construction); traced ones in JAX, so coefficients stay differentiable with
+    respect to the table values inside a transformed function.
     """
-    n = x.shape[0]
-    h = jnp.diff(x)
-    slope = jnp.diff(y, axis=0) / h.reshape((-1,) + (1,) * (y.ndim - 1))
-    A = jnp.zeros((n, n), dtype=x.dtype)
-    rhs = jnp.zeros_like(y)
-    # end conditions: S'(x0) = 0, S'(xn) = 0
-    A = A.at[0, 0].set(2 * h[0]).at[0, 1].set(h[0])
-    rhs = rhs.at[0].set(6 * slope[0])
-    A = A.at[n - 1, n - 2].set(h[-1]).at[n - 1, n - 1].set(2 * h[-1])
-    rhs = rhs.at[n - 1].set(-6 * slope[-1])
-    if n > 2:
-        i = jnp.arange(1, n - 1)
-        A = A.at[i, i - 1].set(h[:-1]).at[i, i].set(2 * (h[:-1] + h[1:])).at[i, i + 1].set(h[1:])
-        rhs = rhs.at[1:-1].set(6 * (slope[1:] - slope[:-1]))
-    if y.ndim == 1:
-        return jnp.linalg.solve(A, rhs)
-    return jnp.linalg.solve(A, rhs.reshape(n, -1)).reshape(y.shape)
+    xp = np if is_concrete((x, y)) else jnp
+    x, y = xp.asarray(x), xp.asarray(y)
+    A, rhs = _clamped_spline_system(x, y, xp)
+    flat = rhs.reshape(x.shape[0], -1)
+    return xp.linalg.solve(A, flat).reshape(y.shape)
 
 
 class Table1D(eqx.Module):
@@ -80,8 +88,9 @@ class Table1D(eqx.Module):
             ValueError: fewer than 2 points, unsorted or duplicate breakpoints, non-finite
                 values, mismatched lengths, or symmetric data not starting at 0 (odd: y(0) != 0).
         """
-        x = jnp.asarray(x, dtype=float)
-        y = jnp.asarray(y, dtype=float)
+        xp = np if is_concrete((x, y)) else jnp
+        x = xp.asarray(x, dtype=float)
+        y = xp.asarray(y, dtype=float)
         if x.ndim != 1 or x.shape[0] < 2:
             raise ValueError(f"{name}: breakpoints must be 1-D with at least 2 points, got shape {x.shape}")
         if y.shape[0] != x.shape[0] or y.ndim > 2:
@@ -100,9 +109,10 @@ class Table1D(eqx.Module):
                 y_m = y[:0:-1]
             else:
                 raise ValueError(f"{name}: symmetry must be 'none', 'even' or 'odd', got {symmetry!r}")
-            x = jnp.concatenate([-x[:0:-1], x])
-            y = jnp.concatenate([y_m, y])
-        return cls(x=x, y=y, m=_clamped_spline_second_derivatives(x, y))
+            x = xp.concatenate([-x[:0:-1], x])
+            y = xp.concatenate([y_m, y])
+        m = _clamped_spline_second_derivatives(x, y)
+        return cls(x=jnp.asarray(x), y=jnp.asarray(y), m=jnp.asarray(m))
 
     def __call__(self, xq: ArrayLike) -> Array:
         """Evaluate at a scalar ``xq`` (vmap for arrays). Returns ``()`` or ``(k,)``."""

@@ -27,9 +27,10 @@ class AbstractWind(eqx.Module):
 
 
 def _as_velocities(values, n: int, name: str) -> Array:
-    v = jnp.asarray(values, dtype=float)
+    xp = np if is_concrete(values) else jnp  # NumPy for concrete tables: no JAX dispatch at construction
+    v = xp.asarray(values, dtype=float)
     if v.ndim == 2 and v.shape == (n, 2):
-        v = jnp.concatenate([v, jnp.zeros((n, 1), v.dtype)], axis=1)
+        v = xp.concatenate([v, xp.zeros((n, 1), v.dtype)], axis=1)
     if v.shape != (n, 3):
         raise ValueError(f"{name}: wind values must have shape ({n}, 2) or ({n}, 3) (N, E[, down] m/s), got {v.shape}")
     if is_concrete(v) and not np.all(np.isfinite(np.asarray(v))):
@@ -65,7 +66,7 @@ class TimeTableWind(AbstractWind):
         Raises:
             ValueError: unsorted or duplicate times, wrong shapes, NaN values.
         """
-        times = jnp.asarray(times, dtype=float)
+        times = np.asarray(times, dtype=float) if is_concrete(times) else jnp.asarray(times, dtype=float)
         return cls(Table1D.from_points(times, _as_velocities(velocities, times.shape[0], "TimeTableWind"), name="TimeTableWind times"))
 
     def __call__(self, t, position_ned):
@@ -87,7 +88,7 @@ class AltitudeTableWind(AbstractWind):
         Raises:
             ValueError: unsorted or duplicate altitudes, wrong shapes, NaN values.
         """
-        altitudes = jnp.asarray(altitudes, dtype=float)
+        altitudes = np.asarray(altitudes, dtype=float) if is_concrete(altitudes) else jnp.asarray(altitudes, dtype=float)
         return cls(
             Table1D.from_points(
                 altitudes, _as_velocities(velocities, altitudes.shape[0], "AltitudeTableWind"), name="AltitudeTableWind altitudes"

@@ -1,0 +1,244 @@
+"""Write the notebooks in this folder from the cell sources below (saved without outputs).
+
+Usage: ``python notebooks/make_notebooks.py``. Edit the cells here, not in the .ipynb, so
+that the notebooks stay reviewable and output-free in version control; the test suite
+(``tests/test_notebooks_and_cli.py``) executes every notebook in this folder.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import nbformat
+from nbformat.v4 import new_code_cell, new_markdown_cell, new_notebook
+
+HERE = Path(__file__).resolve().parent
+KERNELSPEC = {"name": "python3", "display_name": "Python 3 (ipykernel)", "language": "python"}
+
+
+def md(text: str):
+    return new_markdown_cell(text.strip("\n"))
+
+
+def code(text: str):
+    return new_code_cell(text.strip("\n"))
+
+
+SIMULATE_G12_DROP = [
+    md(r"""
+# Simulating a G-12 cargo-parachute drop
+
+This notebook runs the NPS 6-DOF parachute model of Kothandaraman & Rotea (*J. Aircraft* 42(5), 2005,
+Eqns 1-18) for a representative **G-12** (64 ft flat circular canopy, 1,000 kg load) released at
+1,000 m through a slowly varying wind, and shows the results with `parasim_jax.report`.
+
+**The model.** The parachute and payload are one rigid, axisymmetric body. The state has 12 entries
+
+| index | name | meaning | unit |
+|---|---|---|---|
+| 0-2 | `u, v, w` | velocity of the reference point B over the ground, in body axes | m/s |
+| 3-5 | `p, q, r` | body angular rates | rad/s |
+| 6-8 | `phi, theta, psi` | 3-2-1 Euler angles (roll, pitch, yaw) | rad |
+| 9-11 | `X, Y, Z` | position of B in the inertial frame | m |
+
+The forces are gravity, aerodynamic drag `C_d(alpha_T)` acting at the canopy centroid and a restoring
+moment `C_m(alpha)`, `C_m(beta)`, and the apparent (added) mass of the air moved with the canopy.
+The seven model factors `theta_1..theta_7` (`ps.ModelParams`) scale the drag, the moment and the
+apparent-mass terms; their defaults give the nominal model.
+
+**Frames.**
+* Inertial frame: **NED** -- `X` north, `Y` east, `Z` **down**. Altitude above the datum is therefore
+  `-Z`, and a descending parachute has `Zdot > 0`.
+* Body frame (Fig. 2 of the paper): `z` along the symmetry axis from the canopy towards the payload,
+  so in a steady vertical descent `w` is the descent rate and `theta = phi = 0`.
+* Wind is given in NED as the velocity of the air mass (m/s toward north, east, down). The
+  aerodynamics sees the air-relative velocity (Eqn 8).
+"""),
+    code(r"""
+%matplotlib inline
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from matplotlib.figure import Figure
+
+import parasim_jax as ps  # switches JAX to float64
+from parasim_jax.data import load_wind_csv
+from parasim_jax.report import (
+    flight_condition_series, plot_flight_angles, plot_ground_track, plot_outputs, plot_states,
+    plot_trajectory_3d,
+)
+from parasim_jax.run import DEFAULT_WIND, default_y0
+
+print("parasim_jax", ps.__version__, "| JAX", jax.__version__, "| x64:", jax.config.jax_enable_x64)
+"""),
+    md(r"""
+## The parachute
+
+`ps.G12()` returns a `ParachuteSystem`: mass properties from a payload, canopy and lines on the
+symmetry axis, geometry, and the `C_d*(alpha_T)`, `C_m*(alpha)` tables. Any field can be overridden,
+e.g. `ps.G12(mass=900.0)`.
+"""),
+    code(r"""
+system = ps.G12()
+for name in ("mass", "Ixx", "Izz", "J1", "R_p", "l_SL", "S_ref", "c_ref"):
+    print(f"{name:6s} = {float(getattr(system, name)):10.2f}")
+"""),
+    md(r"""
+## The wind
+
+The bundled `data/default_wind.csv` (made by `data/make_default_wind.py`, seeded) is a smooth wind
+of a few m/s, like the paper's Figs 7-8. `load_wind_csv` validates the file and returns a
+`ps.TimeTableWind` (a cubic spline in time, held at the end values outside the table).
+"""),
+    code(r"""
+wind = load_wind_csv(DEFAULT_WIND)
+t_fine = jnp.linspace(0.0, 150.0, 301)
+w_fine = np.asarray(jax.vmap(lambda t: wind(t, jnp.zeros(3)))(t_fine))
+
+fig = Figure(figsize=(8, 3.2))
+ax = fig.add_subplot()
+ax.plot(t_fine, w_fine[:, 0], label="wind_x (toward north)")
+ax.plot(t_fine, w_fine[:, 1], label="wind_y (toward east)")
+tx, ty = np.asarray(wind.table.x), np.asarray(wind.table.y)
+ax.plot(tx, ty[:, 0], "k.", ms=3, label="table points")
+ax.plot(tx, ty[:, 1], "k.", ms=3)
+ax.set_xlabel("t [s]"); ax.set_ylabel("wind [m/s]"); ax.set_title(f"wind input: {DEFAULT_WIND.name}")
+ax.grid(True, alpha=0.3); ax.legend(fontsize="small"); fig.tight_layout()
+fig
+"""),
+    md(r"""
+## Simulate a drop
+
+Release at 1,000 m (`Z0 = -1000`), descending at 8.4 m/s with a small pitch of 0.05 rad, sampled at
+10 Hz for 120 s. `ps.simulate` compiles on the first call (a few seconds) and then runs in
+milliseconds. The model has no ground, so after landing the samples continue below altitude 0.
+"""),
+    code(r"""
+y0 = jnp.asarray(default_y0(1000.0))
+ts = jnp.linspace(0.0, 120.0, 1201)
+
+t0 = time.perf_counter()
+traj = ps.simulate(system, y0, ts, wind=wind)
+traj.states.block_until_ready()
+print(f"first call (compile + run): {time.perf_counter() - t0:.2f} s")
+
+t0 = time.perf_counter()
+traj = ps.simulate(system, y0, ts, wind=wind)
+traj.states.block_until_ready()
+print(f"second call (run only):     {1e3 * (time.perf_counter() - t0):.1f} ms")
+
+print("status:", int(traj.status), "-", traj.message())
+assert int(traj.status) == 0, traj.message()
+
+altitude = -np.asarray(traj["Z"])
+i = int(np.argmax(altitude <= 0)) if np.any(altitude <= 0) else None
+if i:
+    frac = altitude[i - 1] / (altitude[i - 1] - altitude[i])
+    t_land = float(ts[i - 1] + frac * (ts[i] - ts[i - 1]))
+    n, e = float(traj["X"][i]), float(traj["Y"][i])
+    print(f"reaches altitude 0 at t = {t_land:.1f} s, {abs(n):.0f} m {'north' if n >= 0 else 'south'} and "
+          f"{abs(e):.0f} m {'east' if e >= 0 else 'west'} of the release point")
+print(f"descent rate Zdot: {float(traj['Zdot'][100]):.2f} m/s at t = 10 s, {float(traj['Zdot'][-1]):.2f} m/s at the end")
+"""),
+    md(r"""
+### Trajectory and ground track
+
+The ground track puts east (`Y`) on the horizontal axis and north (`X`) on the vertical one, like a
+map; the orange arrows show the local wind (pointing downwind).
+"""),
+    code(r"""
+plot_trajectory_3d(traj, title="G-12 drop: 3-D path")
+"""),
+    code(r"""
+plot_ground_track(traj, wind, title="G-12 drop: ground track and wind")
+"""),
+    md(r"""
+### States
+
+All 12 states; angles in degrees and rates in deg/s. The release transient (the canopy swinging to
+meet the air-relative velocity) is damped within about 20 s, after which the parachute drifts with
+the wind.
+"""),
+    code(r"""
+plot_states(traj, title="G-12 drop: the 12 states")
+"""),
+    md(r"""
+### Flight conditions
+
+Airspeed, total angle of attack `alpha_T`, `alpha`, `beta` (Eqns 9-11), altitude and ISA density.
+The airspeed falls as the air gets denser near the ground.
+"""),
+    code(r"""
+plot_flight_angles(traj, system, wind, title="G-12 drop: flight conditions")
+"""),
+    code(r"""
+plot_outputs(traj, title="G-12 drop: positions and NED velocities")
+"""),
+    md(r"""
+## Many drops at once: `vmap` over the drag scale
+
+`ps.simulate` is a pure JAX function, so `jax.vmap` runs a batch of drops in one compiled call. Here
+the drag factor `cd_scale` (`theta_2` of Eqn 16, `C_d = theta_1 + theta_2 C_d*`) takes 8 values.
+Steady descent balances weight and drag, `m g = 1/2 rho V^2 S C_d`, so the descent rate should fall
+roughly as `cd_scale^(-1/2)`. We average `Zdot` between 20 s and 60 s (after the release transient
+and before any member lands).
+"""),
+    code(r"""
+cd_scales = jnp.linspace(0.7, 1.4, 8)
+
+def drop_batch(cd_scales):
+    return jax.vmap(lambda c: ps.simulate(system, y0, ts, params=ps.ModelParams(cd_scale=c), wind=wind))(cd_scales)
+
+t0 = time.perf_counter()
+batch = drop_batch(cd_scales)
+batch.states.block_until_ready()
+print(f"8 drops (compile + run): {time.perf_counter() - t0:.2f} s")
+print("statuses:", batch.message())
+assert np.all(np.asarray(batch.status) == 0)
+
+window = (np.asarray(ts) >= 20.0) & (np.asarray(ts) <= 60.0)
+descent = np.asarray(batch.outputs["Zdot"])[:, window].mean(axis=1)
+i1 = int(np.argmin(np.abs(np.asarray(cd_scales) - 1.0)))  # the nominal member
+nominal = descent[i1] * np.sqrt(float(cd_scales[i1]))  # V * sqrt(cd_scale) is constant in steady descent
+for c, v in zip(np.asarray(cd_scales), descent):
+    print(f"cd_scale = {c:5.2f}: mean descent rate {v:6.3f} m/s")
+"""),
+    code(r"""
+c = np.asarray(cd_scales)
+c_fine = np.linspace(c.min(), c.max(), 100)
+fig = Figure(figsize=(6.5, 4))
+ax = fig.add_subplot()
+ax.plot(c, descent, "o", label="simulated (mean Zdot, 20-60 s)")
+ax.plot(c_fine, nominal / np.sqrt(c_fine), "--", label=r"$\propto$ cd_scale$^{-1/2}$ (steady drag balance)")
+ax.set_xlabel("cd_scale (theta_2) [-]")
+ax.set_ylabel("descent rate [m/s]")
+ax.set_title("Descent rate vs drag scale (8 drops in one vmap)")
+ax.grid(True, alpha=0.3); ax.legend(fontsize="small"); fig.tight_layout()
+fig
+"""),
+    md(r"""
+## Next steps
+
+* `python -m parasim_jax.run --help` runs the same drop from the command line and writes a run
+  folder (`summary.json`, `trajectory.csv`, `figures/*.png`, `report.md`).
+* Try another wind: `ps.ConstantWind((3.0, -2.0, 0.0))`, or `ps.AltitudeTableWind.from_table(...)`
+  for a wind profile against altitude (`-Z`).
+"""),
+]
+
+NOTEBOOKS = {"simulate_g12_drop.ipynb": SIMULATE_G12_DROP}
+
+
+def main() -> None:
+    for name, cells in NOTEBOOKS.items():
+        nb = new_notebook(cells=cells, metadata={"kernelspec": KERNELSPEC, "language_info": {"name": "python"}})
+        nbformat.validate(nb)
+        path = HERE / name
+        nbformat.write(nb, path)
+        print(f"wrote {path} ({len(cells)} cells, no outputs)")
+
+
+if __name__ == "__main__":
+    main()
