@@ -16,9 +16,12 @@ from ._system import ModelParams, ParachuteSystem
 _TINY = 1e-30
 
 
-def safe_norm(x: Array, axis: int = -1) -> Array:
-    """Euclidean norm with a zero (not NaN) derivative at the origin."""
-    s = jnp.sum(x * x, axis=axis)
+def safe_hypot(*components: Array) -> Array:
+    """Euclidean norm of scalar components with a zero (not NaN) derivative at the origin.
+
+    Written as an explicit sum of squares (no reduction) so that it fuses with its neighbours.
+    """
+    s = sum(c * c for c in components)
     ok = s > _TINY
     return jnp.where(ok, jnp.sqrt(jnp.where(ok, s, 1.0)), 0.0)
 
@@ -39,10 +42,10 @@ def flight_angles(v_air: Float[Array, "3"]):
         All are 0 at zero airspeed.
     """
     u, v, w = v_air[0], v_air[1], v_air[2]
-    airspeed = safe_norm(v_air)
-    alpha_T = safe_atan2(safe_norm(v_air[:2]), w)
+    airspeed = safe_hypot(u, v, w)
+    alpha_T = safe_atan2(safe_hypot(u, v), w)
     alpha = safe_atan2(u * jnp.sign(w + (w == 0)), jnp.abs(w))
-    beta = safe_atan2(v, safe_norm(jnp.stack([u, w])))
+    beta = safe_atan2(v, safe_hypot(u, w))
     return airspeed, alpha_T, alpha, beta
 
 

@@ -36,6 +36,11 @@ def body_to_ned(phi, theta, psi) -> Float[Array, "3 3"]:
     )
 
 
+def _matvec(A: Float[Array, "3 3"], x: Float[Array, "3"]) -> Float[Array, "3"]:
+    # elementwise form of A @ x: fuses with the surrounding arithmetic (a dot does not on CPU)
+    return A[:, 0] * x[0] + A[:, 1] * x[1] + A[:, 2] * x[2]
+
+
 class ApparentMass(eqx.Module):
     """Apparent-mass terms of Eqn 18 [kg, kg m, kg, kg m^2]."""
 
@@ -83,7 +88,7 @@ def flight_conditions(
     wind_ned = wind(t, state[9:12])
     for eff in effects:
         wind_ned = eff.modify_wind(t, state, wind_ned)
-    wind_body = dcm.T @ wind_ned
+    wind_body = _matvec(dcm.T, wind_ned)
     v_air = jnp.stack([u, v, w]) - wind_body
     airspeed, alpha_T, alpha, beta = flight_angles(v_air)
     qbar = 0.5 * rho * airspeed**2
@@ -173,5 +178,5 @@ def vector_field(
     thetadot = q * cph - r * sph
     psidot = (q * sph + r * cph) * secth
     # Eqn 7
-    pos_dot = fc.dcm @ jnp.stack([u, v, w])
+    pos_dot = _matvec(fc.dcm, jnp.stack([u, v, w]))
     return jnp.stack([udot, vdot, wdot, pdot, qdot, rdot, phidot, thetadot, psidot, pos_dot[0], pos_dot[1], pos_dot[2]])
