@@ -90,6 +90,17 @@ def bench_diffrax(system, wind, ts, repeats: int) -> dict:
     ))
     first, steady, tr_b = repeat_timing(batch_th, thetas, repeats=repeats)
     out["batch_b_parameters"] = _summary(first, steady) | _steps(tr_b)
+
+    # 3. the same two batches split over all local devices (one XLA host device per core).
+    n_dev = len(jax.local_devices())
+    batch_ic_dev = jax.jit(ps.batch_vmap(lambda y: ps.simulate(system, y, ts, wind=wind, rtol=RTOL, atol=ATOL)))
+    first, steady, tr = repeat_timing(batch_ic_dev, y0s, repeats=repeats)
+    out["batch_a_initial_conditions_devices"] = _summary(first, steady) | _steps(tr) | {"devices": n_dev}
+    batch_th_dev = jax.jit(ps.batch_vmap(
+        lambda th: ps.simulate(system, y0, ts, params=ps.ModelParams.from_array(th), wind=wind, rtol=RTOL, atol=ATOL)
+    ))
+    first, steady, tr = repeat_timing(batch_th_dev, thetas, repeats=repeats)
+    out["batch_b_parameters_devices"] = _summary(first, steady) | _steps(tr) | {"devices": n_dev}
     return out, traj
 
 
@@ -179,6 +190,9 @@ def table(res: dict) -> list[list[str]]:
     row("diffrax, 1 trajectory", d["single"], sp1)
     row("diffrax, batch 40 (a) perturbed ICs", d["batch_a_initial_conditions"], sp40)
     row("diffrax, batch 40 (b) random theta", d["batch_b_parameters"], sp40)
+    nd = d["batch_a_initial_conditions_devices"]["devices"]
+    row(f"diffrax, batch 40 (a), batch_vmap over {nd} devices", d["batch_a_initial_conditions_devices"], sp40)
+    row(f"diffrax, batch 40 (b), batch_vmap over {nd} devices", d["batch_b_parameters_devices"], sp40)
     rows.append(["scipy RK45, 1 trajectory", "-", f"{sp1:.1f}", f"{s['steady_min_ms']:.1f}", f"nfev {s['nfev']}", "1.0x"])
     rows.append(["scipy RK45, 40 (extrapolated 40 x 1)", "-", f"{sp40:.1f}", "-", "-", "1.0x"])
     return rows
@@ -187,7 +201,8 @@ def table(res: dict) -> list[list[str]]:
 def targets(res: dict) -> dict:
     d = res["diffrax"]
     out = {}
-    for key in ("batch_a_initial_conditions", "batch_b_parameters"):
+    for key in ("batch_a_initial_conditions", "batch_b_parameters",
+                "batch_a_initial_conditions_devices", "batch_b_parameters_devices"):
         t = d[key]["steady_median_ms"]
         out[f"{key}_run_le_{TARGET_BATCH_MS:g}ms"] = {"value_ms": t, "met": bool(t <= TARGET_BATCH_MS)}
     for key in ("single", "batch_a_initial_conditions", "batch_b_parameters"):

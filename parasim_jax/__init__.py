@@ -3,16 +3,31 @@
 The simulator implements the NPS 6-DOF G-12 model of Kothandaraman & Rotea (J. Aircraft
 42(5), 2005), Eqns 1-18. Double precision is switched on at import (ODE solutions and
 finite-difference-like optimisers need it); set ``PARASIM_JAX_X64=0`` before importing to
-keep JAX's default single precision.
+keep JAX's default single precision. On CPU it also asks XLA for one host device per core
+(``PARASIM_JAX_CPU_DEVICES=1`` to opt out) so that :func:`batch_vmap` can use every core.
 """
 
 import os as _os
 
-import jax as _jax
+
+def _request_cpu_devices():
+    # One XLA host device per core (see _parallel.py); only effective before the backend starts.
+    flags = _os.environ.get("XLA_FLAGS", "")
+    if "xla_force_host_platform_device_count" in flags:
+        return
+    n = int(_os.environ.get("PARASIM_JAX_CPU_DEVICES", _os.cpu_count() or 1))
+    if n > 1:
+        _os.environ["XLA_FLAGS"] = f"{flags} --xla_force_host_platform_device_count={n}".strip()
+
+
+_request_cpu_devices()
+
+import jax as _jax  # noqa: E402
 
 if _os.environ.get("PARASIM_JAX_X64", "1") != "0":
     _jax.config.update("jax_enable_x64", True)
 
+from ._parallel import batch_vmap as batch_vmap
 from ._simulate import (
     OUTPUT_NAMES as OUTPUT_NAMES,
     OUTPUT_UNITS as OUTPUT_UNITS,

@@ -219,3 +219,20 @@ def test_custom_effect_adds_force():
     np.testing.assert_allclose(tr["Y"], 0.5 * 530.0 / 1060.0 * np.asarray(ts) ** 2, atol=1e-7)
     tr0 = ps.simulate(system, y0, ts, params=off, effects=(SideForce(),), rtol=1e-10, atol=1e-10)
     np.testing.assert_allclose(tr0["Y"], 0.0, atol=1e-12)  # the default means "no effect"
+
+
+def test_batch_vmap_over_devices_equals_vmap(g12):
+    """The device-sharded batch gives the same trajectories and statuses as plain vmap."""
+    y0 = jnp.array([0, 0, 8.4, 0, 0, 0, 0, 0.05, 0, 0, 0, -1000.0])
+    ts = jnp.linspace(0, 30, 31)
+    thetas = jnp.asarray(np.random.default_rng(3).uniform([0.4, 0, 0.5, 0, 0, 0, 0], [1, 1.5, 2, 3, 3, 3, 3], (5, 7)))
+
+    def one(th):
+        return ps.simulate(g12, y0, ts, params=ps.ModelParams.from_array(th), max_steps=150)
+
+    a = jax.jit(jax.vmap(one))(thetas)
+    b = jax.jit(ps.batch_vmap(one))(thetas)  # 5 members: padded to a multiple of the devices
+    np.testing.assert_array_equal(np.asarray(a.status), np.asarray(b.status))
+    np.testing.assert_allclose(np.asarray(a.states), np.asarray(b.states), rtol=0, atol=1e-12)
+    with pytest.raises(ValueError, match="same leading batch size"):
+        ps.batch_vmap(lambda x, y: x + y)(jnp.ones(3), jnp.ones(4))

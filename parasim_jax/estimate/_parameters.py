@@ -1,0 +1,271 @@
+"""Named, bounded estimation parameters (Eqn 19) and the normalised space optimisers work in.
+
+The paper estimates 19 unknowns: theta_1..theta_7 (C_d offset and scale, C_m scale, four
+apparent-mass scales) and the 12 initial states. Optimisers here never see physical units:
+each parameter is mapped to ``z = (theta - lower) / (upper - lower)``, so the box becomes
+``[0, 1]^p`` and SPSA's gains ``a`` and ``c`` mean the same step for a position in metres as
+for a scale factor (``c = 0.01`` perturbs every parameter by 1 % of its bound range).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Iterable, Sequence
+
+import equinox as eqx
+import jax.numpy as jnp
+import numpy as np
+
+from ..model._dynamics import STATE_NAMES
+from ..model._effects import AbstractEffect
+from ..model._system import ModelParams
+
+MODEL_PARAMETER_NAMES = ModelParams.NAMES
+INITIAL_STATE_NAMES = tuple(f"{n}0" for n in STATE_NAMES)
+_STATE_UNITS = ("m/s", "m/s", "m/s", "rad/s", "rad/s", "rad/s", "rad", "rad", "rad", "m", "m", "m")
+
+# The paper's bounds (Results section) and the unmodified model's values.
+PAPER_BOUNDS = {
+    "cd_offset": (0.4, 1.0),
+    "cd_scale": (0.0, 1.5),
+    "cm_scale": (0.5, 2.0),
+    "a11_scale": (0.0, 3.0),
+    "a15_scale": (0.0, 3.0),
+    "a33_scale": (0.0, 3.0),
+    "a55_scale": (0.0, 3.0),
+}
+_DESCRIPTIONS = {
+    "cd_offset": "theta_1, C_d offset (Eqn 16)",
+    "cd_scale": "theta_2, C_d* scale factor (Eqn 16)",
+    "cm_scale": "theta_3, C_m* scale factor (Eqn 17)",
+    "a11_scale": "theta_4, A11 scale factor (Eqn 18a)",
+    "a15_scale": "theta_5, A15 scale factor (Eqn 18b)",
+    "a33_scale": "theta_6, A33 scale factor (Eqn 18c)",
+    "a55_scale": "theta_7, A55 scale factor (Eqn 18d)",
+}
+
+
+@dataclasses.dataclass(frozen=True)
+class Parameter:
+    """One estimated quantity.
+
+    Attributes:
+        name: ``cd_offset`` ... ``a55_scale``, ``u0`` ... ``Z0``, or ``<effect>.<field>``.
+        unit: SI unit ("-" for factors).
+        nominal: the reference value (for the model factors: the unmodified model; it is used
+            for Eqn 22's weights and may lie outside the search box, as the paper's
+            ``cd_offset`` box [0.4, 1] excludes the unmodified 0).
+        lower, upper: the search box (lower < upper, finite).
+        description: plain words.
+    """
+
+    name: str
+    unit: str
+    nominal: float
+    lower: float
+    upper: float
+    description: str = ""
+
+    def __post_init__(self):
+        for f in ("nominal", "lower", "upper"):
+            if not math.isfinite(float(getattr(self, f))):
+                raise ValueError(f"parameter {self.name!r}: {f} must be finite, got {getattr(self, f)}")
+        if not float(self.lower) < float(self.upper):
+            raise ValueError(f"parameter {self.name!r}: lower bound {self.lower} must be below upper bound {self.upper}")
+
+
+@dataclasses.dataclass(frozen=True)
+class ParameterSpace:
+    """An ordered tuple of :class:`Parameter` with vector helpers (physical <-> normalised).
+
+    The model factors and initial states are found by name (any subset may be estimated; the
+    rest take ``fixed`` values). Effect parameters are named ``<label>.<field>`` and are
+    written into the effect registered under ``label`` in :meth:`assemble`.
+    """
+
+    parameters: tuple[Parameter, ...]
+
+    def __post_init__(self):
+        names = [p.name for p in self.parameters]
+        dup = sorted({n for n in names if names.count(n) > 1})
+        if dup:
+            raise ValueError(f"duplicate parameter names: {dup}")
+        for n in names:
+            if n not in MODEL_PARAMETER_NAMES and n not in INITIAL_STATE_NAMES and "." not in n:
+                raise ValueError(
+                    f"unknown parameter {n!r}: expected one of {MODEL_PARAMETER_NAMES + INITIAL_STATE_NAMES} "
+                    "or an effect parameter '<effect>.<field>'"
+                )
+
+    # -- vectors -----------------------------------------------------------------------
+    @property
+    def names(self) -> tuple[str, ...]:
+        return tuple(p.name for p in self.parameters)
+
+    @property
+    def units(self) -> tuple[str, ...]:
+        return tuple(p.unit for p in self.parameters)
+
+    @property
+    def nominal(self) -> np.ndarray:
+        return np.array([p.nominal for p in self.parameters])
+
+    @property
+    def lower(self) -> np.ndarray:
+        return np.array([p.lower for p in self.parameters])
+
+    @property
+    def upper(self) -> np.ndarray:
+        return np.array([p.upper for p in self.parameters])
+
+    @property
+    def span(self) -> np.ndarray:
+        return self.upper - self.lower
+
+    def __len__(self) -> int:
+        return len(self.parameters)
+
+    def index(self, name: str) -> int:
+        try:
+            return self.names.index(name)
+        except ValueError:
+            raise KeyError(f"no parameter {name!r}; parameters are {self.names}") from None
+
+    def __getitem__(self, name: str) -> Parameter:
+        return self.parameters[self.index(name)]
+
+    def to_normalised(self, theta):
+        """Physical -> normalised: ``(theta - lower) / (upper - lower)`` (box -> [0, 1])."""
+        return (jnp.asarray(theta) - self.lower) / self.span
+
+    def from_normalised(self, z):
+        """Normalised -> physical: ``lower + z (upper - lower)``."""
+        return self.lower + jnp.asarray(z) * self.span
+
+    def as_dict(self, theta) -> dict[str, float]:
+        theta = np.asarray(theta)
+        if theta.shape != (len(self),):
+            raise ValueError(f"theta must have shape ({len(self)},), got {theta.shape}")
+        return {n: float(v) for n, v in zip(self.names, theta)}
+
+    def vector(self, values: dict[str, float]) -> np.ndarray:
+        """A physical vector from a ``{name: value}`` dict (missing names: the nominal)."""
+        unknown = set(values) - set(self.names)
+        if unknown:
+            raise KeyError(f"unknown parameter(s) {sorted(unknown)}")
+        return np.array([float(values.get(p.name, p.nominal)) for p in self.parameters])
+
+    # -- editing -----------------------------------------------------------------------
+    def replace(self, name: str, **changes) -> "ParameterSpace":
+        """A copy with one parameter's fields changed (e.g. ``lower=..., upper=...``)."""
+        i = self.index(name)
+        params = list(self.parameters)
+        params[i] = dataclasses.replace(params[i], **changes)
+        return ParameterSpace(tuple(params))
+
+    def extend(self, extra: Iterable[Parameter]) -> "ParameterSpace":
+        """A copy with more parameters (e.g. an effect's) appended."""
+        return ParameterSpace(self.parameters + tuple(extra))
+
+    def select(self, names: Sequence[str]) -> "ParameterSpace":
+        """A copy with only ``names`` (in that order); the others become fixed at nominal."""
+        return ParameterSpace(tuple(self[n] for n in names))
+
+    # -- the model ---------------------------------------------------------------------
+    def assemble(self, theta, fixed: "ParameterSpace | None" = None, effects: dict | None = None):
+        """Split a physical vector into ``(ModelParams, y0, effects_tuple)`` for simulate.
+
+        Args:
+            theta: physical parameter vector, shape ``(len(self),)`` (may be traced).
+            fixed: a space whose *nominal* values fill every model factor / initial state not
+                estimated here (default: model factors unmodified, initial states zero).
+            effects: ``{label: AbstractEffect}``; parameters named ``label.field`` are written
+                into those modules' fields.
+
+        Returns:
+            ``(ModelParams, y0 (12,), tuple of effects)``.
+        """
+        theta = jnp.asarray(theta)
+        values = {n: theta[i] for i, n in enumerate(self.names)}
+        base = {} if fixed is None else {p.name: p.nominal for p in fixed.parameters}
+        defaults = ModelParams()
+
+        def get(name, default):
+            if name in values:
+                return values[name]
+            return jnp.asarray(base.get(name, default), dtype=theta.dtype)
+
+        params = ModelParams(**{n: get(n, getattr(defaults, n)) for n in MODEL_PARAMETER_NAMES})
+        y0 = jnp.stack([get(n, 0.0) for n in INITIAL_STATE_NAMES])
+        effects = dict(effects or {})
+        for n, v in values.items():
+            if "." in n:
+                label, field = n.split(".", 1)
+                if label not in effects:
+                    raise ValueError(f"parameter {n!r} names effect {label!r}, but effects are {sorted(effects)}")
+                effects[label] = eqx.tree_at(lambda e: getattr(e, field), effects[label], v)
+        for label, e in effects.items():
+            if not isinstance(e, AbstractEffect):
+                raise ValueError(f"effect {label!r} is not an AbstractEffect: {type(e).__name__}")
+        return params, y0, tuple(effects.values())
+
+    def table(self, theta=None) -> str:
+        """A plain-text table of the parameters (and of ``theta`` if given)."""
+        rows = [f"{'name':<12} {'unit':<6} {'nominal':>11} {'lower':>11} {'upper':>11}" + ("  value" if theta is not None else "")]
+        for i, p in enumerate(self.parameters):
+            row = f"{p.name:<12} {p.unit:<6} {p.nominal:>11.5g} {p.lower:>11.5g} {p.upper:>11.5g}"
+            if theta is not None:
+                row += f"  {float(np.asarray(theta)[i]):.6g}"
+            rows.append(row)
+        return "\n".join(rows)
+
+
+def paper_parameters(
+    first_sample: dict[str, float],
+    *,
+    position_margin: float = 20.0,
+    velocity_margin: float = 3.0,
+    rate_bound: float = 0.3,
+    tilt_bound: float = 0.3,
+    heading_bound: float = 0.5,
+) -> ParameterSpace:
+    """The paper's 19 unknowns (Eqn 19) with its bounds for theta_1..theta_7.
+
+    The initial-condition bounds are derived from the first measured sample, which the
+    paper leaves open:
+
+    * ``X0, Y0, Z0``: the measured position +- ``position_margin`` [m];
+    * ``u0, v0, w0``: the measured NED velocity (= body velocity at zero attitude) +-
+      ``velocity_margin`` [m/s] (velocities from differenced positions if not measured);
+    * ``p0, q0, r0``: 0 +- ``rate_bound`` [rad/s]; ``phi0, theta0``: 0 +- ``tilt_bound``
+      [rad]; ``psi0``: 0 +- ``heading_bound`` [rad]. The canopy is axisymmetric, so heading
+      and body velocity trade off against each other (a flat direction of the cost); the
+      narrow heading box keeps that degeneracy small.
+
+    Args:
+        first_sample: ``{"X": ..., "Y": ..., "Z": ..., "Xdot": ..., "Ydot": ..., "Zdot": ...}``
+            at the first sample time (SI, NED).
+    """
+    missing = [k for k in ("X", "Y", "Z", "Xdot", "Ydot", "Zdot") if k not in first_sample]
+    if missing:
+        raise ValueError(f"paper_parameters needs the first sample of {missing}")
+    if not all(m > 0 for m in (position_margin, velocity_margin, rate_bound, tilt_bound, heading_bound)):
+        raise ValueError("margins and bounds must be positive")
+    defaults = ModelParams()
+    params = [
+        Parameter(n, "-", float(getattr(defaults, n)), *PAPER_BOUNDS[n], description=_DESCRIPTIONS[n])
+        for n in MODEL_PARAMETER_NAMES
+    ]
+    centre = {
+        "u0": first_sample["Xdot"], "v0": first_sample["Ydot"], "w0": first_sample["Zdot"],
+        "X0": first_sample["X"], "Y0": first_sample["Y"], "Z0": first_sample["Z"],
+    }
+    half = {"u0": velocity_margin, "v0": velocity_margin, "w0": velocity_margin,
+            "p0": rate_bound, "q0": rate_bound, "r0": rate_bound,
+            "phi0": tilt_bound, "theta0": tilt_bound, "psi0": heading_bound,
+            "X0": position_margin, "Y0": position_margin, "Z0": position_margin}
+    for n, unit in zip(INITIAL_STATE_NAMES, _STATE_UNITS):
+        c = float(centre.get(n, 0.0))
+        params.append(Parameter(n, unit, c, c - half[n], c + half[n], description=f"initial {n[:-1]}"))
+    return ParameterSpace(tuple(params))

@@ -1,0 +1,635 @@
+"""Constrained simultaneous perturbation stochastic approximation (SPSA), pure JAX.
+
+The optimiser knows nothing about parachutes: the cost is any pure JAX function
+``cost(theta) -> scalar`` of a parameter vector ``theta`` in *normalised units* (the
+estimation layer maps physical parameters to a box of order-one numbers; the gain defaults
+below, taken from the paper, assume that scaling).
+
+Algorithm (Kothandaraman & Rotea 2005, "Simultaneous Perturbation Stochastic
+Approximation"; Spall 1998), iteration ``k = 1, 2, ...``:
+
+1. ``a_k = a / (A + k)**alpha``, ``c_k = c / k**gamma`` (:class:`GainSchedule`).
+2. ``Delta_k`` with independent Bernoulli +-1 components (:class:`Rademacher`).
+3. ``y+ = H(P(theta_k + c_k Delta_k))``, ``y- = H(P(theta_k - c_k Delta_k))`` -- one call of
+   ``jax.vmap(cost)`` on the stacked ``(2, p)`` points, so a vmapped multistart becomes one
+   batch of ``2 * n_starts`` cost evaluations per iteration. ``P`` is the projection onto
+   the box ``[lower, upper]`` (componentwise clipping): following Sadegh (1997) the cost is
+   only evaluated at feasible points.
+4. ``g_k = (y+ - y-) / (2 c_k) * Delta_k**-1`` (the nominal ``2 c_k``, also where the
+   projection shortened a perturbation).
+5. ``theta_{k+1} = P(theta_k - a_k g_k)`` (Sadegh's projected SPSA).
+6. Optional blocking (Spall 1998, Sec. III; the paper's third evaluation): evaluate
+   ``H(theta_{k+1})`` and reject the step (keep ``theta_k``) if
+   ``H(theta_{k+1}) > H(theta_k) + block_tolerance`` or if it is not finite.
+
+Non-finite values never enter ``theta``: if ``y+`` or ``y-`` (or the resulting gradient or
+step) is NaN/inf, the iteration takes a zero step and is recorded as ``nonfinite``.
+
+References:
+    J. C. Spall, "Implementation of the simultaneous perturbation algorithm for stochastic
+    optimization", IEEE Trans. Aerospace and Electronic Systems 34(3), 817-823, 1998.
+    P. Sadegh, "Constrained optimization via stochastic approximation with a simultaneous
+    perturbation gradient approximation", Automatica 33(5), 889-892, 1997.
+    S. Kothandaraman & M. A. Rotea, "SPSA algorithm for parachute parameter estimation",
+    J. Aircraft 42(5), 2005.
+"""
+
+from __future__ import annotations
+
+import abc
+from collections.abc import Callable
+from typing import Literal
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import jax.random as jr
+import numpy as np
+from jaxtyping import Array, ArrayLike, Bool, Float, Int, PRNGKeyArray
+
+__all__ = [
+    "AbstractPerturbation",
+    "GainSchedule",
+    "Rademacher",
+    "SPSA",
+    "SPSAHistory",
+    "SPSAResult",
+    "SPSAState",
+    "minimize",
+    "multistart",
+]
+
+Cost = Callable[[Float[Array, " p"]], Float[Array, ""]]
+
+
+def _as_float(x: ArrayLike) -> Array:
+    # Strong (non-weak) default-float arrays, so that gains are ordinary PyTree leaves
+    # (vmappable, traced under filter_jit instead of baked in as constants).
+    return jnp.asarray(x, dtype=jnp.result_type(float))
+
+
+class GainSchedule(eqx.Module):
+    """SPSA gain sequences ``a_k = a / (A + k)**alpha`` and ``c_k = c / k**gamma``.
+
+    The iteration index starts at ``k = 1`` (the paper's and Spall's indexing). Defaults are
+    the paper's choices for 100 iterations: ``alpha = 0.602``, ``gamma = 0.101`` (Spall 1998),
+    ``A = 10`` (10 % of the iteration budget), ``c = 0.01`` (noise-free cost), ``a = 1``.
+
+    Attributes:
+        a: step-size numerator [normalised units^2 / cost units, i.e. theta per gradient].
+        c: perturbation size numerator [normalised units].
+        A: stability constant [iterations].
+        alpha: step-size decay exponent [-].
+        gamma: perturbation decay exponent [-].
+    """
+
+    a: Float[Array, ""] = eqx.field(default=1.0, converter=_as_float)
+    c: Float[Array, ""] = eqx.field(default=0.01, converter=_as_float)
+    A: Float[Array, ""] = eqx.field(default=10.0, converter=_as_float)
+    alpha: Float[Array, ""] = eqx.field(default=0.602, converter=_as_float)
+    gamma: Float[Array, ""] = eqx.field(default=0.101, converter=_as_float)
+
+    def step_size(self, k: ArrayLike) -> Array:
+        """``a_k = a / (A + k)**alpha`` for iteration ``k >= 1``."""
+        return self.a / (self.A + k) ** self.alpha
+
+    def perturbation_size(self, k: ArrayLike) -> Array:
+        """``c_k = c / k**gamma`` for iteration ``k >= 1`` [normalised units]."""
+        return self.c / jnp.asarray(k, dtype=self.c.dtype) ** self.gamma
+
+
+class AbstractPerturbation(eqx.Module):
+    """Distribution of the simultaneous perturbation ``Delta_k``.
+
+    It must be symmetric about zero with finite inverse moments ``E|Delta_i^-1|`` (Spall 1998);
+    uniform and normal distributions do not qualify.
+    """
+
+    @abc.abstractmethod
+    def sample(self, key: PRNGKeyArray, shape: tuple[int, ...], dtype) -> Array:
+        """Draw perturbations of ``shape`` (no zeros)."""
+
+
+class Rademacher(AbstractPerturbation):
+    """Independent Bernoulli +-1 components, each with probability 1/2 (``jax.random.rademacher``)."""
+
+    def sample(self, key: PRNGKeyArray, shape: tuple[int, ...], dtype) -> Array:
+        return jr.rademacher(key, shape, dtype=dtype)
+
+
+class SPSAState(eqx.Module):
+    """Carry of the SPSA loop; every leaf is an array, so a batch of states vmaps.
+
+    Attributes:
+        k: index of the NEXT iteration (1 after :meth:`SPSA.init`).
+        theta: current iterate ``theta_k``, inside ``[lower, upper]`` [normalised units].
+        cost: ``H(theta)`` when known (always with blocking); NaN without blocking once an
+            iteration has run (the plain algorithm never evaluates the iterate).
+        key: PRNG key for the next perturbation.
+        n_evaluations: cost evaluations so far (the initial one and calibration included).
+        n_blocked: iterations whose step was rejected by blocking.
+        n_nonfinite: iterations that took a zero step because ``y+``/``y-`` or the step was
+            not finite.
+        average_sum: sum of the iterates inside the averaging window (zeros if unused).
+        average_count: number of iterates in ``average_sum``.
+        gains: the gain schedule in use (with the calibrated ``a`` if calibration was on).
+        lower, upper: the box [normalised units]; ``-inf``/``inf`` where unbounded.
+    """
+
+    k: Int[Array, ""]
+    theta: Float[Array, " p"]
+    cost: Float[Array, ""]
+    key: PRNGKeyArray
+    n_evaluations: Int[Array, ""]
+    n_blocked: Int[Array, ""]
+    n_nonfinite: Int[Array, ""]
+    average_sum: Float[Array, " p"]
+    average_count: Int[Array, ""]
+    gains: GainSchedule
+    lower: Float[Array, " p"]
+    upper: Float[Array, " p"]
+
+
+class SPSAHistory(eqx.Module):
+    """Per-iteration record (leading axis: iteration; a start axis before it in a multistart).
+
+    Row ``i`` of a chunk describes the state AFTER iteration ``k_i``. In
+    :class:`SPSAResult` the history has one more row first: the initial point (with NaN for
+    the quantities that belong to an iteration: ``a_k, c_k, cost_plus, cost_minus``).
+
+    Attributes:
+        theta: iterate after the iteration, ``(n, p)`` [normalised units].
+        cost: ``H(theta)`` of that row, NaN where it was not evaluated (no blocking).
+        blocked: the step was rejected by blocking.
+        nonfinite: ``y+``/``y-`` or the step was non-finite, so the step was zero.
+        a_k, c_k: the gains used in the iteration.
+        cost_plus, cost_minus: ``y+`` and ``y-``, the costs at the projected perturbed points.
+    """
+
+    theta: Float[Array, "n p"]
+    cost: Float[Array, " n"]
+    blocked: Bool[Array, " n"]
+    nonfinite: Bool[Array, " n"]
+    a_k: Float[Array, " n"]
+    c_k: Float[Array, " n"]
+    cost_plus: Float[Array, " n"]
+    cost_minus: Float[Array, " n"]
+
+
+class SPSAResult(eqx.Module):
+    """Outcome of :func:`minimize` (or :func:`multistart`, with a leading start axis on every leaf).
+
+    Attributes:
+        theta: final iterate ``theta_{K+1}`` [normalised units].
+        cost: ``H(theta)`` (evaluated once at the end when blocking is off).
+        best_theta, best_cost: the lowest evaluated cost of an iterate in the history (the
+            perturbed points ``theta +- c_k Delta`` are not candidates). With blocking and
+            ``block_tolerance = 0`` this is the final iterate.
+        theta_average, cost_average: the tail-averaged iterate and its cost (one extra
+            evaluation); ``None`` when ``averaging is None``.
+        history: :class:`SPSAHistory` with ``K + 1`` rows, the initial point first.
+        n_evaluations: total cost evaluations, final/average evaluations included.
+        n_blocked: number of blocked steps.
+        n_nonfinite: number of zero steps caused by non-finite costs.
+        gains: the gain schedule used (``a`` after calibration).
+        state: the final :class:`SPSAState`, to continue with :meth:`SPSA.run_chunk`.
+    """
+
+    theta: Float[Array, " p"]
+    cost: Float[Array, ""]
+    best_theta: Float[Array, " p"]
+    best_cost: Float[Array, ""]
+    theta_average: Float[Array, " p"] | None
+    cost_average: Float[Array, ""] | None
+    history: SPSAHistory
+    n_evaluations: Int[Array, ""]
+    n_blocked: Int[Array, ""]
+    n_nonfinite: Int[Array, ""]
+    gains: GainSchedule
+    state: SPSAState
+
+
+class SPSA(eqx.Module):
+    """Constrained SPSA with optional blocking, tail averaging and gain calibration.
+
+    Attributes:
+        gains: :class:`GainSchedule` (the paper's defaults).
+        perturbation: distribution of ``Delta_k`` (Bernoulli +-1).
+        num_iterations: iterations ``K`` run by :func:`minimize` / :func:`multistart` (static).
+        blocking: evaluate ``H(theta_{k+1})`` (third evaluation) and reject a step that raises
+            the cost by more than ``block_tolerance`` or gives a non-finite cost (static).
+        block_tolerance: allowed cost increase of an accepted step [cost units].
+        averaging: ``None`` or ``"tail"`` (static). ``"tail"`` is Polyak-Ruppert averaging
+            restricted to the last ``n_average`` iterates: ``theta_average`` is the arithmetic
+            mean of the iterates produced by iterations ``k > num_iterations - n_average``,
+            i.e. of ``theta_{K-n_average+2}, ..., theta_{K+1}`` (blocked iterations contribute
+            the unchanged iterate). It is reported alongside, never fed back into, the
+            iteration. Iterations beyond ``num_iterations`` (extra :meth:`run_chunk` calls)
+            keep adding to the average.
+        n_average: size of the averaging window (static).
+        calibrate: Spall's (1998, Sec. III, step 1) choice of ``a`` (static): at ``theta_0``,
+            draw ``n_calibration`` perturbations, form the gradient estimates with
+            ``c_1 = c``, take the mean magnitude ``m`` of all their elements (over
+            perturbations and components; non-finite estimates skipped), and set
+            ``a = target_step * (A + 1)**alpha / m`` so that ``a_1 * m = target_step``.
+            If ``m`` is zero or not finite the given ``a`` is kept. Costs
+            ``2 * n_calibration`` evaluations (counted).
+        n_calibration: perturbations used by the calibration (static).
+        target_step: desired magnitude of the first steps' components [normalised units].
+    """
+
+    gains: GainSchedule = GainSchedule()
+    perturbation: AbstractPerturbation = Rademacher()
+    num_iterations: int = eqx.field(default=100, static=True)
+    blocking: bool = eqx.field(default=True, static=True)
+    block_tolerance: Float[Array, ""] = eqx.field(default=0.0, converter=_as_float)
+    averaging: Literal["tail"] | None = eqx.field(default=None, static=True)
+    n_average: int = eqx.field(default=10, static=True)
+    calibrate: bool = eqx.field(default=False, static=True)
+    n_calibration: int = eqx.field(default=10, static=True)
+    target_step: Float[Array, ""] = eqx.field(default=0.05, converter=_as_float)
+
+    def __check_init__(self):
+        if self.averaging not in (None, "tail"):
+            raise ValueError(f"averaging must be None or 'tail', got {self.averaging!r}")
+        if not isinstance(self.num_iterations, (int, np.integer)) or self.num_iterations < 0:
+            raise ValueError(f"num_iterations must be an int >= 0, got {self.num_iterations!r}")
+        if self.n_average < 1:
+            raise ValueError(f"n_average must be >= 1, got {self.n_average}")
+        if self.n_calibration < 1:
+            raise ValueError(f"n_calibration must be >= 1, got {self.n_calibration}")
+
+    # -- building blocks -------------------------------------------------------------------
+
+    def gradient_estimate(
+        self,
+        cost: Cost,
+        theta: Float[Array, " p"],
+        key: PRNGKeyArray,
+        c_k: ArrayLike,
+        lower: Float[Array, " p"],
+        upper: Float[Array, " p"],
+    ) -> tuple[Float[Array, " p"], Float[Array, " 2"]]:
+        """Two-sided simultaneous-perturbation gradient estimate at ``theta``.
+
+        Args:
+            cost: pure JAX function ``(p,) -> ()``.
+            theta: point [normalised units].
+            key: PRNG key for ``Delta``.
+            c_k: perturbation size [normalised units].
+            lower, upper: box; the perturbed points are clipped into it before evaluation.
+
+        Returns:
+            ``(g, y)``: ``g = (y[0] - y[1]) / (2 c_k) / Delta`` (may be non-finite) and
+            ``y = [H(P(theta + c_k Delta)), H(P(theta - c_k Delta))]`` from ONE call of
+            ``jax.vmap(cost)``.
+        """
+        delta = self.perturbation.sample(key, theta.shape, theta.dtype)
+        points = jnp.stack([theta + c_k * delta, theta - c_k * delta])
+        points = jnp.clip(points, lower, upper)
+        y = jax.vmap(cost)(points)
+        g = (y[0] - y[1]) / (2 * c_k) / delta
+        return g, y
+
+    def init(
+        self,
+        cost: Cost,
+        theta0: ArrayLike,
+        key: PRNGKeyArray,
+        lower: ArrayLike | None = None,
+        upper: ArrayLike | None = None,
+    ) -> SPSAState:
+        """Initial state: ``theta0`` projected into the box, ``H(theta0)``, calibrated gains.
+
+        Args:
+            cost: pure JAX function ``(p,) -> ()``.
+            theta0: start ``(p,)`` [normalised units].
+            key: PRNG key (``jax.random.key`` or legacy ``PRNGKey``).
+            lower, upper: box bounds ``(p,)`` or scalars; ``None`` means unbounded.
+
+        Returns:
+            :class:`SPSAState` with ``k = 1``; ``n_evaluations = 1`` (+ ``2 n_calibration``).
+
+        Raises:
+            ValueError: ``theta0`` is not a vector, or the bounds do not broadcast to it.
+        """
+        theta0 = _as_float(theta0)
+        if theta0.ndim != 1:
+            raise ValueError(f"theta0 must have shape (p,), got {theta0.shape}")
+        lower, upper = _bounds(lower, upper, theta0.shape, theta0.dtype)
+        theta0 = jnp.clip(theta0, lower, upper)
+        gains = self.gains
+        n_eval = 1
+        if self.calibrate:
+            key, sub = jr.split(key)
+            n = self.n_calibration
+            deltas = self.perturbation.sample(sub, (n,) + theta0.shape, theta0.dtype)
+            c1 = gains.perturbation_size(1)
+            points = jnp.clip(jnp.concatenate([theta0 + c1 * deltas, theta0 - c1 * deltas]), lower, upper)
+            y = jax.vmap(cost)(points)
+            ghat = ((y[:n] - y[n:]) / (2 * c1))[:, None] / deltas
+            finite = jnp.all(jnp.isfinite(ghat), axis=1, keepdims=True)
+            n_finite = jnp.sum(finite)
+            mag = jnp.sum(jnp.where(finite, jnp.abs(ghat), 0.0)) / jnp.maximum(n_finite * theta0.size, 1)
+            a_new = self.target_step * (gains.A + 1) ** gains.alpha / mag
+            ok = (n_finite > 0) & (mag > 0) & jnp.isfinite(a_new)
+            gains = eqx.tree_at(lambda g: g.a, gains, jnp.where(ok, a_new, gains.a))
+            n_eval += 2 * n
+        y0 = cost(theta0)
+        if jnp.shape(y0) != ():
+            raise ValueError(f"cost must return a scalar, got shape {jnp.shape(y0)}")
+        zero = jnp.array(0, dtype=jnp.result_type(int))
+        return SPSAState(
+            k=zero + 1,
+            theta=theta0,
+            cost=jnp.asarray(y0, dtype=theta0.dtype),
+            key=key,
+            n_evaluations=zero + n_eval,
+            n_blocked=zero,
+            n_nonfinite=zero,
+            average_sum=jnp.zeros_like(theta0),
+            average_count=zero,
+            gains=gains,
+            lower=lower,
+            upper=upper,
+        )
+
+    def step(self, cost: Cost, state: SPSAState) -> tuple[SPSAState, SPSAHistory]:
+        """One SPSA iteration ``k = state.k``; returns the new state and its history row."""
+        theta = state.theta
+        kf = state.k.astype(theta.dtype)
+        a_k = state.gains.step_size(kf)
+        c_k = state.gains.perturbation_size(kf)
+        key, sub = jr.split(state.key)
+        g, y = self.gradient_estimate(cost, theta, sub, c_k, state.lower, state.upper)
+        candidate = jnp.clip(theta - a_k * g, state.lower, state.upper)
+        # A non-finite difference (or an overflowing step with infinite bounds) gives a zero step.
+        finite = jnp.all(jnp.isfinite(y)) & jnp.all(jnp.isfinite(g)) & jnp.all(jnp.isfinite(candidate))
+        candidate = jnp.where(finite, candidate, theta)
+        if self.blocking:
+            y_new = cost(candidate)
+            # Written as "not worse" so that a NaN H(theta_k) accepts any finite new cost.
+            accept = finite & jnp.isfinite(y_new) & ~(y_new > state.cost + self.block_tolerance)
+            blocked = finite & ~accept
+            theta_next = jnp.where(accept, candidate, theta)
+            cost_next = jnp.where(accept, y_new, state.cost)
+            n_eval = 3
+        else:
+            blocked = jnp.array(False)
+            theta_next = candidate
+            cost_next = jnp.full_like(state.cost, jnp.nan)
+            n_eval = 2
+        if self.averaging == "tail":
+            inside = state.k > self.num_iterations - self.n_average
+            average_sum = state.average_sum + jnp.where(inside, theta_next, 0.0)
+            average_count = state.average_count + inside.astype(state.average_count.dtype)
+        else:
+            average_sum, average_count = state.average_sum, state.average_count
+        new_state = SPSAState(
+            k=state.k + 1,
+            theta=theta_next,
+            cost=cost_next,
+            key=key,
+            n_evaluations=state.n_evaluations + n_eval,
+            n_blocked=state.n_blocked + blocked.astype(state.n_blocked.dtype),
+            n_nonfinite=state.n_nonfinite + (~finite).astype(state.n_nonfinite.dtype),
+            average_sum=average_sum,
+            average_count=average_count,
+            gains=state.gains,
+            lower=state.lower,
+            upper=state.upper,
+        )
+        row = SPSAHistory(
+            theta=theta_next, cost=cost_next, blocked=blocked, nonfinite=~finite,
+            a_k=a_k, c_k=c_k, cost_plus=y[0], cost_minus=y[1],
+        )
+        return new_state, row
+
+    def run_chunk(self, cost: Cost, state: SPSAState, n_iterations: int) -> tuple[SPSAState, SPSAHistory]:
+        """Run ``n_iterations`` iterations as one ``lax.scan``.
+
+        Chunks compose exactly: ``run_chunk(s, 25)`` four times gives the state of
+        ``run_chunk(s, 100)``. Wrap in ``eqx.filter_jit`` (``n_iterations`` is static).
+
+        Args:
+            cost: pure JAX function ``(p,) -> ()``.
+            state: from :meth:`init` or a previous chunk.
+            n_iterations: number of iterations (Python int).
+
+        Returns:
+            ``(state, history)`` with ``history`` leaves of leading length ``n_iterations``.
+        """
+
+        def body(s, _):
+            return self.step(cost, s)
+
+        return jax.lax.scan(body, state, None, length=int(n_iterations))
+
+    def finalise(self, cost: Cost, state: SPSAState, history: SPSAHistory) -> SPSAResult:
+        """Build an :class:`SPSAResult` from the final state and the full history.
+
+        Evaluates ``H`` at the final iterate when blocking is off, and at the averaged iterate
+        when averaging is on (one ``jax.vmap(cost)`` call; counted in ``n_evaluations``).
+
+        Args:
+            cost: pure JAX function ``(p,) -> ()``.
+            state: final state.
+            history: full history, initial point first (``K + 1`` rows).
+        """
+        points, n_extra = [], 0
+        if not self.blocking:
+            points.append(state.theta)
+        theta_average = None
+        if self.averaging == "tail":
+            count = state.average_count.astype(state.theta.dtype)
+            theta_average = jnp.where(count > 0, state.average_sum / jnp.maximum(count, 1.0), state.theta)
+            points.append(theta_average)
+        if points:
+            y = jax.vmap(cost)(jnp.stack(points))
+            n_extra = len(points)
+        final_cost = state.cost if self.blocking else y[0]
+        cost_average = y[-1] if self.averaging == "tail" else None
+        if not self.blocking:
+            history = eqx.tree_at(lambda h: h.cost, history, history.cost.at[-1].set(final_cost))
+            state = eqx.tree_at(lambda s: s.cost, state, final_cost)
+        n_evaluations = state.n_evaluations + n_extra
+        state = eqx.tree_at(lambda s: s.n_evaluations, state, n_evaluations)
+        masked = jnp.where(jnp.isnan(history.cost), jnp.inf, history.cost)
+        i_best = jnp.argmin(masked)
+        return SPSAResult(
+            theta=state.theta,
+            cost=final_cost,
+            best_theta=history.theta[i_best],
+            best_cost=history.cost[i_best],
+            theta_average=theta_average,
+            cost_average=cost_average,
+            history=history,
+            n_evaluations=n_evaluations,
+            n_blocked=state.n_blocked,
+            n_nonfinite=state.n_nonfinite,
+            gains=state.gains,
+            state=state,
+        )
+
+
+def _bounds(lower, upper, shape, dtype):
+    lo = jnp.full(shape, -jnp.inf, dtype) if lower is None else jnp.broadcast_to(jnp.asarray(lower, dtype), shape)
+    hi = jnp.full(shape, jnp.inf, dtype) if upper is None else jnp.broadcast_to(jnp.asarray(upper, dtype), shape)
+    if lo.shape != shape or hi.shape != shape:  # pragma: no cover - broadcast_to raises first
+        raise ValueError(f"bounds must broadcast to {shape}")
+    return lo, hi
+
+
+def _initial_row(state: SPSAState) -> SPSAHistory:
+    nan = jnp.full_like(state.cost, jnp.nan)
+    return SPSAHistory(
+        theta=state.theta[None], cost=state.cost[None], blocked=jnp.zeros((1,), bool),
+        nonfinite=jnp.zeros((1,), bool), a_k=nan[None], c_k=nan[None],
+        cost_plus=nan[None], cost_minus=nan[None],
+    )
+
+
+# Module-level jitted entry points: the compiled chunk is cached on (spsa statics, cost,
+# shapes, n_iterations) and reused across chunks and across calls with the same cost object.
+def _init_impl(spsa, cost, theta0, key, lower, upper):
+    state = spsa.init(cost, theta0, key, lower, upper)
+    return state, _initial_row(state)
+
+
+_init = eqx.filter_jit(_init_impl)
+
+
+@eqx.filter_jit
+def _chunk(spsa, cost, state, n_iterations):
+    return spsa.run_chunk(cost, state, n_iterations)
+
+
+@eqx.filter_jit
+def _finalise(spsa, cost, state, history):
+    return spsa.finalise(cost, state, history)
+
+
+@eqx.filter_jit
+def _init_batch(spsa, cost, theta0s, keys, lower, upper):
+    return jax.vmap(lambda t, k: _init_impl(spsa, cost, t, k, lower, upper))(theta0s, keys)
+
+
+@eqx.filter_jit
+def _chunk_batch(spsa, cost, states, n_iterations):
+    return jax.vmap(lambda s: spsa.run_chunk(cost, s, n_iterations))(states)
+
+
+@eqx.filter_jit
+def _finalise_batch(spsa, cost, states, histories):
+    return jax.vmap(lambda s, h: spsa.finalise(cost, s, h))(states, histories)
+
+
+def _concat(rows: list[SPSAHistory], axis: int) -> SPSAHistory:
+    return jax.tree.map(lambda *xs: jnp.concatenate(xs, axis=axis), *rows)
+
+
+def _drive(spsa, cost, state, first_row, chunk_fn, chunk_size, progress, desc, axis):
+    if chunk_size < 1:
+        raise ValueError(f"chunk_size must be >= 1, got {chunk_size}")
+    rows = [first_row]
+    remaining = spsa.num_iterations
+    bar = None
+    if progress:
+        from tqdm.auto import tqdm
+
+        bar = tqdm(total=spsa.num_iterations, desc=desc, unit="it")
+    try:
+        while remaining > 0:
+            n = min(chunk_size, remaining)
+            state, rows_n = chunk_fn(spsa, cost, state, n)
+            rows.append(rows_n)
+            remaining -= n
+            if bar is not None:
+                jax.block_until_ready(state.theta)
+                if spsa.blocking:  # without blocking the iterate's cost is never evaluated
+                    bar.set_postfix(cost=f"{float(jnp.min(state.cost)):.6g}", refresh=False)
+                bar.update(n)
+    finally:
+        if bar is not None:
+            bar.close()
+    return state, _concat(rows, axis)
+
+
+def minimize(
+    cost: Cost,
+    theta0: ArrayLike,
+    key: PRNGKeyArray,
+    lower: ArrayLike | None = None,
+    upper: ArrayLike | None = None,
+    spsa: SPSA = SPSA(),
+    chunk_size: int = 10,
+    progress: bool = True,
+) -> SPSAResult:
+    """Minimise ``cost`` over the box ``[lower, upper]`` with constrained SPSA.
+
+    Runs ``spsa.num_iterations`` iterations in chunks of ``chunk_size`` from Python (one
+    jitted chunk function, compiled once per chunk length -- at most twice), updating a tqdm
+    progress bar between chunks.
+
+    Args:
+        cost: pure JAX function ``(p,) -> ()`` [cost units]; must be vmappable.
+        theta0: start ``(p,)`` [normalised units]; projected into the box.
+        key: PRNG key.
+        lower, upper: box ``(p,)`` or scalars [normalised units]; ``None`` = unbounded.
+        spsa: the :class:`SPSA` configuration.
+        chunk_size: iterations per compiled chunk.
+        progress: show a progress bar.
+
+    Returns:
+        :class:`SPSAResult`. ``n_evaluations = 1 + 2 n_calibration (if calibrating)
+        + (3 if blocking else 2) K + (1 if not blocking) + (1 if averaging)``.
+
+    Raises:
+        ValueError: structural mistakes (shapes, ``chunk_size < 1``).
+    """
+    state, row0 = _init(spsa, cost, theta0, key, lower, upper)
+    state, history = _drive(spsa, cost, state, row0, _chunk, chunk_size, progress, "SPSA", axis=0)
+    return _finalise(spsa, cost, state, history)
+
+
+def multistart(
+    cost: Cost,
+    theta0s: ArrayLike,
+    keys: PRNGKeyArray,
+    lower: ArrayLike | None = None,
+    upper: ArrayLike | None = None,
+    spsa: SPSA = SPSA(),
+    chunk_size: int = 10,
+    progress: bool = True,
+) -> SPSAResult:
+    """Run independent SPSA starts as one vmapped program per chunk.
+
+    Every iteration of all starts is one batch of ``2 * n_starts`` cost evaluations (plus
+    ``n_starts`` blocking evaluations). Start ``i`` gives the same result as
+    ``minimize(cost, theta0s[i], keys[i], ...)``. Calibration, if on, is per start.
+
+    Args:
+        cost: pure JAX function ``(p,) -> ()``; must be vmappable.
+        theta0s: starts ``(n_starts, p)`` [normalised units].
+        keys: PRNG keys, one per start (``(n_starts,)`` typed keys or ``(n_starts, 2)`` legacy).
+        lower, upper: box shared by all starts; ``None`` = unbounded.
+        spsa: the :class:`SPSA` configuration.
+        chunk_size: iterations per compiled chunk.
+        progress: show a progress bar across iterations.
+
+    Returns:
+        :class:`SPSAResult` whose leaves have a leading ``n_starts`` axis (history:
+        ``(n_starts, K + 1, ...)``).
+
+    Raises:
+        ValueError: ``theta0s`` is not 2-D or the number of keys differs.
+    """
+    theta0s = _as_float(theta0s)
+    if theta0s.ndim != 2:
+        raise ValueError(f"theta0s must have shape (n_starts, p), got {theta0s.shape}")
+    if jax.tree.leaves(keys)[0].shape[0] != theta0s.shape[0]:
+        raise ValueError(f"need one key per start: {theta0s.shape[0]} starts")
+    states, row0 = _init_batch(spsa, cost, theta0s, keys, lower, upper)
+    states, history = _drive(spsa, cost, states, row0, _chunk_batch, chunk_size, progress,
+                             f"SPSA x{theta0s.shape[0]}", axis=1)
+    return _finalise_batch(spsa, cost, states, history)

@@ -1,0 +1,250 @@
+"""The paper's 40-start SPSA study (Results section, Table 1, Fig. 9) as one function."""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ..model._system import ParachuteSystem
+from ._cost import PAPER_CHANNELS, PEMCost, make_pem_cost
+from ._parameters import MODEL_PARAMETER_NAMES, ParameterSpace, paper_parameters
+from ._spsa import SPSA, GainSchedule, SPSAResult, _chunk_batch, _concat, _finalise_batch, _init_batch
+
+TABLE1_LABELS = {
+    "cd_offset": "C_d offset",
+    "cd_scale": "C_d scale factor",
+    "cm_scale": "C_m scale factor",
+    "a11_scale": "A_11 scale factor",
+    "a15_scale": "A_15 scale factor",
+    "a33_scale": "A_33 scale factor",
+    "a55_scale": "A_55 scale factor",
+}
+# The paper's Table 1 (after removing its two outliers): (mean, median, STD) initial / estimate.
+PAPER_TABLE1 = {
+    "cd_offset": ((0.7267, 0.6916, 0.1795), (0.6249, 0.6743, 0.0893)),
+    "cd_scale": ((0.5718, 0.5293, 0.4373), (0.0978, 0.0270, 0.1244)),
+    "cm_scale": ((1.2745, 1.2542, 0.4214), (1.2702, 1.2548, 0.4234)),
+    "a11_scale": ((1.5360, 1.7042, 0.7553), (1.5047, 1.4718, 0.7943)),
+    "a15_scale": ((1.5910, 1.6353, 0.8996), (1.5091, 1.4677, 0.8690)),
+    "a33_scale": ((1.5833, 1.6369, 0.6903), (1.5871, 1.5594, 0.7169)),
+    "a55_scale": ((1.6331, 1.8531, 0.8751), (1.6793, 1.7241, 0.9011)),
+}
+
+
+@dataclasses.dataclass(frozen=True)
+class StudyConfig:
+    """Settings of the multistart study (defaults: the paper's).
+
+    Attributes:
+        n_starts: number of SPSA starts (40).
+        n_iterations: SPSA iterations per start (100).
+        seed: seeds the initial guesses and every start's PRNG key.
+        a, c, A, alpha, gamma: SPSA gains (1, 0.01, 10, 0.602, 0.101), in normalised units.
+        blocking: Spall's third evaluation, rejecting steps that worsen the cost.
+        calibrate: Spall's gain calibration of ``a`` from the initial gradient magnitude.
+        target_step: the calibrated first step size [normalised units].
+        averaging: ``None`` or ``"tail"`` iterate averaging.
+        channels: measured channels in the cost.
+        chunk_size: iterations per compiled chunk (the progress bar's granularity).
+        outlier_factor: see :func:`find_outliers`.
+    """
+
+    n_starts: int = 40
+    n_iterations: int = 100
+    seed: int = 0
+    a: float = 1.0
+    c: float = 0.01
+    A: float = 10.0
+    alpha: float = 0.602
+    gamma: float = 0.101
+    blocking: bool = True
+    calibrate: bool = False
+    target_step: float = 0.05
+    averaging: str | None = None
+    channels: tuple = PAPER_CHANNELS
+    chunk_size: int = 10
+    outlier_factor: float = 3.0
+
+    def __post_init__(self):
+        if self.n_starts < 1 or self.n_iterations < 0 or self.chunk_size < 1:
+            raise ValueError("n_starts >= 1, n_iterations >= 0 and chunk_size >= 1 are required")
+        if not all(v > 0 for v in (self.a, self.c, self.alpha, self.gamma)) or self.A < 0:
+            raise ValueError("SPSA gains need a, c, alpha, gamma > 0 and A >= 0")
+
+    def spsa(self) -> SPSA:
+        return SPSA(
+            gains=GainSchedule(a=self.a, c=self.c, A=self.A, alpha=self.alpha, gamma=self.gamma),
+            num_iterations=self.n_iterations, blocking=self.blocking, calibrate=self.calibrate,
+            target_step=self.target_step, averaging=self.averaging,
+        )
+
+
+@dataclasses.dataclass
+class StudyResult:
+    """Everything the paper reports, per start and summarised (physical units unless noted)."""
+
+    config: StudyConfig
+    space: ParameterSpace
+    cost: PEMCost
+    z0: np.ndarray  # (n_starts, p) normalised initial guesses
+    theta0: np.ndarray  # (n_starts, p) physical initial guesses
+    theta: np.ndarray  # (n_starts, p) physical estimates
+    initial_cost: np.ndarray  # (n_starts,)
+    final_cost: np.ndarray  # (n_starts,)
+    outlier: np.ndarray  # (n_starts,) bool
+    outlier_rule: str
+    spsa: SPSAResult  # normalised units, leading start axis
+    n_evaluations: int
+    wall_s: float
+    compile_s: float
+    run_s: float
+
+    @property
+    def inliers(self) -> np.ndarray:
+        return ~self.outlier
+
+    def table1(self) -> dict:
+        """Mean, median and STD of initial guesses and estimates per model factor (inliers)."""
+        return table1(self.space, self.theta0, self.theta, self.outlier)
+
+    def median_theta(self) -> np.ndarray:
+        """The single model of the paper: the median of the inlier estimates, per parameter."""
+        return np.median(self.theta[self.inliers], axis=0)
+
+
+def find_outliers(costs: np.ndarray, factor: float = 3.0) -> tuple[np.ndarray, str]:
+    """Starts stuck in a local minimum, by an explicit robust rule on log-costs.
+
+    A start is an outlier when its final cost is not finite, or when
+    ``log10(H) > median(log10 H) + max(factor * 1.4826 * MAD(log10 H), log10(2))``:
+    more than ``factor`` robust standard deviations above the median *and* more than twice
+    the median cost. (The paper drops the last two histogram bins; this rule says the same
+    thing without depending on the binning, and never flags anything when all starts agree.)
+
+    Returns:
+        ``(mask, description)``.
+    """
+    costs = np.asarray(costs, dtype=float)
+    finite = np.isfinite(costs) & (costs > 0)
+    if not finite.any():
+        return ~finite, "no start reached a finite cost"
+    lc = np.log10(costs[finite])
+    med = np.median(lc)
+    mad = 1.4826 * np.median(np.abs(lc - med))
+    threshold = med + max(factor * mad, np.log10(2.0))
+    mask = ~finite
+    mask[finite] = lc > threshold
+    rule = (f"outlier if cost is not finite or log10(cost) > median + max({factor:g} x 1.4826 MAD, log10 2) "
+            f"= {threshold:.4f} (cost > {10 ** threshold:.6g})")
+    return mask, rule
+
+
+def table1(space: ParameterSpace, theta0: np.ndarray, theta: np.ndarray, outlier: np.ndarray) -> dict:
+    """The paper's Table 1: per model factor, (mean, median, STD) of initial and estimate."""
+    keep = ~np.asarray(outlier)
+    out = {}
+    for n in MODEL_PARAMETER_NAMES:
+        if n not in space.names:
+            continue
+        i = space.index(n)
+        a, b = theta0[keep, i], theta[keep, i]
+        out[n] = {
+            "label": TABLE1_LABELS[n],
+            "initial": {"mean": float(np.mean(a)), "median": float(np.median(a)), "std": float(np.std(a, ddof=1)) if a.size > 1 else 0.0},
+            "estimate": {"mean": float(np.mean(b)), "median": float(np.median(b)), "std": float(np.std(b, ddof=1)) if b.size > 1 else 0.0},
+        }
+    return out
+
+
+def initial_guesses(space: ParameterSpace, n_starts: int, key) -> np.ndarray:
+    """Normalised starts: theta_1..7 uniform in their boxes, initial states at nominal."""
+    z = np.tile(np.asarray(space.to_normalised(space.nominal)), (n_starts, 1))
+    idx = [space.index(n) for n in MODEL_PARAMETER_NAMES if n in space.names]
+    z[:, idx] = np.asarray(jax.random.uniform(key, (n_starts, len(idx)), dtype=jnp.float64))
+    return z
+
+
+def run_study(
+    data,
+    config: StudyConfig = StudyConfig(),
+    *,
+    space: ParameterSpace | None = None,
+    system: ParachuteSystem | None = None,
+    progress: bool = True,
+) -> StudyResult:
+    """Estimate the parachute parameters from ``data`` by multistart constrained SPSA.
+
+    All starts run in one compiled program per chunk of iterations (``vmap`` over the starts'
+    PRNG keys); a tqdm bar shows progress across iterations.
+
+    Args:
+        data: :class:`~parasim_jax.data.FlightData` with the cost's channels and wind inputs.
+        config: :class:`StudyConfig` (the paper's settings by default).
+        space: the estimated parameters (default :func:`paper_parameters` from the first sample).
+        system: the parachute (default ``G12()``).
+        progress: show the progress bar.
+    """
+    t_start = time.perf_counter()
+    if space is None:
+        space = paper_parameters({c: float(data.channels[c][0]) for c in ("X", "Y", "Z", "Xdot", "Ydot", "Zdot")})
+    cost = make_pem_cost(data, space, system=system, channels=config.channels)
+    spsa = config.spsa()
+    key_init, key_runs = jax.random.split(jax.random.PRNGKey(config.seed))
+    z0 = initial_guesses(space, config.n_starts, key_init)
+    keys = jax.random.split(key_runs, config.n_starts)
+    lower, upper = jnp.zeros(len(space)), jnp.ones(len(space))
+    objective = cost.normalised
+
+    t0 = time.perf_counter()
+    states, row0 = _init_batch(spsa, objective, jnp.asarray(z0), keys, lower, upper)
+    jax.block_until_ready(states.theta)
+    t_init = time.perf_counter() - t0
+    rows, chunk_times = [row0], []
+    remaining = config.n_iterations
+    bar = None
+    if progress:
+        from tqdm.auto import tqdm
+
+        bar = tqdm(total=config.n_iterations, desc=f"SPSA x{config.n_starts}", unit="it")
+    try:
+        while remaining > 0:
+            n = min(config.chunk_size, remaining)
+            t0 = time.perf_counter()
+            states, hist = _chunk_batch(spsa, objective, states, n)
+            jax.block_until_ready(states.theta)
+            chunk_times.append((n, time.perf_counter() - t0))
+            rows.append(hist)
+            remaining -= n
+            if bar is not None:
+                bar.set_postfix(best=f"{float(jnp.min(states.cost)):.5g}", median=f"{float(jnp.median(states.cost)):.5g}",
+                                refresh=False)
+                bar.update(n)
+    finally:
+        if bar is not None:
+            bar.close()
+    t0 = time.perf_counter()
+    result = _finalise_batch(spsa, objective, states, _concat(rows, axis=1))
+    jax.block_until_ready(result.theta)
+    t_final = time.perf_counter() - t0
+    wall = time.perf_counter() - t_start
+
+    # compile time: the first chunk (and init/finalise) minus what they cost once compiled
+    per_it = [dt / n for n, dt in chunk_times[1:] if n == chunk_times[0][0]] if len(chunk_times) > 1 else []
+    steady_it = float(np.median(per_it)) if per_it else 0.0
+    compile_s = (chunk_times[0][1] - steady_it * chunk_times[0][0]) if chunk_times else 0.0
+    compile_s += t_init + t_final  # each is dominated by its compile (one batch of evaluations)
+    run_s = sum(dt for _, dt in chunk_times) - (chunk_times[0][1] - steady_it * chunk_times[0][0] if chunk_times else 0.0)
+
+    final_cost = np.asarray(result.cost)
+    mask, rule = find_outliers(final_cost, config.outlier_factor)
+    theta = np.asarray(space.from_normalised(result.theta))
+    return StudyResult(
+        config=config, space=space, cost=cost, z0=z0, theta0=np.asarray(space.from_normalised(z0)), theta=theta,
+        initial_cost=np.asarray(result.history.cost[:, 0]), final_cost=final_cost, outlier=mask, outlier_rule=rule,
+        spsa=result, n_evaluations=int(np.sum(np.asarray(result.n_evaluations))), wall_s=wall,
+        compile_s=float(compile_s), run_s=float(run_s),
+    )

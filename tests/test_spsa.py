@@ -1,0 +1,323 @@
+"""Tests of the generic constrained SPSA optimiser (parasim_jax.estimate._spsa).
+
+Fixed seeds, x64, explicit tolerances. The peer check runs noisyopt's independent
+implementation (``minimizeSPSA``, v0.2.3) on Spall's skewed-quartic loss with identical gains
+and compares the distributions of final losses over 100 seeds.
+"""
+
+import numpy as np
+import pytest
+import scipy.stats
+
+import parasim_jax  # noqa: F401  (float64)
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import jax.random as jr
+
+from parasim_jax.estimate import SPSA, GainSchedule, minimize, multistart
+
+P = 10
+B_NP = np.triu(np.ones((P, P))) / P
+B = jnp.asarray(B_NP)
+
+
+def skewed_quartic(theta):
+    """Spall's skewed quartic: t'B'Bt + 0.1 sum((Bt)^3) + 0.01 sum((Bt)^4), B = triu(ones)/p."""
+    bt = B @ theta
+    return bt @ bt + 0.1 * jnp.sum(bt**3) + 0.01 * jnp.sum(bt**4)
+
+
+def skewed_quartic_np(theta):
+    bt = B_NP @ theta
+    return bt @ bt + 0.1 * np.sum(bt**3) + 0.01 * np.sum(bt**4)
+
+
+# Separable quadratic with its minimum (2, -2, 0.5, 0) partly outside the box [-1, 1]^4.
+Q_DIAG = jnp.array([1.0, 2.0, 0.5, 1.5])
+Q_OPT = jnp.array([2.0, -2.0, 0.5, 0.0])
+BOX_LO, BOX_HI = -1.0, 1.0
+
+
+def box_quadratic(theta):
+    # NaN outside the box: any evaluation at an infeasible point would show up as a
+    # non-finite cost (n_nonfinite > 0).
+    inside = jnp.all((theta >= BOX_LO) & (theta <= BOX_HI))
+    return jnp.where(inside, 0.5 * jnp.sum(Q_DIAG * (theta - Q_OPT) ** 2), jnp.nan)
+
+
+def test_skewed_quartic_initial_value():
+    assert float(skewed_quartic(jnp.ones(P))) == pytest.approx(4.177833, abs=1e-9)
+    assert skewed_quartic_np(np.ones(P)) == pytest.approx(4.177833, abs=1e-9)
+
+
+def test_gain_sequences_match_formulas():
+    g = GainSchedule()
+    assert (float(g.a), float(g.c), float(g.A), float(g.alpha), float(g.gamma)) == (1.0, 0.01, 10.0, 0.602, 0.101)
+    g = GainSchedule(a=0.3, c=0.2, A=5.0, alpha=0.7, gamma=0.15)
+    k = np.arange(1, 31)
+    np.testing.assert_allclose(g.step_size(k), 0.3 / (5.0 + k) ** 0.7, rtol=1e-15)
+    np.testing.assert_allclose(g.perturbation_size(k), 0.2 / k**0.15, rtol=1e-15)
+    # ... and the run uses them with k = 1, 2, ...
+    res = minimize(skewed_quartic, jnp.ones(P), jr.key(0), spsa=SPSA(gains=g, num_iterations=30), progress=False)
+    np.testing.assert_allclose(res.history.a_k[1:], 0.3 / (5.0 + k) ** 0.7, rtol=1e-15)
+    np.testing.assert_allclose(res.history.c_k[1:], 0.2 / k**0.15, rtol=1e-15)
+    assert np.isnan(res.history.a_k[0]) and np.isnan(res.history.c_k[0])
+
+
+def test_gradient_estimate_unbiased_on_quadratic():
+    # For a quadratic the two-sided SP estimate is g_i = (g . Delta) / Delta_i exactly, so
+    # E[g_hat] = g and Var(g_hat_i) = sum_{j != i} g_j^2 (Bernoulli +-1).
+    rng = np.random.default_rng(1)
+    m = rng.normal(size=(5, 5))
+    Q = jnp.asarray(m @ m.T + 5 * np.eye(5))
+    b = jnp.asarray(rng.normal(size=5))
+    theta = jnp.asarray(rng.normal(size=5))
+
+    def h(t):
+        return 0.5 * t @ Q @ t + b @ t
+
+    true = np.asarray(Q @ theta + b)
+    n = 20000
+    spsa = SPSA()
+    inf = jnp.full(5, jnp.inf)
+    g, _ = jax.jit(jax.vmap(lambda k: spsa.gradient_estimate(h, theta, k, 0.05, -inf, inf)))(jr.split(jr.key(2), n))
+    sigma = np.sqrt((np.sum(true**2) - true**2) / n)
+    err = np.asarray(g.mean(axis=0)) - true
+    assert np.all(np.abs(err) < 4.5 * sigma), (err, sigma)
+
+
+@pytest.mark.parametrize("blocking", [True, False])
+def test_iterates_stay_in_box_and_reach_projected_optimum(blocking):
+    spsa = SPSA(gains=GainSchedule(a=0.5, c=0.1, A=10.0), num_iterations=400, blocking=blocking)
+    theta0s = jnp.array([[0.0, 0.0, 0.0, 0.0], [-1.0, 1.0, -0.9, 0.9], [0.9, -0.9, 1.0, -1.0]])
+    res = multistart(box_quadratic, theta0s, jr.split(jr.key(3), 3), BOX_LO, BOX_HI, spsa=spsa,
+                     chunk_size=100, progress=False)
+    th = np.asarray(res.history.theta)
+    assert th.min() >= BOX_LO and th.max() <= BOX_HI
+    assert np.all(np.asarray(res.n_nonfinite) == 0)  # perturbed points were projected too
+    projected = np.broadcast_to(np.clip(np.asarray(Q_OPT), BOX_LO, BOX_HI), res.theta.shape)
+    if blocking:
+        np.testing.assert_allclose(res.theta, projected, atol=2e-2)
+    else:
+        # At a constrained optimum the gradient of the active components (here -1 and 2) does
+        # not vanish, so their SP cross terms g_j Delta_j / Delta_i keep adding O(a_k) noise to
+        # the free components: the plain projected iteration gets there, but slowly.
+        np.testing.assert_allclose(res.theta[:, :2], projected[:, :2], atol=2e-2)
+        np.testing.assert_allclose(res.theta, projected, atol=0.35)
+
+
+def test_blocking_never_increases_cost():
+    # a = 1 with A = 1 overshoots on the quartic, so many steps get blocked.
+    spsa = SPSA(gains=GainSchedule(a=1.0, c=0.1, A=1.0), num_iterations=100)
+    res = multistart(skewed_quartic, jnp.ones((8, P)), jr.split(jr.key(4), 8), spsa=spsa, progress=False)
+    c = np.asarray(res.history.cost)
+    assert np.all(np.diff(c, axis=1) <= 0.0)
+    np.testing.assert_allclose(c, jax.vmap(jax.vmap(skewed_quartic))(res.history.theta), rtol=1e-13, atol=0)
+    assert np.all(np.asarray(res.history.blocked).sum(axis=1) == np.asarray(res.n_blocked))
+    assert int(np.sum(res.n_blocked)) > 0
+    # A blocked row keeps the previous iterate.
+    blocked = np.asarray(res.history.blocked)
+    np.testing.assert_array_equal(th := np.asarray(res.history.theta)[:, 1:][blocked[:, 1:]],
+                                  np.asarray(res.history.theta)[:, :-1][blocked[:, 1:]])
+    assert th.size > 0
+
+
+@pytest.mark.parametrize("bad", [jnp.inf, jnp.nan])
+@pytest.mark.parametrize("blocking", [True, False])
+def test_nonfinite_cost_never_reaches_theta(bad, blocking):
+    def cost(t):  # undefined (inf/NaN) for t_0 > 0.3
+        return jnp.where(t[0] > 0.3, bad, jnp.sum((t - 1.0) ** 2))
+
+    spsa = SPSA(gains=GainSchedule(a=0.2, c=0.1, A=5.0), num_iterations=60, blocking=blocking)
+    res = multistart(cost, jnp.full((4, 3), 0.25), jr.split(jr.key(5), 4), -2.0, 2.0, spsa=spsa, progress=False)
+    assert np.all(np.isfinite(res.history.theta))
+    assert np.all(np.isfinite(res.theta))
+    assert np.all(np.asarray(res.n_nonfinite) > 0)
+    np.testing.assert_array_equal(np.asarray(res.history.nonfinite).sum(axis=1), res.n_nonfinite)
+    nf = np.asarray(res.history.nonfinite)[:, 1:]
+    th = np.asarray(res.history.theta)
+    np.testing.assert_array_equal(th[:, 1:][nf], th[:, :-1][nf])  # zero step
+    if blocking:
+        assert np.all(np.asarray(res.history.theta)[..., 0] <= 0.3)
+        assert np.all(np.isfinite(res.history.cost))
+
+
+def _counting(cost):
+    """Wrap ``cost`` so that every evaluation (also inside vmap) increments a host counter."""
+    calls = [0]
+
+    def host(y):
+        calls[0] += 1
+        return y
+
+    def wrapped(t):
+        y = cost(t)
+        return jax.pure_callback(host, jax.ShapeDtypeStruct((), y.dtype), y, vmap_method="sequential")
+
+    return wrapped, calls
+
+
+@pytest.mark.parametrize(
+    "kwargs, expected",
+    [
+        (dict(blocking=True), 1 + 3 * 20),
+        (dict(blocking=False), 1 + 2 * 20 + 1),  # + the final evaluation
+        (dict(blocking=True, calibrate=True, n_calibration=4), 1 + 8 + 3 * 20),
+        (dict(blocking=True, averaging="tail", n_average=5), 1 + 3 * 20 + 1),  # + H(theta_average)
+    ],
+)
+def test_evaluation_count(kwargs, expected):
+    cost, calls = _counting(skewed_quartic)
+    spsa = SPSA(gains=GainSchedule(a=0.1, c=0.1, A=1.0), num_iterations=20, **kwargs)
+    res = minimize(cost, jnp.ones(P), jr.key(6), spsa=spsa, chunk_size=7, progress=False)
+    assert int(res.n_evaluations) == expected
+    assert calls[0] == expected
+
+
+def test_state_level_count_without_blocking():
+    spsa = SPSA(blocking=False)
+    state = spsa.init(skewed_quartic, jnp.ones(P), jr.key(7))
+    state, hist = eqx.filter_jit(spsa.run_chunk)(skewed_quartic, state, 30)
+    assert int(state.n_evaluations) == 1 + 2 * 30
+    assert np.all(np.isnan(hist.cost)) and np.all(~np.asarray(hist.blocked))
+
+
+def test_chunks_equal_one_run():
+    spsa = SPSA(gains=GainSchedule(a=0.3, c=0.1, A=5.0), num_iterations=100, averaging="tail")
+    run = eqx.filter_jit(spsa.run_chunk)
+    s0 = spsa.init(skewed_quartic, jnp.ones(P), jr.key(8), -0.5, 1.5)
+    s_one, h_one = run(skewed_quartic, s0, 100)
+    s, hs = s0, []
+    for _ in range(4):
+        s, h = run(skewed_quartic, s, 25)
+        hs.append(h)
+    h_four = jax.tree.map(lambda *x: jnp.concatenate(x), *hs)
+    for a, b in zip(jax.tree.leaves((s_one, h_one)), jax.tree.leaves((s, h_four))):
+        if jnp.issubdtype(a.dtype, jax.dtypes.prng_key):
+            a, b = jr.key_data(a), jr.key_data(b)
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=0, atol=1e-13)
+    # minimize with different chunk sizes (7 leaves a remainder of 2)
+    r = [minimize(skewed_quartic, jnp.ones(P), jr.key(8), -0.5, 1.5, spsa=spsa, chunk_size=n, progress=False)
+         for n in (100, 25, 7)]
+    for other in r[1:]:
+        np.testing.assert_allclose(other.history.theta, r[0].history.theta, rtol=0, atol=1e-13)
+        np.testing.assert_allclose(other.theta_average, r[0].theta_average, rtol=0, atol=1e-13)
+    np.testing.assert_allclose(r[0].history.theta[1:], h_one.theta, rtol=0, atol=1e-13)
+    # tail average = mean of the last n_average iterates
+    np.testing.assert_allclose(r[0].theta_average, r[0].history.theta[-10:].mean(axis=0), rtol=0, atol=1e-13)
+
+
+def test_no_recompilation_between_chunks_and_calls():
+    traces = [0]
+
+    def cost(t):
+        traces[0] += 1  # Python side effect: runs only while tracing
+        return skewed_quartic(t)
+
+    spsa = SPSA(gains=GainSchedule(a=0.1, c=0.1, A=1.0), num_iterations=100)
+    minimize(cost, jnp.ones(P), jr.key(9), spsa=spsa, chunk_size=25, progress=False)
+    first = traces[0]
+    minimize(cost, 0.5 * jnp.ones(P), jr.key(10), spsa=spsa, chunk_size=25, progress=False)
+    assert traces[0] == first
+    # one chunk length = one trace of the chunk body: 100 iterations cost no more traces than 25
+    traces[0] = 0
+    spsa25 = SPSA(gains=GainSchedule(a=0.2, c=0.1, A=1.0), num_iterations=25)
+    spsa100 = SPSA(gains=GainSchedule(a=0.2, c=0.1, A=1.0), num_iterations=100)
+
+    def cost2(t):
+        traces[0] += 1
+        return skewed_quartic(t)
+
+    minimize(cost2, jnp.ones(P), jr.key(9), spsa=spsa25, chunk_size=25, progress=False)
+    n25 = traces[0]
+
+    def cost3(t):
+        traces[0] += 1
+        return skewed_quartic(t)
+
+    traces[0] = 0
+    minimize(cost3, jnp.ones(P), jr.key(9), spsa=spsa100, chunk_size=25, progress=False)
+    assert traces[0] == n25
+
+
+def test_calibration_sets_first_step():
+    # Linear cost H = theta_0: every SP gradient element has magnitude |Delta_0 / Delta_i| = 1,
+    # so a = target * (A + 1)^alpha exactly.
+    spsa = SPSA(gains=GainSchedule(A=10.0), calibrate=True, n_calibration=7, target_step=0.03)
+    state = spsa.init(lambda t: t[0], jnp.zeros(4), jr.key(11))
+    assert float(state.gains.a) == pytest.approx(0.03 * 11.0**0.602, rel=1e-14)
+    assert int(state.n_evaluations) == 1 + 14
+    # zero gradient: keep the given a
+    state = spsa.init(lambda t: 0.0 * t[0], jnp.zeros(4), jr.key(11))
+    assert float(state.gains.a) == 1.0
+
+
+def test_structural_errors():
+    with pytest.raises(ValueError):
+        SPSA(averaging="polyak")
+    with pytest.raises(ValueError):
+        SPSA().init(skewed_quartic, jnp.ones((2, P)), jr.key(0))
+    with pytest.raises(ValueError):
+        SPSA().init(lambda t: t, jnp.ones(P), jr.key(0))
+    with pytest.raises(ValueError):
+        minimize(skewed_quartic, jnp.ones(P), jr.key(0), chunk_size=0, progress=False)
+
+
+def test_alone_equals_batch():
+    spsa = SPSA(gains=GainSchedule(a=0.5, c=0.1, A=2.0), num_iterations=60, calibrate=True,
+                averaging="tail", n_average=8, target_step=0.1)
+    rng = np.random.default_rng(12)
+    theta0s = jnp.asarray(rng.uniform(-0.5, 1.5, size=(5, P)))
+    keys = jr.split(jr.key(12), 5)
+    batch = multistart(skewed_quartic, theta0s, keys, -0.5, 1.5, spsa=spsa, chunk_size=20, progress=False)
+    assert batch.history.theta.shape == (5, 61, P)
+    for i in range(5):
+        alone = minimize(skewed_quartic, theta0s[i], keys[i], -0.5, 1.5, spsa=spsa, chunk_size=20, progress=False)
+        for a, b in zip(jax.tree.leaves(eqx.filter(alone, eqx.is_inexact_array)),
+                        jax.tree.leaves(eqx.filter(jax.tree.map(lambda x: x[i], batch), eqx.is_inexact_array))):
+            np.testing.assert_allclose(a, b, rtol=0, atol=1e-12, equal_nan=True)
+        assert int(alone.n_blocked) == int(batch.n_blocked[i])
+        assert int(alone.n_evaluations) == int(batch.n_evaluations[i])
+
+
+# ---- peer check against noisyopt.minimizeSPSA -----------------------------------------------
+
+# noisyopt 0.2.3: a_k = a / (k + 1 + 0.01 niter)^alpha, c_k = c / (k + 1)^gamma for k = 0..niter-1,
+# i.e. ours with A = 0.01 niter and k = 1..niter. No blocking, no bounds (noisyopt's bounded
+# branch divides by the projected distance xplus - xminus, ours by 2 c_k).
+PEER_NITER = 100
+PEER_GAINS = dict(a=0.1, c=0.1, alpha=0.602, gamma=0.101)  # final losses spread over ~0.1-0.8
+
+
+def peer_losses(n_seeds, niter=PEER_NITER, gains=PEER_GAINS):
+    """Final skewed-quartic losses of noisyopt (numpy seeds 0..n-1) and of our multistart."""
+    noisyopt = pytest.importorskip("noisyopt")
+    theirs = []
+    for seed in range(n_seeds):
+        np.random.seed(seed)  # noisyopt draws Delta from numpy's global RNG
+        r = noisyopt.minimizeSPSA(skewed_quartic_np, np.ones(P), niter=niter, paired=False, **gains)
+        theirs.append(skewed_quartic_np(r.x))
+    spsa = SPSA(gains=GainSchedule(A=0.01 * niter, **gains), num_iterations=niter, blocking=False)
+    res = multistart(skewed_quartic, jnp.ones((n_seeds, P)), jr.split(jr.key(2024), n_seeds), spsa=spsa,
+                     chunk_size=niter, progress=False)
+    return np.asarray(theirs), np.asarray(res.cost)
+
+
+def bootstrap_quantile_diff_ci(x, y, qs=(0.25, 0.5, 0.75), n_boot=4000, level=0.99, seed=0):
+    rng = np.random.default_rng(seed)
+    bx = np.quantile(rng.choice(x, (n_boot, x.size)), qs, axis=1)
+    by = np.quantile(rng.choice(y, (n_boot, y.size)), qs, axis=1)
+    d = bx - by
+    lo, hi = np.quantile(d, [(1 - level) / 2, (1 + level) / 2], axis=1)
+    return lo, hi
+
+
+def test_peer_noisyopt_skewed_quartic():
+    theirs, ours = peer_losses(100)
+    assert np.all(np.isfinite(theirs)) and np.all(np.isfinite(ours))
+    assert np.quantile(ours, 0.1) > 0.05 and np.quantile(ours, 0.9) < 2.0  # non-trivial, not ~0
+    lo, hi = bootstrap_quantile_diff_ci(theirs, ours)
+    assert np.all(lo <= 0.0) and np.all(hi >= 0.0), (lo, hi)
+    ks = scipy.stats.ks_2samp(theirs, ours)
+    assert ks.pvalue > 0.01, ks
