@@ -46,6 +46,7 @@ import jax.numpy as jnp
 import jax.random as jr
 import numpy as np
 from jaxtyping import Array, ArrayLike, Bool, Float, Int, PRNGKeyArray
+from .._parallel import batch_vmap
 
 __all__ = [
     "AbstractPerturbation",
@@ -509,19 +510,21 @@ def _finalise(spsa, cost, state, history):
     return spsa.finalise(cost, state, history)
 
 
+# Batches of starts are split over all local devices (batch_vmap: one XLA host device per
+# core on CPU), so each core runs its share of the starts with its own adaptive step counts.
 @eqx.filter_jit
 def _init_batch(spsa, cost, theta0s, keys, lower, upper):
-    return jax.vmap(lambda t, k: _init_impl(spsa, cost, t, k, lower, upper))(theta0s, keys)
+    return batch_vmap(lambda t, k: _init_impl(spsa, cost, t, k, lower, upper))(theta0s, keys)
 
 
 @eqx.filter_jit
 def _chunk_batch(spsa, cost, states, n_iterations):
-    return jax.vmap(lambda s: spsa.run_chunk(cost, s, n_iterations))(states)
+    return batch_vmap(lambda s: spsa.run_chunk(cost, s, n_iterations))(states)
 
 
 @eqx.filter_jit
 def _finalise_batch(spsa, cost, states, histories):
-    return jax.vmap(lambda s, h: spsa.finalise(cost, s, h))(states, histories)
+    return batch_vmap(lambda s, h: spsa.finalise(cost, s, h))(states, histories)
 
 
 def _concat(rows: list[SPSAHistory], axis: int) -> SPSAHistory:
