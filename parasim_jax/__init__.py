@@ -68,4 +68,36 @@ from .model._wind import (
     TimeTableWind as TimeTableWind,
 )
 
+from .data import (
+    PAPER_CHANNELS as PAPER_CHANNELS,
+    FlightData as FlightData,
+    GPSNoise as GPSNoise,
+    load_wind_csv as load_wind_csv,
+    make_synthetic_flight as make_synthetic_flight,
+    noise_floor as noise_floor,
+    read_flight_data as read_flight_data,
+    read_truth as read_truth,
+    true_params as true_params,
+    true_y0 as true_y0,
+    write_flight_data as write_flight_data,
+    write_truth as write_truth,
+)
+from .estimate import (
+    PAPER_BOUNDS as PAPER_BOUNDS,
+    SPSA as SPSA,
+    GainSchedule as GainSchedule,
+    Parameter as Parameter,
+    ParameterSpace as ParameterSpace,
+    PEMCost as PEMCost,
+    SPSAResult as SPSAResult,
+    StudyConfig as StudyConfig,
+    StudyResult as StudyResult,
+    find_outliers as find_outliers,
+    make_pem_cost as make_pem_cost,
+    minimize as minimize,
+    multistart as multistart,
+    paper_parameters as paper_parameters,
+    run_study as run_study,
+)
+
 __version__ = "0.1.0"

@@ -26,6 +26,7 @@ from ..model._atmosphere import ISA, AbstractAtmosphere
 from ..model._dynamics import STATE_NAMES, STATE_UNITS, body_to_ned
 from ..model._system import G12, ModelParams, ParachuteSystem
 from ..model._wind import AbstractWind, TimeTableWind
+from ..estimate._parameters import INITIAL_STATE_NAMES, PAPER_BOUNDS
 from ._flightdata import PAPER_CHANNELS, STANDARD_UNITS, FlightData
 
 GENERATOR_VERSION = 1
@@ -38,14 +39,6 @@ TRUTH_VERSION = 1
 TRUE_PARAMS = ModelParams(
     cd_offset=0.5, cd_scale=0.3, cm_scale=1.2, a11_scale=1.1, a15_scale=0.9, a33_scale=1.2, a55_scale=1.0
 )
-#: The paper's bounds on theta_1..theta_7 (Results section).
-PAPER_BOUNDS = {
-    "cd_offset": (0.4, 1.0), "cd_scale": (0.0, 1.5), "cm_scale": (0.5, 2.0),
-    "a11_scale": (0.0, 3.0), "a15_scale": (0.0, 3.0), "a33_scale": (0.0, 3.0), "a55_scale": (0.0, 3.0),
-}
-#: Names of the 12 initial conditions theta_8..theta_19 (Eqn 19), in state order.
-INITIAL_STATE_NAMES = tuple(f"{s}0" for s in STATE_NAMES)
-
 RELEASE_ALTITUDE = 1200.0  # m above the datum
 RELEASE_THETA = math.radians(3.0)  # a small swing, rad
 RELEASE_PSI = 0.5  # heading, rad (the system is axisymmetric; only the swing plane depends on it)

@@ -12,9 +12,9 @@ from .._simulate import OUTPUT_NAMES, Trajectory, simulate
 from ..model._atmosphere import AbstractAtmosphere, ISA
 from ..model._system import G12, ParachuteSystem
 from ..model._wind import AbstractWind
+from ..data._flightdata import PAPER_CHANNELS
 from ._parameters import ParameterSpace
 
-PAPER_CHANNELS = ("X", "Y", "Z", "Xdot", "Ydot", "Zdot")
 
 
 class PEMCost(eqx.Module):

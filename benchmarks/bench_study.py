@@ -1,0 +1,120 @@
+"""The paper's full study -- 40 starts x 100 SPSA iterations (12,040 simulations) -- timed end to
+end, including compilation, against the same study done with scipy ``solve_ivp`` per simulation.
+
+The scipy figure is an honest extrapolation: we time ``--scipy-samples`` simulations of the
+same cost (same vector field, jitted, called through NumPy; RK45 at the same tolerances; the
+same 121 output times) at parameter points drawn like the study's starts, and multiply the
+median time per simulation by the study's evaluation count. The study itself is run twice:
+with the paper's gains (a = 1, c = 0.01; in our normalised units most of its steps overshoot
+to the box corners, where the apparent-mass scales make the ODE stiff) and with Spall's
+calibrated gains (``--calibrate``), which is what we recommend.
+
+Usage: ``python benchmarks/bench_study.py [--quick]`` -> ``results/study.{json,md}``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _common import RESULTS_DIR, machine_info, write_json  # noqa: E402
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+from scipy.integrate import solve_ivp  # noqa: E402
+
+import parasim_jax as ps  # noqa: E402
+
+DATA = Path(__file__).resolve().parents[1] / "data" / "synthetic_g12.csv"
+TARGET_S = 30.0
+
+
+def time_study(data, cfg) -> dict:
+    t0 = time.perf_counter()
+    r = ps.run_study(data, cfg, progress=False)
+    wall = time.perf_counter() - t0
+    floor = ps.noise_floor(ps.read_truth(DATA.with_suffix(".truth.json")), np.asarray(r.cost.weights), len(data))
+    inl = ~r.outlier
+    return {
+        "config": {k: getattr(cfg, k) for k in ("n_starts", "n_iterations", "a", "c", "A", "alpha", "gamma", "calibrate", "target_step")},
+        "wall_s": wall, "compile_s": r.compile_s, "run_s": r.run_s,
+        "n_evaluations": r.n_evaluations, "n_outliers": int(r.outlier.sum()),
+        "median_final_cost_over_noise_floor": float(np.median(r.final_cost[inl]) / floor),
+        "mean_blocked_fraction": float(np.mean(np.asarray(r.spsa.n_blocked)) / max(cfg.n_iterations, 1)),
+        "target_wall_le_30s_met": bool(wall <= TARGET_S),
+    }, r
+
+
+def time_scipy(cost, space, n_samples: int, seed: int = 0) -> dict:
+    """Median wall time of one cost evaluation with scipy RK45 on the same jitted vector field."""
+    rng = np.random.default_rng(seed)
+    z = np.tile(np.asarray(space.to_normalised(space.nominal)), (n_samples, 1))
+    z[:, :7] = rng.uniform(size=(n_samples, 7))
+    times, nfev = [], []
+    for zi in z:
+        params, y0, _ = space.assemble(space.from_normalised(jnp.asarray(zi)))
+        f = jax.jit(lambda t, y: ps.vector_field(t, y, cost.system, params, cost.wind, cost.atmosphere))
+        f(0.0, y0).block_until_ready()  # compile outside the timing (one compile per parameter point)
+        ts = np.asarray(cost.ts)
+        t0 = time.perf_counter()
+        sol = solve_ivp(lambda t, y: np.asarray(f(t, y)), (ts[0], ts[-1]), np.asarray(y0), method="RK45",
+                        rtol=cost.rtol, atol=cost.atol, t_eval=ts)
+        out = ps.output_channels(jnp.asarray(sol.y.T))
+        e = np.asarray(cost.y) - np.stack([np.asarray(out[c]) for c in cost.channels], 1)
+        _ = float(np.sum(e * e * np.asarray(cost.weights)))
+        times.append(time.perf_counter() - t0)
+        nfev.append(sol.nfev)
+    return {"samples": n_samples, "median_s_per_simulation": float(np.median(times)),
+            "min_s": float(np.min(times)), "max_s": float(np.max(times)), "median_nfev": float(np.median(nfev))}
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--quick", action="store_true", help="8 starts x 10 iterations, 3 scipy samples")
+    ap.add_argument("--scipy-samples", type=int, default=8)
+    ap.add_argument("--out", type=Path, default=RESULTS_DIR)
+    args = ap.parse_args(argv)
+    data = ps.read_flight_data(DATA)
+    n_starts, n_it = (8, 10) if args.quick else (40, 100)
+    res = {"machine": machine_info(), "data": DATA.name, "quick": args.quick, "devices": len(jax.local_devices())}
+    res["paper_gains"], r = time_study(data, ps.StudyConfig(n_starts=n_starts, n_iterations=n_it))
+    res["calibrated_gains"], _ = time_study(data, ps.StudyConfig(n_starts=n_starts, n_iterations=n_it, calibrate=True))
+    sc = time_scipy(r.cost, r.space, 3 if args.quick else args.scipy_samples)
+    n_eval = res["calibrated_gains"]["n_evaluations"]
+    sc["extrapolated_study_s"] = sc["median_s_per_simulation"] * n_eval
+    res["scipy"] = sc
+    for k in ("paper_gains", "calibrated_gains"):
+        res[k]["speedup_vs_scipy_extrapolated"] = sc["median_s_per_simulation"] * res[k]["n_evaluations"] / res[k]["wall_s"]
+
+    rows = [("study (paper gains a=1, c=0.01)", res["paper_gains"]), ("study (calibrated gains)", res["calibrated_gains"])]
+    lines = ["# SPSA study benchmark", "",
+             f"{n_starts} starts x {n_it} iterations on `{DATA.name}` (121 samples, 1 Hz), {res['devices']} device(s); "
+             f"{res['machine']['platform']}, {res['machine']['cpu_count']} CPUs, {res['machine']['date']}"
+             f"{' (QUICK)' if args.quick else ''}.", "",
+             "| run | wall incl. compile [s] | compile [s] | iterations [s] | evaluations | median cost / noise floor | speed-up vs scipy (extrapolated) |",
+             "|---|---|---|---|---|---|---|"]
+    for name, v in rows:
+        lines.append(f"| {name} | {v['wall_s']:.1f} | {v['compile_s']:.1f} | {v['run_s']:.1f} | {v['n_evaluations']} | "
+                     f"{v['median_final_cost_over_noise_floor']:.3f} | {v['speedup_vs_scipy_extrapolated']:.0f}x |")
+    lines += ["", f"scipy RK45 per simulation (same vector field, jitted, via NumPy; {sc['samples']} samples): median "
+              f"{sc['median_s_per_simulation'] * 1e3:.0f} ms (min {sc['min_s'] * 1e3:.0f}, max {sc['max_s'] * 1e3:.0f}; "
+              f"median nfev {sc['median_nfev']:.0f}); x {n_eval} evaluations = {sc['extrapolated_study_s']:.0f} s (extrapolated).", "",
+              f"Target: the full study in <= {TARGET_S:g} s wall including compile: paper gains "
+              f"{'MET' if res['paper_gains']['target_wall_le_30s_met'] else 'NOT MET'} ({res['paper_gains']['wall_s']:.1f} s), "
+              f"calibrated {'MET' if res['calibrated_gains']['target_wall_le_30s_met'] else 'NOT MET'} ({res['calibrated_gains']['wall_s']:.1f} s)."]
+    md = "\n".join(lines) + "\n"
+    print(md)
+    suffix = "_quick" if args.quick else ""
+    args.out.mkdir(parents=True, exist_ok=True)
+    write_json(args.out / f"study{suffix}.json", res)
+    (args.out / f"study{suffix}.md").write_text(md)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,58 @@
+"""The multistart SPSA study on the parachute cost: determinism, outliers, Table 1, quality."""
+
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import parasim_jax as ps
+from parasim_jax.estimate._study import initial_guesses
+
+DATA = Path(__file__).resolve().parents[1] / "data" / "synthetic_g12.csv"
+
+
+@pytest.fixture(scope="module")
+def short_data():
+    return ps.read_flight_data(DATA).subset(t_max=20.0)
+
+
+def test_outlier_rule_flags_stuck_and_failed_starts_only():
+    costs = np.array([5.1, 5.3, 6.0, 7.2, 5.8, 6.6, 5.5, 60.0, np.inf, 80.0])
+    mask, rule = ps.find_outliers(costs)
+    assert mask.tolist() == [False] * 7 + [True, True, True]
+    assert "median" in rule
+    same = np.full(10, 3.0) + 1e-9 * np.arange(10)  # all starts agree: nothing is an outlier
+    assert not ps.find_outliers(same)[0].any()
+    # a start only 50 % worse is never an outlier, however tight the others are
+    tight = np.array([1.0, 1.0 + 1e-6, 1.0 - 1e-6, 1.5])
+    assert not ps.find_outliers(tight)[0].any()
+
+
+def test_initial_guesses_draw_only_the_model_factors(short_data):
+    sp = ps.paper_parameters({c: float(short_data.channels[c][0]) for c in ps.PAPER_CHANNELS})
+    z = initial_guesses(sp, 200, jax.random.PRNGKey(1))
+    assert np.all((z[:, :7] >= 0) & (z[:, :7] <= 1))
+    assert np.std(z[:, :7], axis=0).min() > 0.25  # uniform on [0, 1]: std 0.289
+    np.testing.assert_allclose(z[:, 7:], np.tile(np.asarray(sp.to_normalised(sp.nominal))[7:], (200, 1)))
+
+
+def test_a_start_gives_the_same_result_alone_or_in_the_batch(short_data):
+    cfg = ps.StudyConfig(n_starts=3, n_iterations=4, chunk_size=2, calibrate=True, seed=7)
+    res = ps.run_study(short_data, cfg, progress=False)
+    key_init, key_runs = jax.random.split(jax.random.PRNGKey(cfg.seed))
+    keys = jax.random.split(key_runs, cfg.n_starts)
+    i = 1
+    alone = ps.minimize(res.cost.normalised, jnp.asarray(res.z0[i]), keys[i], jnp.zeros(19), jnp.ones(19),
+                        spsa=cfg.spsa(), chunk_size=2, progress=False)
+    np.testing.assert_allclose(np.asarray(alone.theta), np.asarray(res.spsa.theta[i]), rtol=0, atol=1e-9)
+    assert float(alone.cost) == pytest.approx(float(res.final_cost[i]), rel=1e-9)
+    # bookkeeping of the study result
+    assert res.theta.shape == (3, 19) and res.final_cost.shape == (3,)
+    assert res.n_evaluations == int(np.sum(np.asarray(res.spsa.n_evaluations)))
+    assert np.all(res.final_cost <= res.initial_cost + 1e-12)  # blocking never accepts a worse step
+    t1 = res.table1()
+    assert list(t1) == list(ps.estimate.MODEL_PARAMETER_NAMES)
+    assert set(t1["cd_offset"]["initial"]) == {"mean", "median", "std"}
+    assert ps.estimate.PAPER_TABLE1["cd_offset"][1] == (0.6249, 0.6743, 0.0893)
