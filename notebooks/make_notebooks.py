@@ -69,7 +69,7 @@ from parasim_jax.report import (
     flight_condition_series, plot_flight_angles, plot_ground_track, plot_outputs, plot_states,
     plot_trajectory_3d,
 )
-from parasim_jax.run import DEFAULT_WIND, default_y0
+from parasim_jax.simulate_cli import DEFAULT_WIND, default_y0
 
 print("parasim_jax", ps.__version__, "| JAX", jax.__version__, "| x64:", jax.config.jax_enable_x64)
 """),
@@ -221,7 +221,7 @@ fig
     md(r"""
 ## Next steps
 
-* `python -m parasim_jax.run --help` runs the same drop from the command line and writes a run
+* `python -m parasim_jax.simulate_cli --help` runs the same drop from the command line and writes a run
   folder (`summary.json`, `trajectory.csv`, `figures/*.png`, `report.md`).
 * Try another wind: `ps.ConstantWind((3.0, -2.0, 0.0))`, or `ps.AltitudeTableWind.from_table(...)`
   for a wind profile against altitude (`-Z`).

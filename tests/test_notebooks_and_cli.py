@@ -89,7 +89,7 @@ def test_notebook_executes(path, venv_kernel):
 def _run_cli(*args, cwd=None):
     env = dict(os.environ, MPLBACKEND="Agg")
     return subprocess.run(
-        [sys.executable, "-m", "parasim_jax.run", *map(str, args)],
+        [sys.executable, "-m", "parasim_jax.simulate_cli", *map(str, args)],
         capture_output=True, text=True, cwd=cwd or REPO, env=env, timeout=600,
     )
 
@@ -119,7 +119,7 @@ def test_cli_prints_where_it_wrote(cli_run):
 
 
 def test_cli_summary_keys(cli_run):
-    from parasim_jax.run import SUMMARY_KEYS
+    from parasim_jax.simulate_cli import SUMMARY_KEYS
 
     out, _ = cli_run
     s = json.loads((out / "summary.json").read_text())
@@ -151,7 +151,7 @@ def test_cli_trajectory_csv(cli_run):
 
 
 def test_cli_figures_and_report(cli_run):
-    from parasim_jax.run import FIGURES
+    from parasim_jax.simulate_cli import FIGURES
 
     out, _ = cli_run
     for name in FIGURES:

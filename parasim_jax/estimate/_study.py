@@ -239,9 +239,11 @@ def run_study(
     compile_s += t_init + t_final  # each is dominated by its compile (one batch of evaluations)
     run_s = sum(dt for _, dt in chunk_times) - (chunk_times[0][1] - steady_it * chunk_times[0][0] if chunk_times else 0.0)
 
-    final_cost = np.asarray(result.cost)
+    # with iterate averaging the estimate is the averaged iterate (Polyak-Ruppert), else the last
+    z_final = result.theta if result.theta_average is None else result.theta_average
+    final_cost = np.asarray(result.cost if result.cost_average is None else result.cost_average)
     mask, rule = find_outliers(final_cost, config.outlier_factor)
-    theta = np.asarray(space.from_normalised(result.theta))
+    theta = np.asarray(space.from_normalised(z_final))
     return StudyResult(
         config=config, space=space, cost=cost, z0=z0, theta0=np.asarray(space.from_normalised(z0)), theta=theta,
         initial_cost=np.asarray(result.history.cost[:, 0]), final_cost=final_cost, outlier=mask, outlier_rule=rule,

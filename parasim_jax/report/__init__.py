@@ -8,3 +8,15 @@ from ._plots import (
     plot_states as plot_states,
     plot_trajectory_3d as plot_trajectory_3d,
 )
+from ._study_report import (
+    cross_correlation as cross_correlation,
+    effective_cd as effective_cd,
+    plot_convergence as plot_convergence,
+    plot_cost_histogram as plot_cost_histogram,
+    plot_errors as plot_errors,
+    plot_fit as plot_fit,
+    plot_ground_track_fit as plot_ground_track_fit,
+    plot_trajectory_3d_fit as plot_trajectory_3d_fit,
+    plot_wind_error_xcorr as plot_wind_error_xcorr,
+    write_study_run as write_study_run,
+)

@@ -1,0 +1,867 @@
+"""Figures and the run folder of the multistart SPSA study (the paper's Figs 9-24 and Table 1).
+
+Every ``plot_*`` function returns a :class:`matplotlib.figure.Figure` built without
+``pyplot`` (nothing is registered in pyplot's figure manager; safe under Agg); save it with
+``fig.savefig(path)``. :func:`write_study_run` writes the whole run folder:
+``summary.json``, ``table1.csv``, ``starts.csv``, ``figures/*.png`` and ``report.md``.
+
+The "median model" of the paper is the single parameter vector made of the per-parameter
+medians of the inlier estimates (:meth:`StudyResult.median_theta`); Figs 10-24 show it.
+
+Frames: NED (X north, Y east, Z down), so altitude above the datum is ``-Z``.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import json
+import math
+import os
+import statistics
+from datetime import datetime, timezone
+from pathlib import Path
+from typing import Mapping
+
+import equinox as eqx
+import jax
+import numpy as np
+from matplotlib.figure import Figure
+from matplotlib.ticker import MaxNLocator
+
+from .._simulate import OUTPUT_UNITS, Trajectory
+from ..data._synthetic import noise_floor as _noise_floor, read_truth
+from ..estimate._study import PAPER_TABLE1, TABLE1_LABELS, StudyResult
+from ..model._dynamics import flight_conditions
+
+SCHEMA_VERSION = 1
+#: One parachute length of the paper's G-12 (98.46 ft = 30.0 m); the position errors of
+#: Figs 18-20 are judged against +- two of them.
+PARACHUTE_LENGTH_M = 30.0
+#: Run-folder figures, in report order (file name stem -> what it shows).
+FIGURES = {
+    "fig09_cost_histogram": "Fig. 9: final cost of every start",
+    "fig10_15_fit": "Figs 10-15: measured vs simulated positions and velocities",
+    "fig16_ground_track": "Fig. 16: trajectory in the horizontal plane",
+    "fig17_trajectory_3d": "Fig. 17: 3-D trajectory",
+    "fig18_23_errors": "Figs 18-23: output errors",
+    "fig24_wind_error_xcorr": "Fig. 24: cross-correlation of X-wind and X-position error",
+    "convergence": "Convergence of the starts",
+}
+#: Top-level keys of ``summary.json``, in order (stable; new keys are appended).
+SUMMARY_KEYS = (
+    "schema_version", "tool", "created_utc", "parasim_jax_version", "data", "config", "parameter_space",
+    "starts", "outlier_rule", "n_outliers", "median_theta", "table1", "paper_table1", "effective_cd",
+    "noise_floor", "truth", "n_evaluations_total", "wall_s", "compile_s", "run_s", "files", "extra",
+)
+STARTS_CSV_FIXED = ("index", "outlier", "initial_cost", "final_cost", "n_evaluations", "n_blocked",
+                    "effective_cd_initial", "effective_cd_final")
+TABLE1_CSV_COLUMNS = (
+    "parameter", "label",
+    "initial_mean", "initial_median", "initial_std", "estimate_mean", "estimate_median", "estimate_std",
+    "paper_initial_mean", "paper_initial_median", "paper_initial_std",
+    "paper_estimate_mean", "paper_estimate_median", "paper_estimate_std",
+)
+# STD(estimate) / STD(initial) below this: the data pinned the parameter down (report wording).
+IDENTIFIED_STD_RATIO = 0.7
+
+_FIT_CHANNELS = ("X", "Y", "Z", "Xdot", "Ydot", "Zdot")
+_CHANNEL_TITLES = {
+    "X": "X north", "Y": "Y east", "Z": "altitude -Z", "Xdot": "Xdot (north velocity)",
+    "Ydot": "Ydot (east velocity)", "Zdot": "Zdot (descent rate, down positive)",
+}
+_FIG_NO = {"X": 10, "Y": 11, "Z": 12, "Xdot": 13, "Ydot": 14, "Zdot": 15}
+_ERR_FIG_NO = {"X": 18, "Y": 19, "Z": 20, "Xdot": 21, "Ydot": 22, "Zdot": 23}
+
+
+# --- numbers ---------------------------------------------------------------------------------
+
+
+@dataclasses.dataclass(frozen=True)
+class CrossCorrelation:
+    """A normalised cross-correlation estimate with its white-noise confidence bound.
+
+    Attributes:
+        lags_s: lags ``tau`` [s], ``(2 L + 1,)``, symmetric about 0. Positive ``tau``: the
+            second signal (the error) *follows* the first (the input).
+        r: ``r_ue(tau)``, ``(2 L + 1,)``, in ``[-1, 1]``.
+        bound: the confidence bound ``z / sqrt(N)`` (``2.58 / sqrt(N)`` at 99 %).
+        n: N, the number of samples.
+        dt: the sample interval [s].
+        confidence: the two-sided confidence level of ``bound``.
+    """
+
+    lags_s: np.ndarray
+    r: np.ndarray
+    bound: float
+    n: int
+    dt: float
+    confidence: float
+
+    @property
+    def fraction_outside(self) -> float:
+        """Share of the lags where ``|r| > bound``."""
+        return float(np.mean(np.abs(self.r) > self.bound))
+
+    @property
+    def peak_lag_s(self) -> float:
+        """The lag of the largest ``|r|`` [s]."""
+        return float(self.lags_s[int(np.argmax(np.abs(self.r)))])
+
+
+def cross_correlation(u, e, dt: float = 1.0, max_lag: int | None = None, confidence: float = 0.99) -> CrossCorrelation:
+    """Normalised cross-correlation of an input ``u`` and an error ``e`` (residual test).
+
+    ``r_ue(tau) = sum_k u~(k) e~(k + tau) / (N s_u s_e)``, where ``u~ = u - mean(u)``,
+    ``e~ = e - mean(e)``, ``s`` are the (1/N) standard deviations and the sum runs over the
+    ``N - |tau|`` overlapping samples (the biased estimate, so ``|r| <= 1``). If ``u`` and
+    ``e`` are independent and at least one is white, each ``r(tau)`` is approximately
+    normal with standard deviation ``1 / sqrt(N)``, so ``|r| <= z / sqrt(N)`` (``z = 2.58``
+    for 99 %) at most lags; a model that has captured the input's effect leaves its error
+    uncorrelated with the input (Ljung, *System Identification*, Sec. 16.6).
+
+    Args:
+        u, e: equally long 1-D series on a uniform time grid.
+        dt: sample interval [s].
+        max_lag: largest lag in samples (default ``N // 2``, capped at ``N - 1``).
+        confidence: two-sided confidence level of the bound (0.99).
+
+    Raises:
+        ValueError: different lengths, fewer than 3 samples, non-finite values, a constant
+            series, a bad ``dt``, ``max_lag`` or ``confidence``.
+    """
+    u, e = np.asarray(u, dtype=float).ravel(), np.asarray(e, dtype=float).ravel()
+    if u.shape != e.shape:
+        raise ValueError(f"cross_correlation: u has {u.size} samples, e has {e.size}")
+    n = u.size
+    if n < 3:
+        raise ValueError(f"cross_correlation: needs at least 3 samples, got {n}")
+    if not (np.all(np.isfinite(u)) and np.all(np.isfinite(e))):
+        raise ValueError("cross_correlation: u and e must be finite")
+    if not (math.isfinite(dt) and dt > 0):
+        raise ValueError(f"cross_correlation: dt must be a positive number of seconds, got {dt}")
+    if not 0 < confidence < 1:
+        raise ValueError(f"cross_correlation: confidence must be in (0, 1), got {confidence}")
+    max_lag = n // 2 if max_lag is None else int(max_lag)
+    if max_lag < 0:
+        raise ValueError(f"cross_correlation: max_lag must be >= 0, got {max_lag}")
+    max_lag = min(max_lag, n - 1)
+    ut, et = u - u.mean(), e - e.mean()
+    su, se = float(np.sqrt(np.mean(ut**2))), float(np.sqrt(np.mean(et**2)))
+    if su == 0 or se == 0:
+        raise ValueError("cross_correlation: a constant series has no correlation (zero variance)")
+    lags = np.arange(-max_lag, max_lag + 1)
+    r = np.empty(lags.size)
+    for i, tau in enumerate(lags):
+        if tau >= 0:
+            r[i] = np.dot(ut[: n - tau], et[tau:])
+        else:
+            r[i] = np.dot(ut[-tau:], et[: n + tau])
+    r /= n * su * se
+    z = statistics.NormalDist().inv_cdf(0.5 + confidence / 2)
+    return CrossCorrelation(lags_s=lags * float(dt), r=r, bound=float(z / math.sqrt(n)), n=n, dt=float(dt),
+                            confidence=float(confidence))
+
+
+def _stats(x) -> dict:
+    x = np.asarray(x, dtype=float)
+    x = x[np.isfinite(x)]
+    if x.size == 0:
+        return {"mean": None, "median": None, "std": None}
+    return {"mean": float(np.mean(x)), "median": float(np.median(x)),
+            "std": float(np.std(x, ddof=1)) if x.size > 1 else 0.0}
+
+
+def _num(x):
+    """A JSON number, or None for NaN/inf."""
+    x = float(x)
+    return x if math.isfinite(x) else None
+
+
+def model_theta(result: StudyResult) -> np.ndarray:
+    """The parameters Figs 10-24 show: the inlier median; the best start if that is not finite."""
+    theta = result.median_theta() if np.any(result.inliers) else np.full(len(result.space), np.nan)
+    if not np.all(np.isfinite(theta)):
+        costs = np.where(np.isfinite(result.final_cost), result.final_cost, np.inf)
+        theta = result.theta[int(np.argmin(costs))]
+    return np.asarray(theta)
+
+
+def median_model(result: StudyResult) -> Trajectory:
+    """The median-parameter model simulated on the data's time grid (``result.cost.predict``)."""
+    return result.cost.predict(np.asarray(model_theta(result)))
+
+
+def alpha_t_series(result: StudyResult, traj: Trajectory, theta=None) -> np.ndarray:
+    """Total angle of attack ``alpha_T`` [rad] at every sample of ``traj`` (Eqns 8-11)."""
+    theta = model_theta(result) if theta is None else np.asarray(theta)
+    cost = result.cost
+    _, _, effects = cost.space.assemble(theta, cost.fixed, cost.effects)
+    return np.asarray(_alpha_t(traj.ts, traj.states, cost.system, cost.wind, cost.atmosphere, effects))
+
+
+@eqx.filter_jit
+def _alpha_t(ts, states, system, wind, atmosphere, effects):
+    return jax.vmap(lambda t, y: flight_conditions(t, y, system, wind, atmosphere, effects).alpha_T)(ts, states)
+
+
+def effective_cd(result: StudyResult, theta, alpha_t: float) -> np.ndarray:
+    """``C_d = cd_offset + cd_scale C_d*(alpha_T)`` (Eqn 16) for each row of ``theta`` ``(..., p)``."""
+    theta = np.asarray(theta, dtype=float)
+    cd_star = float(result.cost.system.cd_table(float(alpha_t)))
+    sp = result.space
+    off = theta[..., sp.index("cd_offset")] if "cd_offset" in sp.names else _fixed(result, "cd_offset", 0.0)
+    scale = theta[..., sp.index("cd_scale")] if "cd_scale" in sp.names else _fixed(result, "cd_scale", 1.0)
+    return off + scale * cd_star
+
+
+def _fixed(result: StudyResult, name: str, default: float) -> float:
+    fixed = result.cost.fixed
+    if fixed is not None and name in fixed.names:
+        return float(fixed[name].nominal)
+    return default
+
+
+def cost_history(result: StudyResult) -> tuple[np.ndarray, np.ndarray]:
+    """Cost of every start's iterate against the iteration number.
+
+    With blocking the history holds ``H(theta_k)`` at every iteration. Without it SPSA never
+    evaluates its iterates, so the cost is evaluated here at up to 11 evenly spaced
+    iterations (one batched simulation of all starts; it compiles once).
+
+    Returns:
+        ``(iterations (m,), costs (n_starts, m))``.
+    """
+    cost = np.asarray(result.spsa.history.cost, dtype=float)
+    k = np.arange(cost.shape[1])
+    if not np.any(np.isnan(cost[:, 1:])):
+        return k, cost
+    idx = np.unique(np.linspace(0, cost.shape[1] - 1, min(cost.shape[1], 11)).round().astype(int))
+    z = np.asarray(result.spsa.history.theta)[:, idx]  # (n_starts, m, p), normalised
+    flat = z.reshape(-1, z.shape[-1])
+    vals = np.asarray(jax.jit(jax.vmap(result.cost.normalised))(flat)).reshape(z.shape[:2])
+    return k[idx], vals
+
+
+def outlier_threshold(costs, factor: float) -> float | None:
+    """The cost above which :func:`parasim_jax.estimate._study.find_outliers` flags a start."""
+    c = np.asarray(costs, dtype=float)
+    c = c[np.isfinite(c) & (c > 0)]
+    if c.size == 0:
+        return None
+    lc = np.log10(c)
+    med = np.median(lc)
+    mad = 1.4826 * np.median(np.abs(lc - med))
+    return float(10 ** (med + max(factor * mad, np.log10(2.0))))
+
+
+# --- figures ---------------------------------------------------------------------------------
+
+
+def _check(result, data=None):
+    if not isinstance(result, StudyResult):
+        raise ValueError(f"expected a StudyResult (from run_study), got {type(result).__name__}")
+    if data is not None and len(data) != int(np.asarray(result.cost.ts).shape[0]):
+        raise ValueError(f"the data has {len(data)} samples, the study's cost {np.asarray(result.cost.ts).shape[0]}: "
+                         "pass the dataset the study was run on")
+
+
+def _traj(result, traj):
+    traj = median_model(result) if traj is None else traj
+    s = int(np.asarray(traj.status))
+    return traj, ("" if s == 0 else f"  [simulation status {s}: {traj.message()}]")
+
+
+def _shown(ch, y):
+    return -np.asarray(y) if ch == "Z" else np.asarray(y)
+
+
+def plot_cost_histogram(result: StudyResult, *, noise_floor: float | None = None, bins: int = 20) -> Figure:
+    """Fig. 9: histogram of the final cost of every start; outliers in red.
+
+    Log-spaced bins when the costs span more than a decade. The outlier threshold (the rule
+    in ``result.outlier_rule``) is a dashed line; the noise floor (expected cost at the true
+    parameters) a dotted line when given. Non-finite costs are counted in the legend.
+    """
+    _check(result)
+    c = np.asarray(result.final_cost, dtype=float)
+    ok = np.isfinite(c) & (c > 0)
+    fig = Figure(figsize=(7.5, 4.8))
+    ax = fig.add_subplot()
+    thr = outlier_threshold(c, result.config.outlier_factor)
+    marks = [v for v in (thr, noise_floor) if v is not None and v > 0]
+    if ok.any():
+        lo, hi = float(c[ok].min()), float(c[ok].max())
+        lo_all, hi_all = min([lo, *marks]), max([hi, *marks])
+        log = hi_all / lo_all > 10
+        if log:
+            edges = np.geomspace(lo * 0.98, hi * 1.02, bins + 1)
+            ax.set_xscale("log")
+        else:
+            pad = 0.02 * max(hi - lo, abs(hi) * 1e-3, 1e-12)
+            edges = np.linspace(lo - pad, hi + pad, bins + 1)
+        inl, out = c[ok & ~result.outlier], c[ok & result.outlier]
+        ax.hist([inl, out], bins=edges, stacked=True, color=["C0", "C3"], edgecolor="white",
+                label=[f"inliers ({inl.size})", f"outliers ({out.size})"])
+        ax.yaxis.set_major_locator(MaxNLocator(integer=True))
+    if thr is not None:
+        ax.axvline(thr, color="C3", ls="--", lw=1.3, label=f"outlier threshold {thr:.4g}")
+    if noise_floor is not None:
+        ax.axvline(noise_floor, color="C2", ls=":", lw=2, label=f"noise floor {noise_floor:.4g}")
+    n_bad = int((~ok).sum())
+    if n_bad:
+        ax.plot([], [], " ", label=f"{n_bad} start(s) with non-finite cost (not shown)")
+    ax.set_xlabel("final cost H (Eqn 21) [-]")
+    ax.set_ylabel("number of starts [-]")
+    ax.set_title(f"Fig. 9: cost function distribution ({c.size} starts, {result.config.n_iterations} iterations)")
+    ax.grid(True, alpha=0.3)
+    ax.legend(fontsize="small")
+    fig.tight_layout()
+    return fig
+
+
+def plot_fit(result: StudyResult, data, traj: Trajectory | None = None) -> Figure:
+    """Figs 10-15: measured and simulated X, Y, altitude -Z, Xdot, Ydot, Zdot (median model)."""
+    _check(result, data)
+    traj, suffix = _traj(result, traj)
+    t = np.asarray(data.t)
+    fig = Figure(figsize=(12, 9.5))
+    axes = fig.subplots(3, 2, sharex=True)
+    for j, ch in enumerate(_FIT_CHANNELS):
+        ax = axes[j % 3, j // 3]
+        unit = OUTPUT_UNITS[ch]
+        if ch in data.channels:
+            ax.plot(t, _shown(ch, data.channels[ch]), "k.", ms=3, label="measured")
+        ax.plot(t, _shown(ch, traj[ch]), color="C0", lw=1.6, label="simulated (median model)")
+        name = "altitude -Z" if ch == "Z" else ch
+        ax.set_ylabel(f"{name} [{unit}]")
+        note = " (NED Z down, shown as altitude)" if ch == "Z" else ""
+        ax.set_title(f"Fig. {_FIG_NO[ch]}: {_CHANNEL_TITLES[ch]}{note}", fontsize="medium")
+        ax.grid(True, alpha=0.3)
+    axes[0, 0].legend(fontsize="small")
+    for ax in axes[-1]:
+        ax.set_xlabel("t [s]")
+    fig.suptitle("Figs 10-15: measured vs simulated outputs, median of the inlier estimates" + suffix)
+    fig.tight_layout()
+    return fig
+
+
+def plot_ground_track_fit(result: StudyResult, data, traj: Trajectory | None = None) -> Figure:
+    """Fig. 16: ground track, Y east on the x-axis and X north on the y-axis [m], equal scales."""
+    _check(result, data)
+    traj, suffix = _traj(result, traj)
+    fig = Figure(figsize=(7, 6.5))
+    ax = fig.add_subplot()
+    if "X" in data.channels and "Y" in data.channels:
+        ax.plot(data.channels["Y"], data.channels["X"], "k.", ms=3.5, label="measured")
+    xs, ys = np.asarray(traj["X"]), np.asarray(traj["Y"])
+    ax.plot(ys, xs, color="C0", lw=1.8, label="simulated (median model)")
+    ax.plot(ys[0], xs[0], "o", color="C2", label=f"start (t = {float(data.t[0]):.0f} s)")
+    ax.plot(ys[-1], xs[-1], "s", color="C3", label=f"end (t = {float(data.t[-1]):.0f} s)")
+    ax.set_xlabel("Y east [m]")
+    ax.set_ylabel("X north [m]")
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.grid(True, alpha=0.3)
+    ax.legend(fontsize="small", loc="best")
+    ax.set_title("Fig. 16: trajectory in the horizontal plane" + suffix)
+    fig.tight_layout()
+    return fig
+
+
+def plot_trajectory_3d_fit(result: StudyResult, data, traj: Trajectory | None = None) -> Figure:
+    """Fig. 17: 3-D trajectory, east (Y) and north (X) horizontal, altitude (-Z) up [m]."""
+    _check(result, data)
+    traj, suffix = _traj(result, traj)
+    fig = Figure(figsize=(7.5, 6.5))
+    ax = fig.add_subplot(projection="3d")
+    if all(c in data.channels for c in ("X", "Y", "Z")):
+        ax.scatter(data.channels["Y"], data.channels["X"], -np.asarray(data.channels["Z"]), color="k", s=4,
+                   label="measured", depthshade=False)
+    xs, ys, alt = np.asarray(traj["X"]), np.asarray(traj["Y"]), -np.asarray(traj["Z"])
+    ax.plot(ys, xs, alt, color="C0", lw=1.8, label="simulated (median model)")
+    floor = float(np.min(alt))
+    ax.plot(ys, xs, np.full_like(alt, floor), color="0.6", lw=1.0, ls="--",
+            label=f"simulated ground track (at {floor:.0f} m)")
+    # look across the mean drift, so the descent is seen from the side rather than end-on
+    drift = np.array([ys[-1] - ys[0], xs[-1] - xs[0]])
+    azim = np.degrees(np.arctan2(drift[1], drift[0])) - 90.0 if np.hypot(*drift) > 1e-6 else -60.0
+    ax.view_init(elev=20.0, azim=azim)
+    ax.set_proj_type("ortho")
+    ax.set_xlabel("Y east [m]")
+    ax.set_ylabel("X north [m]")
+    ax.set_zlabel("altitude -Z [m]")
+    ax.legend(fontsize="small", loc="upper left")
+    ax.set_title("Fig. 17: parachute trajectory" + suffix)
+    fig.tight_layout()
+    return fig
+
+
+def plot_errors(result: StudyResult, data, traj: Trajectory | None = None,
+                parachute_length: float = PARACHUTE_LENGTH_M) -> Figure:
+    """Figs 18-23: ``measured - simulated`` per channel; +- two parachute lengths on positions.
+
+    Errors are in the NED channels as measured (``e_Z`` is down-positive, so a positive
+    ``e_Z`` means the parachute is *lower* than the model).
+    """
+    _check(result, data)
+    traj, suffix = _traj(result, traj)
+    t = np.asarray(data.t)
+    band = 2.0 * parachute_length
+    fig = Figure(figsize=(12, 9.5))
+    axes = fig.subplots(3, 2, sharex=True)
+    for j, ch in enumerate(_FIT_CHANNELS):
+        ax = axes[j % 3, j // 3]
+        unit = OUTPUT_UNITS[ch]
+        ax.axhline(0.0, color="0.5", lw=0.8)
+        note = ""
+        if ch in data.channels:
+            err = np.asarray(data.channels[ch]) - np.asarray(traj[ch])
+            ax.plot(t, err, color="C1", lw=1.2, label="measured - simulated")
+            rms, emax = float(np.sqrt(np.mean(err**2))), float(np.max(np.abs(err)))
+            note = f"RMS {rms:.3g} {unit}, max |e| {emax:.3g} {unit}"
+            if ch in ("X", "Y", "Z"):
+                n_out = int(np.sum(np.abs(err) > band))
+                note += (f"; all |e| < {band:.0f} m" if n_out == 0 else
+                         f"; {n_out} of {err.size} samples outside +- {band:.0f} m")
+                if emax < band / 3:  # the band would flatten the error: zoom in and say so
+                    ax.set_ylim(-1.4 * emax, 1.4 * emax)
+                    note += " (band outside the view)"
+                else:
+                    lim = 1.15 * max(emax, band)
+                    ax.set_ylim(-lim, lim)
+                    ax.axhspan(-band, band, color="C2", alpha=0.12,
+                               label=f"+- 2 parachute lengths (+- {band:.0f} m)")
+                    ax.axhline(band, color="C2", lw=0.8, ls="--")
+                    ax.axhline(-band, color="C2", lw=0.8, ls="--")
+            ax.text(0.01, 0.97, note, transform=ax.transAxes, va="top", fontsize="small",
+                    bbox=dict(facecolor="white", alpha=0.7, edgecolor="none", pad=1.5))
+        down = " (down positive)" if ch in ("Z", "Zdot") else ""
+        ax.set_ylabel(f"e_{ch} [{unit}]")
+        ax.set_title(f"Fig. {_ERR_FIG_NO[ch]}: error in {ch}{down}", fontsize="medium")
+        ax.grid(True, alpha=0.3)
+        if ch in ("Z", "Xdot"):
+            ax.legend(fontsize="small", loc="lower right")
+    for ax in axes[-1]:
+        ax.set_xlabel("t [s]")
+    fig.suptitle(f"Figs 18-23: output errors of the median model (one parachute length = 98.46 ft = "
+                 f"{parachute_length:.1f} m)" + suffix)
+    fig.tight_layout()
+    return fig
+
+
+def wind_error_xcorr(result: StudyResult, data, traj: Trajectory | None = None, max_lag: int | None = None,
+                     confidence: float = 0.99) -> CrossCorrelation:
+    """Fig. 24's numbers: cross-correlation of ``data.inputs['wind_x']`` with the X-position error."""
+    _check(result, data)
+    if "wind_x" not in data.inputs or "X" not in data.channels:
+        raise ValueError("the X-wind / X-position cross-correlation needs input 'wind_x' and channel 'X' in the data")
+    traj, _ = _traj(result, traj)
+    err = np.asarray(data.channels["X"]) - np.asarray(traj["X"])
+    dt = float(np.median(np.diff(np.asarray(data.t))))
+    return cross_correlation(data.inputs["wind_x"], err, dt=dt, max_lag=max_lag, confidence=confidence)
+
+
+def plot_wind_error_xcorr(result: StudyResult, data, traj: Trajectory | None = None, max_lag: int | None = None,
+                          confidence: float = 0.99) -> Figure:
+    """Fig. 24: normalised cross-correlation of X-wind (mean removed) and X-position error.
+
+    See :func:`cross_correlation` for the normalisation and the confidence bounds.
+    """
+    xc = wind_error_xcorr(result, data, traj, max_lag=max_lag, confidence=confidence)
+    fig = Figure(figsize=(8, 4.8))
+    ax = fig.add_subplot()
+    ax.axhline(0.0, color="0.5", lw=0.8)
+    ax.vlines(xc.lags_s, 0.0, xc.r, color="C0", lw=1.2)
+    ax.plot(xc.lags_s, xc.r, ".", color="C0", ms=4, label="r(tau)")
+    ax.axhspan(-xc.bound, xc.bound, color="C2", alpha=0.15,
+               label=f"{xc.confidence * 100:g} % bounds for no correlation (+- {xc.bound:.3f})")
+    ax.set_xlabel("lag tau [s] (positive: X error follows the X-wind)")
+    ax.set_ylabel("normalised cross-correlation r [-]")
+    ax.set_ylim(-1.05, 1.05)
+    ax.set_title("Fig. 24: cross-correlation between X-wind and X-position error")
+    ax.text(0.01, 0.03,
+            "r(tau) = sum_k u~(k) e~(k+tau) / (N s_u s_e); u = wind_x, e = X_meas - X_sim, both means removed\n"
+            f"N = {xc.n}; |r| > bound at {xc.fraction_outside * 100:.0f} % of lags; peak |r| = "
+            f"{np.max(np.abs(xc.r)):.2f} at tau = {xc.peak_lag_s:g} s",
+            transform=ax.transAxes, fontsize="x-small", va="bottom")
+    ax.grid(True, alpha=0.3)
+    ax.legend(fontsize="small", loc="upper right")
+    fig.tight_layout()
+    return fig
+
+
+def plot_convergence(result: StudyResult, *, noise_floor: float | None = None, truth: Mapping | None = None) -> Figure:
+    """Cost against iteration (median and quartile band of the inliers, log scale) and
+    initial-vs-final ``cd_offset`` and ``cd_scale`` of every start (outliers marked)."""
+    _check(result)
+    k, H = cost_history(result)
+    inl = result.inliers
+    fig = Figure(figsize=(14, 4.6))
+    ax, *scatter = fig.subplots(1, 3, gridspec_kw={"width_ratios": [1.4, 1, 1]})
+    Hp = np.where(np.isfinite(H) & (H > 0), H, np.nan)
+    for i in range(Hp.shape[0]):
+        ax.plot(k, Hp[i], color="C3" if result.outlier[i] else "0.6", lw=0.6, alpha=0.7, zorder=1)
+    if inl.any() and np.any(np.isfinite(Hp[inl])):
+        q25, med, q75 = np.nanpercentile(Hp[inl], [25, 50, 75], axis=0)
+        ax.fill_between(k, q25, q75, color="C0", alpha=0.3, label="inlier quartiles", zorder=2)
+        ax.plot(k, med, color="C0", lw=2, label=f"inlier median ({int(inl.sum())} starts)", zorder=3)
+    ax.plot([], [], color="0.6", lw=0.8, label="single starts")
+    if result.outlier.any():
+        ax.plot([], [], color="C3", lw=0.8, label="outlier starts")
+    if noise_floor is not None:
+        ax.axhline(noise_floor, color="C2", ls=":", lw=2, label=f"noise floor {noise_floor:.4g}")
+    ax.set_yscale("log")
+    ax.xaxis.set_major_locator(MaxNLocator(integer=True))
+    ax.set_xlabel("iteration k [-]")
+    ax.set_ylabel("cost H [-]")
+    ax.set_title("Convergence of the SPSA starts", fontsize="medium")
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend(fontsize="small")
+    sp = result.space
+    for a, name in zip(scatter, ("cd_offset", "cd_scale")):
+        if name not in sp.names:
+            a.set_axis_off()
+            continue
+        i = sp.index(name)
+        x0, x1 = result.theta0[:, i], result.theta[:, i]
+        lo, hi = sp.lower[i], sp.upper[i]
+        a.plot([lo, hi], [lo, hi], color="0.7", lw=0.8, ls="--", label="no change")
+        a.scatter(x0[inl], x1[inl], color="C0", s=22, label="inlier starts")
+        if result.outlier.any():
+            a.scatter(x0[~inl], x1[~inl], color="C3", marker="x", s=30, label="outliers")
+        if truth is not None and name in truth.get("params", {}):
+            a.axhline(float(truth["params"][name]), color="C2", lw=1.5, label="truth")
+        pad = 0.03 * (hi - lo)  # starts at a bound stay visible
+        a.set_xlim(lo - pad, hi + pad)
+        a.set_ylim(lo - pad, hi + pad)
+        a.set_aspect("equal")
+        a.set_xlabel(f"initial {name} [-]")
+        a.set_ylabel(f"final {name} [-]")
+        a.set_title(f"{TABLE1_LABELS.get(name, name)}: initial vs final", fontsize="medium")
+        a.grid(True, alpha=0.3)
+        a.legend(fontsize="x-small", loc="best")
+    fig.tight_layout()
+    return fig
+
+
+# --- the run folder --------------------------------------------------------------------------
+
+
+def _load_truth(truth):
+    if truth is None or isinstance(truth, Mapping):
+        return truth, None
+    return read_truth(truth), str(Path(truth).resolve())
+
+
+def study_summary(result: StudyResult, data, traj: Trajectory | None = None, truth: Mapping | None = None) -> dict:
+    """The numbers of ``summary.json`` that do not depend on where files go (see :func:`write_study_run`)."""
+    traj = median_model(result) if traj is None else traj
+    sp = result.space
+    inl = result.inliers
+    theta_med = model_theta(result)
+    alpha = alpha_t_series(result, traj, theta_med)
+    alpha_typ = float(np.median(np.abs(alpha)))
+    cd0, cd1 = effective_cd(result, result.theta0, alpha_typ), effective_cd(result, result.theta, alpha_typ)
+    cd_model = float(effective_cd(result, theta_med, alpha_typ))
+    eff = {
+        "definition": "C_d,eff = cd_offset + cd_scale * C_d*(alpha_T,typ) (Eqn 16)",
+        "alpha_T_source": "median of |alpha_T| along the median-parameter model's trajectory",
+        "alpha_T_typical_rad": alpha_typ, "alpha_T_typical_deg": math.degrees(alpha_typ),
+        "cd_star_at_alpha_T": float(result.cost.system.cd_table(alpha_typ)),
+        "estimate": _stats(cd1[inl]), "initial": _stats(cd0[inl]), "initial_all_starts": _stats(cd0),
+        "median_model": cd_model,
+        "statistics_over": "inlier starts (estimate) and the same starts' initial guesses (initial)",
+    }
+    nf = None
+    if truth is not None:
+        weights = dict(zip(result.cost.channels, map(float, np.asarray(result.cost.weights))))
+        n = int(np.asarray(result.cost.ts).shape[0])
+        floor = _noise_floor(truth, weights, n)
+        ratio = np.asarray(result.final_cost)[inl] / floor
+        ratio = ratio[np.isfinite(ratio)]
+        p, k = len(sp), len(result.cost.channels)
+        nf = {
+            "value": floor, "n_samples": n, "weights": weights,
+            "definition": "E[H] at the true parameters = N sum_i P_ii sigma_i^2 (pure measurement noise)",
+            "expected_after_fit": floor * (1.0 - p / (n * k)),
+            "final_cost_ratio": (
+                {"median": float(np.median(ratio)), "q25": float(np.percentile(ratio, 25)),
+                 "q75": float(np.percentile(ratio, 75)), "min": float(ratio.min()), "max": float(ratio.max())}
+                if ratio.size else None),
+            "ratio_over": "inlier starts",
+        }
+    tr = None
+    if truth is not None:
+        tv = {**{k: float(v) for k, v in truth.get("params", {}).items()},
+              **{k: float(v) for k, v in truth.get("y0", {}).items()}}
+        known = {n: tv[n] for n in sp.names if n in tv}
+        theta_true = sp.vector(known)
+        cd_true = float(effective_cd(result, theta_true, alpha_typ))
+        cd_est = eff["estimate"]["median"]
+        params = {}
+        for i, n in enumerate(sp.names):
+            if n not in known:
+                continue
+            est = float(theta_med[i])
+            params[n] = {"truth": known[n], "median_estimate": est, "error": est - known[n],
+                         "error_percent": (est - known[n]) / abs(known[n]) * 100 if known[n] != 0 else None,
+                         "truth_in_bounds": bool(sp.lower[i] <= known[n] <= sp.upper[i])}
+        cost_true = _num(result.cost(np.asarray(theta_true)))
+        tr = {
+            "params": dict(truth.get("params", {})), "y0": dict(truth.get("y0", {})),
+            "cost_at_truth": cost_true,
+            "effective_cd": {"truth": cd_true, "estimate_median": cd_est, "median_model": cd_model,
+                             "error_percent": (cd_est - cd_true) / cd_true * 100 if cd_est is not None else None,
+                             "at_alpha_T_rad": alpha_typ},
+            "parameters": params,
+        }
+    starts = []
+    nev, nbl = np.asarray(result.spsa.n_evaluations).ravel(), np.asarray(result.spsa.n_blocked).ravel()
+    for i in range(result.theta.shape[0]):
+        starts.append({
+            "index": i, "initial_theta": sp.as_dict(result.theta0[i]), "final_theta": sp.as_dict(result.theta[i]),
+            "initial_cost": _num(result.initial_cost[i]), "final_cost": _num(result.final_cost[i]),
+            "outlier": bool(result.outlier[i]), "n_evaluations": int(nev[i]), "n_blocked": int(nbl[i]),
+            "effective_cd_initial": _num(cd0[i]), "effective_cd_final": _num(cd1[i]),
+        })
+    return {"starts": starts, "effective_cd": eff, "noise_floor": nf, "truth": tr,
+            "median_theta": sp.as_dict(theta_med)}
+
+
+def _paper_table1() -> dict:
+    out = {}
+    for n, (ini, est) in PAPER_TABLE1.items():
+        out[n] = {"label": TABLE1_LABELS[n], "initial": dict(zip(("mean", "median", "std"), ini)),
+                  "estimate": dict(zip(("mean", "median", "std"), est))}
+    return out
+
+
+def _config_dict(config) -> dict:
+    d = dataclasses.asdict(config)
+    return {k: (list(v) if isinstance(v, tuple) else v) for k, v in d.items()}
+
+
+def _fmt(x, p=4):
+    return "n/a" if x is None else f"{x:.{p}g}"
+
+
+def _write_report(path: Path, s: dict, figures: dict) -> None:
+    cfg, data = s["config"], s["data"]
+    n_starts = len(s["starts"])
+    n_out = s["n_outliers"]
+    lines = [
+        "# SPSA parameter-estimation study",
+        "",
+        f"Created {s['created_utc']} by `{s['tool']}` (parasim_jax {s['parasim_jax_version']}). "
+        "Follows the Results section of Kothandaraman & Rotea (2005): Table 1 and Figs 9-24.",
+        "",
+        "## What was run",
+        "",
+        f"- data: `{data['name']}` ({data['n_samples']} samples, t = {data['t0']:g}..{data['t1']:g} s"
+        + (f", `{data['path']}`" if data.get("path") else "") + ")",
+        f"- cost: PEM (Eqns 20-22) on channels {', '.join(cfg['channels'])}; "
+        f"{len(s['parameter_space'])} parameters estimated (Eqn 19), optimised in the normalised box [0, 1]",
+        f"- SPSA: {n_starts} starts x {cfg['n_iterations']} iterations, seed {cfg['seed']}; gains a = {cfg['a']:g}, "
+        f"c = {cfg['c']:g}, A = {cfg['A']:g}, alpha = {cfg['alpha']:g}, gamma = {cfg['gamma']:g}; "
+        f"blocking {'on' if cfg['blocking'] else 'off'}; calibration "
+        + (f"on (target step {cfg['target_step']:g})" if cfg["calibrate"] else "off")
+        + f"; averaging {cfg['averaging'] or 'none'}",
+        f"- {s['n_evaluations_total']} cost evaluations (simulations) in all",
+        f"- time: {s['wall_s']:.1f} s wall, of which about {s['compile_s']:.1f} s compiling and "
+        f"{s['run_s']:.1f} s running SPSA",
+        "",
+        "## Outliers",
+        "",
+        f"{n_out} of {n_starts} starts removed. Rule: {s['outlier_rule']}.",
+        "",
+        "## Table 1: ours beside the paper's",
+        "",
+        "Each cell is mean / median / STD over the inlier starts (the paper: its 38 of 40).",
+        "",
+    ]
+    truth = s["truth"]
+    head = ("| Parameter | Initial (ours) | Estimate (ours) | STD ratio | Initial (paper) | Estimate (paper) "
+            "| STD ratio (paper) |")
+    sep = "|---|---|---|---|---|---|---|"
+    if truth is not None:
+        head += " Truth |"
+        sep += "---|"
+    lines += [head, sep]
+
+    def cell(d):
+        return f"{_fmt(d['mean'])} / {_fmt(d['median'])} / {_fmt(d['std'])}"
+
+    ident, not_ident = [], []
+    for n, row in s["table1"].items():
+        r_ours = (row["estimate"]["std"] / row["initial"]["std"]) if row["initial"]["std"] else None
+        pap = s["paper_table1"].get(n)
+        r_pap = pap["estimate"]["std"] / pap["initial"]["std"] if pap else None
+        line = (f"| {row['label']} | {cell(row['initial'])} | {cell(row['estimate'])} | {_fmt(r_ours, 2)} | "
+                f"{cell(pap['initial']) if pap else ''} | {cell(pap['estimate']) if pap else ''} | {_fmt(r_pap, 2)} |")
+        if truth is not None:
+            line += f" {_fmt(truth['params'].get(n))} |"
+        lines.append(line)
+        if r_ours is not None:
+            (ident if r_ours < IDENTIFIED_STD_RATIO else not_ident).append(f"{row['label']} ({r_ours:.2f})")
+    lines += [
+        "",
+        "## Identifiability",
+        "",
+        f"A parameter counts as identified when the STD of its estimates is below {IDENTIFIED_STD_RATIO:g} x the "
+        "STD of the initial guesses (the paper's criterion: SPSA reduced the initial uncertainty).",
+        "",
+        f"- STD shrank: {', '.join(ident) if ident else 'none'}",
+        f"- STD did not shrink: {', '.join(not_ident) if not_ident else 'none'}",
+        "",
+        "For comparison, in the paper only the C_d offset and scale factor were identified; C_m and the "
+        "apparent-mass factors were not, which it attributes to the cost having no attitude or rate measurements.",
+        "",
+        "## Cost against the noise floor",
+        "",
+    ]
+    nf = s["noise_floor"]
+    if nf is None:
+        lines.append("No truth file, so the noise floor (the cost of the true model under the measurement noise) "
+                     "is unknown.")
+    else:
+        q = nf["final_cost_ratio"]
+        lines.append(f"Noise floor (expected cost of the true parameters, N sum P_ii sigma_i^2): **{nf['value']:.4g}** "
+                     f"(about {nf['expected_after_fit']:.4g} expected after fitting {len(s['parameter_space'])} "
+                     "parameters).")
+        if q is not None:
+            lines.append(f"Final cost / noise floor over the inliers: median **{q['median']:.3g}**, quartiles "
+                         f"{q['q25']:.3g}..{q['q75']:.3g} (range {q['min']:.3g}..{q['max']:.3g}).")
+        if truth is not None and truth.get("cost_at_truth") is not None:
+            lines.append(f"The cost at the true parameters on this data is {truth['cost_at_truth']:.4g}.")
+    eff = s["effective_cd"]
+    lines += [
+        "",
+        "## Effective drag coefficient",
+        "",
+        f"C_d offset and scale trade off against each other; their combination at the flight's typical total "
+        f"angle of attack, alpha_T = {eff['alpha_T_typical_deg']:.2f} deg ({eff['alpha_T_source']}), "
+        f"C_d*(alpha_T) = {eff['cd_star_at_alpha_T']:.4f}, is what the descent rate constrains:",
+        "",
+        f"- estimates (inliers): C_d,eff = {cell(eff['estimate'])} (mean / median / STD)",
+        f"- initial guesses (same starts): {cell(eff['initial'])}",
+    ]
+    if truth is not None:
+        ec = truth["effective_cd"]
+        lines.append(f"- truth: C_d,eff = {ec['truth']:.4f}; median estimate error "
+                     f"**{_fmt(ec['error_percent'], 3)} %**")
+    lines += ["", "## Figures", ""]
+    for stem, rel in figures.items():
+        lines += [f"### {FIGURES.get(stem, stem)}", "", f"![{stem}]({rel})", ""]
+    lines += ["Files: `summary.json` (all numbers), `table1.csv`, `starts.csv` (one row per start).", ""]
+    path.write_text("\n".join(lines))
+
+
+def write_study_run(
+    result: StudyResult,
+    data,
+    out_dir: str | os.PathLike,
+    truth: Mapping | str | os.PathLike | None = None,
+    extra: Mapping | None = None,
+    *,
+    data_path: str | os.PathLike | None = None,
+    tool: str = "parasim_jax.report.write_study_run",
+    dpi: int = 110,
+) -> Path:
+    """Write the study's run folder: ``summary.json``, ``table1.csv``, ``starts.csv``,
+    ``figures/*.png`` and ``report.md`` (existing files are overwritten).
+
+    Args:
+        result: the :class:`StudyResult` of :func:`run_study` on ``data``.
+        data: the :class:`~parasim_jax.data.FlightData` the study was run on.
+        out_dir: the folder (created if missing).
+        truth: the synthetic truth (a dict from :func:`~parasim_jax.data.read_truth`, or its
+            path), for the noise floor and the truth comparison; None for real data.
+        extra: JSON-serialisable facts stored under ``summary["extra"]`` (e.g. CLI options).
+        data_path: where ``data`` was read from (recorded in the summary).
+        tool: who wrote the folder (``summary["tool"]``).
+        dpi: resolution of the PNGs.
+
+    Returns:
+        The folder's path.
+
+    Raises:
+        ValueError: ``result`` is not a StudyResult or does not match ``data``; bad truth file.
+    """
+    from .. import __version__
+
+    _check(result, data)
+    truth, truth_path = _load_truth(truth)
+    out = Path(out_dir)
+    fig_dir = out / "figures"
+    fig_dir.mkdir(parents=True, exist_ok=True)
+    traj = median_model(result)
+    nums = study_summary(result, data, traj, truth)
+    floor = None if nums["noise_floor"] is None else nums["noise_floor"]["value"]
+
+    makers = {
+        "fig09_cost_histogram": lambda: plot_cost_histogram(result, noise_floor=floor),
+        "fig10_15_fit": lambda: plot_fit(result, data, traj),
+        "fig16_ground_track": lambda: plot_ground_track_fit(result, data, traj),
+        "fig17_trajectory_3d": lambda: plot_trajectory_3d_fit(result, data, traj),
+        "fig18_23_errors": lambda: plot_errors(result, data, traj),
+        "fig24_wind_error_xcorr": lambda: plot_wind_error_xcorr(result, data, traj),
+        "convergence": lambda: plot_convergence(result, noise_floor=floor, truth=truth),
+    }
+    figures = {}
+    for stem, make in makers.items():
+        if stem == "fig24_wind_error_xcorr" and ("wind_x" not in data.inputs or "X" not in data.channels):
+            continue
+        fig = make()
+        fig.savefig(fig_dir / f"{stem}.png", dpi=dpi)
+        figures[stem] = f"figures/{stem}.png"
+
+    sp = result.space
+    table = result.table1()
+    if nums["truth"] is not None:
+        nums["truth"]["file"] = truth_path  # None when the truth was passed as a dict
+    summary = {
+        "schema_version": SCHEMA_VERSION,
+        "tool": tool,
+        "created_utc": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+        "parasim_jax_version": __version__,
+        "data": {"name": data.name, "path": None if data_path is None else str(Path(data_path).resolve()),
+                 "n_samples": len(data), "t0": float(data.t[0]), "t1": float(data.t[-1]),
+                 "channels": list(data.channels), "inputs": list(data.inputs)},
+        "config": _config_dict(result.config),
+        "parameter_space": [{"name": p.name, "unit": p.unit, "nominal": float(p.nominal), "lower": float(p.lower),
+                             "upper": float(p.upper)} for p in sp.parameters],
+        "starts": nums["starts"],
+        "outlier_rule": result.outlier_rule,
+        "n_outliers": int(np.sum(result.outlier)),
+        "median_theta": nums["median_theta"],
+        "table1": table,
+        "paper_table1": _paper_table1(),
+        "effective_cd": nums["effective_cd"],
+        "noise_floor": nums["noise_floor"],
+        "truth": nums["truth"],
+        "n_evaluations_total": int(result.n_evaluations),
+        "wall_s": float(result.wall_s), "compile_s": float(result.compile_s), "run_s": float(result.run_s),
+        "files": {"summary": "summary.json", "table1": "table1.csv", "starts": "starts.csv", "report": "report.md",
+                  "figures": figures},
+        "extra": json.loads(json.dumps(dict(extra or {}), default=str)),
+    }
+    assert tuple(summary) == SUMMARY_KEYS
+    (out / "summary.json").write_text(json.dumps(summary, indent=2, allow_nan=False) + "\n")
+
+    with open(out / "table1.csv", "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(TABLE1_CSV_COLUMNS)
+        for n, row in table.items():
+            pap = PAPER_TABLE1.get(n, ((None,) * 3, (None,) * 3))
+            w.writerow([n, row["label"], *(row["initial"][k] for k in ("mean", "median", "std")),
+                        *(row["estimate"][k] for k in ("mean", "median", "std")), *pap[0], *pap[1]])
+
+    with open(out / "starts.csv", "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow([*STARTS_CSV_FIXED, *(f"initial_{n}" for n in sp.names), *(f"final_{n}" for n in sp.names)])
+        for st in nums["starts"]:
+            w.writerow([*(("" if st[k] is None else st[k]) for k in STARTS_CSV_FIXED),
+                        *(st["initial_theta"][n] for n in sp.names), *(st["final_theta"][n] for n in sp.names)])
+
+    _write_report(out / "report.md", summary, figures)
+    return out

@@ -1,0 +1,256 @@
+"""The study CLI (``python -m parasim_jax.run``), its run folder, and the study report's parts.
+
+JAX compiles dominate the time, so the file runs one tiny CLI study in a subprocess (started
+first, so it compiles while this process builds its own small study) and one small
+in-process study shared by the figure and writer tests.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from matplotlib.figure import Figure
+
+import parasim_jax as ps  # noqa: F401  (x64)
+from parasim_jax.data import noise_floor, read_flight_data, read_truth
+from parasim_jax.estimate._study import PAPER_TABLE1, StudyConfig, run_study
+from parasim_jax.report import _study_report as rep
+
+REPO = Path(__file__).resolve().parents[1]
+DATA = REPO / "data" / "synthetic_g12.csv"
+TRUTH = REPO / "data" / "synthetic_g12.truth.json"
+OPTIONS = ("--data", "--truth", "--output", "--starts", "--iterations", "--seed", "--a", "--c", "--A", "--alpha",
+           "--gamma", "--no-blocking", "--calibrate", "--target-step", "--averaging", "--channels", "--chunk-size",
+           "--quiet")
+TINY = ("--starts", "4", "--iterations", "6", "--chunk-size", "3", "--calibrate", "--quiet")
+
+
+def _cmd(*args):
+    return [sys.executable, "-m", "parasim_jax.run", *map(str, args)]
+
+
+def _env():
+    return dict(os.environ, MPLBACKEND="Agg")
+
+
+def _run_cli(*args, timeout=300):
+    return subprocess.run(_cmd(*args), capture_output=True, text=True, cwd=REPO, env=_env(), timeout=timeout)
+
+
+@pytest.fixture(scope="module")
+def cli_started(tmp_path_factory):
+    """The tiny CLI study, started in the background (collected by ``cli_run``)."""
+    out = tmp_path_factory.mktemp("study_cli") / "tmp"
+    proc = subprocess.Popen(_cmd(*TINY, "--output", out), stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True, cwd=REPO, env=_env())
+    yield out, proc
+    if proc.poll() is None:
+        proc.kill()
+        proc.communicate()
+
+
+@pytest.fixture(scope="module")
+def cli_run(cli_started):
+    out, proc = cli_started
+    stdout, stderr = proc.communicate(timeout=600)
+    assert proc.returncode == 0, f"CLI failed ({proc.returncode}):\nstdout:\n{stdout}\nstderr:\n{stderr}"
+    return out, stdout, stderr
+
+
+@pytest.fixture(scope="module")
+def small(cli_started):
+    """One small in-process study (3 starts x 4 iterations on the first 30 s) and its data."""
+    data = read_flight_data(DATA).subset(t_max=30)
+    result = run_study(data, StudyConfig(n_starts=3, n_iterations=4, chunk_size=2, calibrate=True), progress=False)
+    return result, data, rep.median_model(result)
+
+
+# --- cross-correlation ------------------------------------------------------------------------
+
+
+def test_cross_correlation_peaks_at_known_lag():
+    rng = np.random.default_rng(1)
+    lag, dt, n = 7, 0.5, 400
+    x = rng.standard_normal(n + lag)
+    u, e = x[lag:], x[:-lag]  # e(k) = u(k - lag): the error follows the input by `lag` samples
+    xc = rep.cross_correlation(u, e, dt=dt, max_lag=30)
+    assert xc.peak_lag_s == pytest.approx(lag * dt, abs=1e-12)
+    assert xc.r[np.argmax(np.abs(xc.r))] > 0.9
+    np.testing.assert_allclose(xc.lags_s, np.arange(-30, 31) * dt, rtol=0, atol=1e-12)
+    auto = rep.cross_correlation(u, u, dt=dt, max_lag=10)
+    np.testing.assert_allclose(auto.r[10], 1.0, rtol=0, atol=1e-12)  # lag 0 of a signal with itself
+    np.testing.assert_allclose(auto.r, auto.r[::-1], rtol=0, atol=1e-12)  # even in the lag
+
+
+def test_cross_correlation_white_noise_within_bounds():
+    rng = np.random.default_rng(2)
+    n = 2000
+    xc = rep.cross_correlation(rng.standard_normal(n) + 3.0, rng.standard_normal(n), dt=1.0, max_lag=100)
+    assert xc.bound == pytest.approx(2.58 / np.sqrt(n), rel=2e-3)
+    assert xc.fraction_outside <= 0.05  # 1 % expected at 99 %
+    assert np.max(np.abs(xc.r)) < 3 * xc.bound
+
+
+@pytest.mark.parametrize("u, e, match", [
+    (np.ones(10), np.arange(10.0), "constant"),
+    (np.arange(10.0), np.arange(9.0), "samples"),
+    (np.array([0.0, np.nan, 1.0, 2.0]), np.arange(4.0), "finite"),
+])
+def test_cross_correlation_errors(u, e, match):
+    with pytest.raises(ValueError, match=match):
+        rep.cross_correlation(u, e)
+
+
+# --- figure functions and the writer on a small study ----------------------------------------
+
+
+def _check_figure(fig, fig_no: str):
+    assert isinstance(fig, Figure)
+    titles = [fig.get_suptitle()] + [ax.get_title() for ax in fig.axes]
+    assert any(fig_no in t for t in titles), titles
+    shown = [ax for ax in fig.axes if ax.axison or ax.name == "3d"]  # Axes3D hides its 2-D frame
+    assert any(ax.get_xlabel() for ax in shown)  # shared x axes: labelled on the bottom row only
+    for ax in shown:
+        labels = [ax.get_xlabel(), ax.get_ylabel()] + ([ax.get_zlabel()] if hasattr(ax, "get_zlabel") else [])
+        for lab in labels:
+            if lab or lab is labels[1]:  # every y label must exist; every label needs a unit
+                assert "[" in lab and "]" in lab, f"axis label without unit: {lab!r} ({ax.get_title()!r})"
+
+
+def test_figure_functions(small, tmp_path):
+    result, data, traj = small
+    figs = {
+        "Fig. 9": rep.plot_cost_histogram(result, noise_floor=0.1),
+        "Figs 10-15": rep.plot_fit(result, data, traj),
+        "Fig. 16": rep.plot_ground_track_fit(result, data, traj),
+        "Fig. 17": rep.plot_trajectory_3d_fit(result, data, traj),
+        "Figs 18-23": rep.plot_errors(result, data, traj),
+        "Fig. 24": rep.plot_wind_error_xcorr(result, data, traj),
+        "Convergence": rep.plot_convergence(result, noise_floor=0.1),
+    }
+    for fig_no, fig in figs.items():
+        _check_figure(fig, fig_no)
+        fig.savefig(tmp_path / "f.png", dpi=50)
+    assert len(figs["Figs 10-15"].axes) == 6 and len(figs["Figs 18-23"].axes) == 6
+    if "matplotlib.pyplot" in sys.modules:  # nothing registered with pyplot
+        assert sys.modules["matplotlib.pyplot"].get_fignums() == []
+    xc = rep.wind_error_xcorr(result, data, traj)
+    assert np.all(np.isfinite(xc.r)) and np.all(np.abs(xc.r) <= 1 + 1e-12) and xc.n == len(data)
+    with pytest.raises(ValueError, match="samples"):
+        rep.plot_fit(result, read_flight_data(DATA), traj)  # not the data the study ran on
+
+
+def test_write_study_run_numbers(small, tmp_path):
+    result, data, _ = small
+    truth = read_truth(TRUTH)
+    out = rep.write_study_run(result, data, tmp_path / "run", truth=truth, extra={"note": "test"})
+    s = json.loads((out / "summary.json").read_text())
+    assert tuple(s) == rep.SUMMARY_KEYS and s["extra"] == {"note": "test"}
+    weights = dict(zip(result.cost.channels, np.asarray(result.cost.weights).tolist()))
+    floor = noise_floor(truth, weights, len(data))
+    assert s["noise_floor"]["value"] == pytest.approx(floor, rel=1e-12)
+    alpha = s["effective_cd"]["alpha_T_typical_rad"]
+    cd_star = float(result.cost.system.cd_table(alpha))
+    sp, inl = result.space, result.inliers
+    cd = result.theta[:, sp.index("cd_offset")] + result.theta[:, sp.index("cd_scale")] * cd_star
+    assert s["effective_cd"]["estimate"]["median"] == pytest.approx(float(np.median(cd[inl])), rel=1e-12)
+    assert s["truth"]["effective_cd"]["truth"] == pytest.approx(0.5 + 0.3 * cd_star, rel=1e-12)
+    assert 0 < alpha < np.pi / 2
+    # without truth: no noise floor, no truth comparison, same files
+    out2 = rep.write_study_run(result, data, tmp_path / "run2")
+    s2 = json.loads((out2 / "summary.json").read_text())
+    assert s2["noise_floor"] is None and s2["truth"] is None
+    assert "unknown" in (out2 / "report.md").read_text()
+
+
+# --- the CLI ------------------------------------------------------------------------------------
+
+
+def test_cli_help_lists_every_option():
+    proc = _run_cli("--help")
+    assert proc.returncode == 0, proc.stderr
+    for opt in OPTIONS:
+        assert opt in proc.stdout, opt
+    assert "synthetic_g12.csv" in proc.stdout
+
+
+@pytest.mark.parametrize("args, fragments", [
+    (("--data", "/no/such/flight.csv"), ["--data", "does not exist", "/no/such/flight.csv"]),
+    (("--channels", "X,Q"), ["--channels", "unknown channel", "Q"]),
+    (("--starts", "0"), ["--starts", ">= 1", "'0'"]),
+    (("--iterations", "many"), ["--iterations", "integer", "'many'"]),
+    (("--a", "nan"), ["--a", "finite"]),
+], ids=["missing-data", "unknown-channel", "zero-starts", "bad-int", "nan-gain"])
+def test_cli_bad_inputs_exit_2(args, fragments, tmp_path):
+    proc = _run_cli(*args, "--quiet", "--output", tmp_path / "out")
+    assert proc.returncode == 2, (proc.returncode, proc.stderr)
+    msg = proc.stderr.strip().splitlines()[-1]
+    for frag in fragments:
+        assert frag in msg, f"{frag!r} not in {msg!r}"
+    assert not (tmp_path / "out").exists()
+
+
+def test_cli_prints_where_and_summary(cli_run):
+    out, stdout, stderr = cli_run
+    lines = stdout.strip().splitlines()
+    assert lines[0] == f"wrote {out.resolve()}"
+    assert len(lines) == 6, stdout  # the folder + a 5-line summary
+    assert "4 x 6 iterations" in lines[1] and "outliers" in lines[2] and "noise floor" in lines[3]
+    assert "effective C_d" in lines[4] and "truth" in lines[4] and "compile" in lines[5]
+    assert "SPSA x4" not in stderr  # --quiet: no progress bar
+
+
+def test_cli_run_folder(cli_run):
+    out, _, _ = cli_run
+    for name in ("summary.json", "table1.csv", "starts.csv", "report.md"):
+        assert (out / name).is_file(), name
+    s = json.loads((out / "summary.json").read_text())
+    assert tuple(s) == rep.SUMMARY_KEYS and s["schema_version"] == 1 and s["tool"] == "python -m parasim_jax.run"
+    assert s["data"]["path"] == str(DATA.resolve()) and s["data"]["name"] == "synthetic_g12"
+    cfg = s["config"]
+    assert set(cfg) == set(StudyConfig.__dataclass_fields__)
+    assert (cfg["n_starts"], cfg["n_iterations"], cfg["chunk_size"], cfg["calibrate"]) == (4, 6, 3, True)
+    assert [p["name"] for p in s["parameter_space"]][:7] == list(PAPER_TABLE1)
+    assert all({"name", "unit", "nominal", "lower", "upper"} <= set(p) for p in s["parameter_space"])
+    assert len(s["starts"]) == 4
+    names = [p["name"] for p in s["parameter_space"]]
+    for i, st in enumerate(s["starts"]):
+        assert st["index"] == i
+        assert {"initial_theta", "final_theta", "initial_cost", "final_cost", "outlier", "n_evaluations",
+                "n_blocked", "effective_cd_initial", "effective_cd_final"} <= set(st)
+        assert list(st["initial_theta"]) == names and list(st["final_theta"]) == names
+        assert st["final_cost"] <= st["initial_cost"] + 1e-12  # blocking never accepts a worse step
+    assert list(s["table1"]) == list(PAPER_TABLE1) and list(s["paper_table1"]) == list(PAPER_TABLE1)
+    assert s["paper_table1"]["cd_offset"]["estimate"]["median"] == pytest.approx(0.6743, abs=0)
+    assert isinstance(s["outlier_rule"], str) and s["n_outliers"] == sum(st["outlier"] for st in s["starts"])
+    assert s["noise_floor"]["value"] > 0 and set(s["noise_floor"]["final_cost_ratio"]) >= {"median", "q25", "q75"}
+    assert s["truth"]["effective_cd"]["error_percent"] is not None
+    assert s["truth"]["file"] == str(TRUTH.resolve())  # found next to the data
+    assert s["n_evaluations_total"] == sum(st["n_evaluations"] for st in s["starts"])
+    assert s["wall_s"] > 0 and s["compile_s"] >= 0 and s["run_s"] >= 0
+    with open(out / "table1.csv", newline="") as f:
+        rows = list(csv.reader(f))
+    assert tuple(rows[0]) == rep.TABLE1_CSV_COLUMNS and [r[0] for r in rows[1:]] == list(PAPER_TABLE1)
+    with open(out / "starts.csv", newline="") as f:
+        rows = list(csv.reader(f))
+    assert len(rows) == 5 and rows[0][:len(rep.STARTS_CSV_FIXED)] == list(rep.STARTS_CSV_FIXED)
+
+
+def test_cli_figures_and_report(cli_run):
+    out, _, _ = cli_run
+    report = (out / "report.md").read_text()
+    for stem in rep.FIGURES:
+        png = out / "figures" / f"{stem}.png"
+        assert png.is_file() and png.stat().st_size > 10_000, png
+        assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+        assert f"(figures/{stem}.png)" in report
+    for text in ("Table 1", "| C_d offset |", "noise floor", "Effective drag coefficient", "Identifiability",
+                 "Outliers"):
+        assert text.lower() in report.lower(), text
