@@ -62,7 +62,8 @@ def time_scipy(cost, space, n_samples: int, seed: int = 0) -> dict:
         f(0.0, y0).block_until_ready()  # compile outside the timing (one compile per parameter point)
         ts = np.asarray(cost.ts)
         t0 = time.perf_counter()
-        sol = solve_ivp(lambda t, y: np.asarray(f(t, y)), (ts[0], ts[-1]), np.asarray(y0), method="RK45",
+        # float(t): a NumPy scalar argument takes a slow path through jit dispatch (~4 ms a call)
+        sol = solve_ivp(lambda t, y: np.asarray(f(float(t), y)), (ts[0], ts[-1]), np.asarray(y0), method="RK45",
                         rtol=cost.rtol, atol=cost.atol, t_eval=ts)
         out = ps.output_channels(jnp.asarray(sol.y.T))
         e = np.asarray(cost.y) - np.stack([np.asarray(out[c]) for c in cost.channels], 1)

@@ -156,7 +156,7 @@ def test_diffrax_agrees_with_scipy_dop853(g12):
     tr = ps.simulate(g12, y0, ts, params=params, wind=wind, rtol=1e-10, atol=1e-10)
 
     f = jax.jit(lambda t, y: ps.vector_field(t, y, g12, params, wind, ps.ISA()))
-    ref = solve_ivp(lambda t, y: np.asarray(f(t, y)), (0.0, 60.0), y0, method="DOP853", rtol=1e-10, atol=1e-10,
+    ref = solve_ivp(lambda t, y: np.asarray(f(float(t), y)), (0.0, 60.0), y0, method="DOP853", rtol=1e-10, atol=1e-10,
                     t_eval=np.asarray(ts))
     assert ref.success
     ref_out = ps.output_channels(jnp.asarray(ref.y.T))
