@@ -645,6 +645,21 @@ def _fmt(x, p=4):
     return "n/a" if x is None else f"{x:.{p}g}"
 
 
+def _gain_diagnosis(s: dict) -> list[str]:
+    """Plain words on whether SPSA's gain ``a`` suited this cost (from the blocked-step counts)."""
+    n_it = max(int(s["config"]["n_iterations"]), 1)
+    blocked = np.array([st["n_blocked"] for st in s["starts"]], dtype=float) / n_it
+    if not s["config"]["blocking"] or blocked.size == 0:
+        return []
+    line = (f"- blocked steps: {100 * blocked.mean():.0f} % of all iterations on average; "
+            f"{int((blocked >= 0.99).sum())} of {blocked.size} starts never moved")
+    if blocked.mean() > 0.5:
+        return [line, "", "**Most steps were rejected by blocking: the gain `a` is too large for this cost in "
+                "normalised units, so the starts barely move and the estimates mostly repeat the initial guesses. "
+                "Rerun with `--calibrate` (Spall's rule: `a` from the initial gradient magnitude).**"]
+    return [line]
+
+
 def _write_report(path: Path, s: dict, figures: dict) -> None:
     cfg, data = s["config"], s["data"]
     n_starts = len(s["starts"])
@@ -669,6 +684,7 @@ def _write_report(path: Path, s: dict, figures: dict) -> None:
         f"- {s['n_evaluations_total']} cost evaluations (simulations) in all",
         f"- time: {s['wall_s']:.1f} s wall, of which about {s['compile_s']:.1f} s compiling and "
         f"{s['run_s']:.1f} s running SPSA",
+        *_gain_diagnosis(s),
         "",
         "## Outliers",
         "",
