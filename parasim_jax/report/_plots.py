@@ -86,14 +86,7 @@ def plot_trajectory_3d(traj: Trajectory, *, title: str = "Trajectory") -> Figure
     # depth cues: a plumb line under the release point and under the end point
     for i in (0, -1):
         ax.plot([y_e[i]] * 2, [x_n[i]] * 2, [0.0, alt[i]], color="0.6", lw=0.8, ls=":")
-    # look from the side of the mean drift, so the descent is seen edge-on rather than end-on
-    drift = np.array([y_e[-1] - y_e[0], x_n[-1] - x_n[0]])
-    azim = np.degrees(np.arctan2(drift[1], drift[0])) - 90.0 if np.hypot(*drift) > 1e-6 else -60.0
-    ax.view_init(elev=20.0, azim=azim)
-    ax.set_proj_type("ortho")
-    ax.set_xlabel("Y east [m]")
-    ax.set_ylabel("X north [m]")
-    ax.set_zlabel("altitude -Z [m]")
+    side_view_3d(ax, y_e, x_n)
     ax.set_title(title + _status_suffix(traj))
     ax.legend(loc="upper left", fontsize="small")
     fig.tight_layout()
@@ -197,18 +190,19 @@ def plot_flight_angles(
         (fc["altitude"], "altitude [m]", "altitude above mean sea level"),
         (fc["rho"], "rho [kg/m^3]", "air density"),
     ]
-    fig = Figure(figsize=(11, 8))
-    axes = fig.subplots(3, 2, sharex=True)
-    for i, (ax, (y, ylabel, t_)) in enumerate(zip(axes.flat, panels)):
-        ax.plot(ts, y, color=f"C{i}")
-        ax.set_ylabel(ylabel)
-        ax.set_title(t_, fontsize="medium")
-        ax.grid(True, alpha=0.3)
-    for ax in axes[-1]:
-        ax.set_xlabel("t [s]")
-    fig.suptitle(title + _status_suffix(traj))
-    fig.tight_layout()
-    return fig
+    return _panel_grid(ts, panels, (3, 2), (11, 8), title + _status_suffix(traj), n_colours=6)
+
+
+def side_view_3d(ax, east, north) -> None:
+    """Label a 3-D axes (east, north, altitude) and look across the mean drift, orthographically,
+    so that the descent is seen from the side rather than end-on."""
+    drift = np.array([east[-1] - east[0], north[-1] - north[0]])
+    azim = np.degrees(np.arctan2(drift[1], drift[0])) - 90.0 if np.hypot(*drift) > 1e-6 else -60.0
+    ax.view_init(elev=20.0, azim=azim)
+    ax.set_proj_type("ortho")
+    ax.set_xlabel("Y east [m]")
+    ax.set_ylabel("X north [m]")
+    ax.set_zlabel("altitude -Z [m]")
 
 
 def plot_outputs(traj: Trajectory, *, title: str = "Measured outputs (Eqn 7)") -> Figure:
@@ -223,15 +217,20 @@ def plot_outputs(traj: Trajectory, *, title: str = "Measured outputs (Eqn 7)") -
         (out["Ydot"], "Ydot [m/s]", "velocity east"),
         (out["Zdot"], "Zdot [m/s] (down)", "descent rate (Zdot, down +)"),
     ]
-    fig = Figure(figsize=(12, 6.5))
-    axes = fig.subplots(2, 3, sharex=True)
+    return _panel_grid(ts, panels, (2, 3), (12, 6.5), title + _status_suffix(traj), n_colours=3)
+
+
+def _panel_grid(ts, panels, shape, figsize, title: str, n_colours: int) -> Figure:
+    """A grid of time-series panels ``(values, ylabel, title)`` sharing the time axis."""
+    fig = Figure(figsize=figsize)
+    axes = fig.subplots(*shape, sharex=True)
     for i, (ax, (y, ylabel, t_)) in enumerate(zip(axes.flat, panels)):
-        ax.plot(ts, y, color=f"C{i % 3}")
+        ax.plot(ts, y, color=f"C{i % n_colours}")
         ax.set_ylabel(ylabel)
         ax.set_title(t_, fontsize="medium")
         ax.grid(True, alpha=0.3)
     for ax in axes[-1]:
         ax.set_xlabel("t [s]")
-    fig.suptitle(title + _status_suffix(traj))
+    fig.suptitle(title)
     fig.tight_layout()
     return fig

@@ -33,6 +33,7 @@ from .._simulate import OUTPUT_UNITS, Trajectory
 from ..data._synthetic import noise_floor as _noise_floor, read_truth
 from ..estimate._study import PAPER_TABLE1, TABLE1_LABELS, StudyResult
 from ..model._dynamics import flight_conditions
+from ._plots import side_view_3d
 
 SCHEMA_VERSION = 1
 #: One parachute length of the paper's G-12 (98.46 ft = 30.0 m); the position errors of
@@ -382,14 +383,7 @@ def plot_trajectory_3d_fit(result: StudyResult, data, traj: Trajectory | None = 
     floor = float(np.min(alt))
     ax.plot(ys, xs, np.full_like(alt, floor), color="0.6", lw=1.0, ls="--",
             label=f"simulated ground track (at {floor:.0f} m)")
-    # look across the mean drift, so the descent is seen from the side rather than end-on
-    drift = np.array([ys[-1] - ys[0], xs[-1] - xs[0]])
-    azim = np.degrees(np.arctan2(drift[1], drift[0])) - 90.0 if np.hypot(*drift) > 1e-6 else -60.0
-    ax.view_init(elev=20.0, azim=azim)
-    ax.set_proj_type("ortho")
-    ax.set_xlabel("Y east [m]")
-    ax.set_ylabel("X north [m]")
-    ax.set_zlabel("altitude -Z [m]")
+    side_view_3d(ax, ys, xs)
     ax.legend(fontsize="small", loc="upper left")
     ax.set_title("Fig. 17: parachute trajectory" + suffix)
     fig.tight_layout()
