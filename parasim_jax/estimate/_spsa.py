@@ -37,6 +37,7 @@ References:
 from __future__ import annotations
 
 import abc
+import time
 from collections.abc import Callable
 from typing import Literal
 
@@ -531,7 +532,12 @@ def _concat(rows: list[SPSAHistory], axis: int) -> SPSAHistory:
     return jax.tree.map(lambda *xs: jnp.concatenate(xs, axis=axis), *rows)
 
 
-def _drive(spsa, cost, state, first_row, chunk_fn, chunk_size, progress, desc, axis):
+def _drive(spsa, cost, state, first_row, chunk_fn, chunk_size, progress, desc, axis, chunk_times=None):
+    """Run ``spsa.num_iterations`` in chunks from Python, with an optional tqdm bar.
+
+    ``chunk_times``, if a list, receives ``(n_iterations, seconds)`` per chunk (the first one
+    includes compilation), for callers that report compile and run time separately.
+    """
     if chunk_size < 1:
         raise ValueError(f"chunk_size must be >= 1, got {chunk_size}")
     rows = [first_row]
@@ -544,13 +550,21 @@ def _drive(spsa, cost, state, first_row, chunk_fn, chunk_size, progress, desc, a
     try:
         while remaining > 0:
             n = min(chunk_size, remaining)
+            t0 = time.perf_counter()
             state, rows_n = chunk_fn(spsa, cost, state, n)
             rows.append(rows_n)
             remaining -= n
-            if bar is not None:
+            if bar is not None or chunk_times is not None:
                 jax.block_until_ready(state.theta)
+            if chunk_times is not None:
+                chunk_times.append((n, time.perf_counter() - t0))
+            if bar is not None:
                 if spsa.blocking:  # without blocking the iterate's cost is never evaluated
-                    bar.set_postfix(cost=f"{float(jnp.min(state.cost)):.6g}", refresh=False)
+                    costs = state.cost
+                    post = {"cost": f"{float(jnp.min(costs)):.6g}"}
+                    if jnp.ndim(costs) > 0:
+                        post["median"] = f"{float(jnp.median(costs)):.5g}"
+                    bar.set_postfix(post, refresh=False)
                 bar.update(n)
     finally:
         if bar is not None:

@@ -12,7 +12,7 @@ import numpy as np
 from ..model._system import ParachuteSystem
 from ._cost import PAPER_CHANNELS, PEMCost, make_pem_cost
 from ._parameters import MODEL_PARAMETER_NAMES, ParameterSpace, paper_parameters
-from ._spsa import SPSA, GainSchedule, SPSAResult, _chunk_batch, _concat, _finalise_batch, _init_batch
+from ._spsa import SPSA, GainSchedule, SPSAResult, _chunk_batch, _drive, _finalise_batch, _init_batch
 
 TABLE1_LABELS = {
     "cd_offset": "C_d offset",
@@ -203,31 +203,11 @@ def run_study(
     states, row0 = _init_batch(spsa, objective, jnp.asarray(z0), keys, lower, upper)
     jax.block_until_ready(states.theta)
     t_init = time.perf_counter() - t0
-    rows, chunk_times = [row0], []
-    remaining = config.n_iterations
-    bar = None
-    if progress:
-        from tqdm.auto import tqdm
-
-        bar = tqdm(total=config.n_iterations, desc=f"SPSA x{config.n_starts}", unit="it")
-    try:
-        while remaining > 0:
-            n = min(config.chunk_size, remaining)
-            t0 = time.perf_counter()
-            states, hist = _chunk_batch(spsa, objective, states, n)
-            jax.block_until_ready(states.theta)
-            chunk_times.append((n, time.perf_counter() - t0))
-            rows.append(hist)
-            remaining -= n
-            if bar is not None:
-                bar.set_postfix(best=f"{float(jnp.min(states.cost)):.5g}", median=f"{float(jnp.median(states.cost)):.5g}",
-                                refresh=False)
-                bar.update(n)
-    finally:
-        if bar is not None:
-            bar.close()
+    chunk_times: list = []
+    states, history = _drive(spsa, objective, states, row0, _chunk_batch, config.chunk_size, progress,
+                             f"SPSA x{config.n_starts}", axis=1, chunk_times=chunk_times)
     t0 = time.perf_counter()
-    result = _finalise_batch(spsa, objective, states, _concat(rows, axis=1))
+    result = _finalise_batch(spsa, objective, states, history)
     jax.block_until_ready(result.theta)
     t_final = time.perf_counter() - t0
     wall = time.perf_counter() - t_start
