@@ -228,7 +228,79 @@ fig
 """),
 ]
 
-NOTEBOOKS = {"simulate_g12_drop.ipynb": SIMULATE_G12_DROP}
+CHOOSE_AN_OPTIMISER = [
+    md(r"""
+# Which optimiser fits my flight test fastest? SPSA against exact gradients
+
+The paper fits the 19 unknowns of Eqn 19 with SPSA because finite-difference gradients were too
+expensive. parasim_jax's simulator is differentiable, so a gradient (reverse mode) or a residual
+Jacobian (forward mode) costs a small, *measured* multiple of one simulation. For your data, run
+the comparison from a terminal (about 25 minutes on 2 cores for all five methods and 40 starts;
+`--methods spsa-calibrated,lm` for a quicker one):
+
+```bash
+python -m parasim_jax.compare --data my_flight.csv --output runs/my-compare
+```
+
+It writes `compare.json` (every number), `compare.md` (the table), `costs.csv` and
+`figures/compare.png`. This notebook reads the run recorded in `benchmarks/results/`
+(the bundled synthetic flight test) and shows how to read it.
+"""),
+    code(r"""
+import json
+from pathlib import Path
+import matplotlib.pyplot as plt
+import parasim_jax as ps
+from parasim_jax.report import compare_table
+
+record = json.loads(Path("../benchmarks/results/spsa_vs_autodiff.json").read_text())
+summary = record["compare"]          # what `python -m parasim_jax.compare` writes as compare.json
+print(compare_table(summary))
+"""),
+    md(r"""
+**Reading the table.** *median final cost* and its quartiles are over the starts; *success* is the
+fraction of starts within 1 % of the best cost any method found (a method that finds the optimum
+only from lucky starts has a low success rate); *evals* counts each gradient or Jacobian as the
+number of cost evaluations it takes to compute, measured at the start of the run; the wall time is
+split into compile and run; the last columns give the time until the median start reaches SPSA's
+median final cost and 1.1 x the best cost.
+"""),
+    code(r"""
+eq = summary["simulation_equivalents"]
+print(f"one gradient = {eq['grad_equivalents']:.1f} evaluations, one Jacobian = {eq['jac_equivalents']:.1f} "
+      f"(batch of {eq['batch']})")
+fig, ax = plt.subplots(figsize=(7, 4.5))
+for name, m in summary["methods"].items():
+    curve = m.get("median_curve")
+    if curve:
+        ax.plot(curve["time_s"], curve["cost"], label=m["label"])
+if summary.get("noise_floor"):
+    ax.axhline(summary["noise_floor"], color="grey", ls="--", label="noise floor")
+ax.set(xscale="log", yscale="log", xlabel="steady wall time [s]", ylabel="median best cost so far")
+ax.grid(True, which="both", alpha=0.3); ax.legend(fontsize=8)
+fig
+"""),
+    md(r"""
+**Picking.** Look at the cost against the time you wait: the method whose median curve drops first
+and lowest, with a high success rate, is the one to use. On position and velocity data the residual
+is small and nearly linear near the optimum, the case Levenberg-Marquardt is built for: it reaches
+near the noise floor in a few tens of Jacobians, while SPSA needs thousands of evaluations and,
+with the paper's gains, stalls far above it. SPSA remains the tool when the cost is not
+differentiable or a derivative is too expensive. To use a method directly:
+
+```python
+data = ps.read_flight_data("my_flight.csv")
+space = ps.paper_parameters({c: float(data.channels[c][0]) for c in ("X", "Y", "Z", "Xdot", "Ydot", "Zdot")})
+cost = ps.make_pem_cost(data, space)
+z0s = ps.estimate.initial_guesses(space, 40, jax.random.PRNGKey(0))      # (40, 19) in [0, 1]
+res = ps.fit_multistart(ps.LeastSquaresFit(), cost.normalised_residuals, z0s)
+theta = space.from_normalised(res.z)          # every start's best point, physical units
+res.cost, res.messages()                      # its cost and why it stopped
+```
+"""),
+]
+
+NOTEBOOKS = {"simulate_g12_drop.ipynb": SIMULATE_G12_DROP, "choose_an_optimiser.ipynb": CHOOSE_AN_OPTIMISER}
 
 
 def main() -> None:

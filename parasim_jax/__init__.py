@@ -98,6 +98,14 @@ from .estimate import (
     multistart as multistart,
     paper_parameters as paper_parameters,
     run_study as run_study,
+    ProjectedAdam as ProjectedAdam,
+    BoundedLBFGS as BoundedLBFGS,
+    LeastSquaresFit as LeastSquaresFit,
+    FitResult as FitResult,
+    fit as fit,
+    fit_multistart as fit_multistart,
+    CompareConfig as CompareConfig,
+    compare_methods as compare_methods,
 )
 
 __version__ = "0.1.0"

@@ -1,5 +1,6 @@
 """Parameter estimation: named parameters (Eqn 19), the PEM cost (Eqns 20-22), constrained
-SPSA with multistart, and the paper's 40-start study."""
+SPSA with multistart, the paper's 40-start study, gradient-based estimators through
+autodiff, and the SPSA-vs-autodiff comparison."""
 
 from ._cost import PEMCost as PEMCost, make_pem_cost as make_pem_cost
 from ._parameters import (
@@ -29,4 +30,24 @@ from ._study import (
     initial_guesses as initial_guesses,
     run_study as run_study,
     table1 as table1,
+)
+from ._gradient import (
+    STOP_MESSAGES as STOP_MESSAGES,
+    AbstractEstimator as AbstractEstimator,
+    BoundedLBFGS as BoundedLBFGS,
+    FitHistory as FitHistory,
+    FitResult as FitResult,
+    FitState as FitState,
+    LeastSquaresFit as LeastSquaresFit,
+    ProjectedAdam as ProjectedAdam,
+    fit as fit,
+    fit_multistart as fit_multistart,
+)
+from ._compare import (
+    METHODS as METHODS,
+    CompareConfig as CompareConfig,
+    CompareResult as CompareResult,
+    MethodRun as MethodRun,
+    compare_methods as compare_methods,
+    measure_equivalents as measure_equivalents,
 )

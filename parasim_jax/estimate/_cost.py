@@ -4,7 +4,9 @@ from __future__ import annotations
 
 from typing import Sequence
 
+import diffrax
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -46,13 +48,22 @@ class PEMCost(eqx.Module):
     rtol: float = eqx.field(static=True, default=1e-6)
     atol: float = eqx.field(static=True, default=1e-6)
     max_steps: int = eqx.field(static=True, default=8192)
+    solver: diffrax.AbstractSolver = diffrax.Tsit5()
+    stepsize_controller: diffrax.AbstractStepSizeController | None = None
+    dt0: float | None = eqx.field(static=True, default=None)
 
-    def predict(self, theta) -> Trajectory:
-        """Simulate the model at physical parameters ``theta`` on the data's time grid."""
+    def predict(self, theta, adjoint: diffrax.AbstractAdjoint | None = None) -> Trajectory:
+        """Simulate the model at physical parameters ``theta`` on the data's time grid.
+
+        ``adjoint`` is diffrax's (default ``RecursiveCheckpointAdjoint``, for reverse mode;
+        ``diffrax.ForwardMode()`` for ``jax.jvp`` / ``jax.jacfwd``).
+        """
         params, y0, effects = self.space.assemble(theta, self.fixed, self.effects)
         return simulate(
             self.system, y0, self.ts, params=params, wind=self.wind, atmosphere=self.atmosphere,
             effects=effects, rtol=self.rtol, atol=self.atol, max_steps=self.max_steps,
+            solver=self.solver, stepsize_controller=self.stepsize_controller, dt0=self.dt0,
+            adjoint=adjoint if adjoint is not None else diffrax.RecursiveCheckpointAdjoint(),
         )
 
     def residuals(self, theta) -> jnp.ndarray:
@@ -77,6 +88,41 @@ class PEMCost(eqx.Module):
         """The cost at normalised parameters ``z`` (box ``[0, 1]^p``)."""
         return self(self.space.from_normalised(z))
 
+    # -- derivatives ---------------------------------------------------------------------
+    def weighted_residuals(self, theta, adjoint: diffrax.AbstractAdjoint | None = None):
+        """``r = sqrt(P) e`` flattened to ``(n k,)``, so that ``H = r . r``; and the status.
+
+        A failed simulation gives ``r = +inf`` everywhere (``H = +inf``) with zero
+        derivatives, so least-squares solvers reject the step and nothing NaN propagates.
+        """
+        tr = self.predict(theta, adjoint)
+        yhat = jnp.stack([tr[c] for c in self.channels], axis=1)
+        e = self.y - yhat
+        ok = (tr.status == 0) & jnp.all(jnp.isfinite(e))
+        r = (jnp.where(ok, e, 0.0) * jnp.sqrt(self.weights)).ravel()
+        return jnp.where(ok, r, jnp.inf), tr.status
+
+    def normalised_residuals(self, z) -> jnp.ndarray:
+        """:meth:`weighted_residuals` at normalised ``z``, forward-mode differentiable (for
+        least-squares solvers, which build Jacobians with ``jax.linearize``)."""
+        return self.weighted_residuals(self.space.from_normalised(z), diffrax.ForwardMode())[0]
+
+    def value_and_gradient(self, theta):
+        """``(H, dH/dtheta)`` by reverse-mode autodiff through the solver (checkpointed
+        adjoint). ``H = +inf`` with a zero gradient where the simulation fails."""
+        return jax.value_and_grad(self)(jnp.asarray(theta, dtype=float))
+
+    def residual_jacobian(self, theta):
+        """``(r, dr/dtheta)``: weighted residuals ``(n k,)`` and their Jacobian ``(n k, p)``
+        by forward-mode autodiff (``diffrax.ForwardMode``, one tangent per parameter)."""
+        theta = jnp.asarray(theta, dtype=float)
+        def fn(th):
+            r = self.weighted_residuals(th, diffrax.ForwardMode())[0]
+            return r, r
+
+        J, r = jax.jacfwd(fn, has_aux=True)(theta)
+        return r, J
+
 
 def make_pem_cost(
     data,
@@ -92,6 +138,9 @@ def make_pem_cost(
     rtol: float = 1e-6,
     atol: float = 1e-6,
     max_steps: int = 8192,
+    solver: diffrax.AbstractSolver | None = None,
+    stepsize_controller: diffrax.AbstractStepSizeController | None = None,
+    dt0: float | None = None,
 ) -> PEMCost:
     """The PEM cost of a flight-test dataset, with P from the nominal prediction (Eqn 22).
 
@@ -107,6 +156,10 @@ def make_pem_cost(
         channels: measured channels used (default the paper's positions and velocities).
         channel_weights: optional extra weight per channel.
         fixed: nominal values for model factors / initial states not in ``space``.
+        rtol, atol, max_steps: the adaptive solver's tolerances and step budget.
+        solver, stepsize_controller, dt0: as :func:`simulate` (default adaptive Tsit5);
+            e.g. ``diffrax.ConstantStepSize()`` with ``dt0`` gives a cost that is a smooth
+            function of the parameters, for finite-difference checks of the derivatives.
 
     Raises:
         ValueError: a channel missing from the data or unknown, a bad weight, or a nominal
@@ -132,6 +185,7 @@ def make_pem_cost(
         y=jnp.asarray(np.stack([np.asarray(data.channels[c], dtype=float) for c in channels], axis=1)),
         weights=jnp.ones(len(channels)),
         space=space, fixed=fixed, channels=channels, rtol=rtol, atol=atol, max_steps=max_steps,
+        solver=solver if solver is not None else diffrax.Tsit5(), stepsize_controller=stepsize_controller, dt0=dt0,
     )
     tr = cost.predict(jnp.asarray(space.nominal))
     if int(tr.status) != 0:

@@ -20,3 +20,9 @@ from ._study_report import (
     plot_wind_error_xcorr as plot_wind_error_xcorr,
     write_study_run as write_study_run,
 )
+from ._compare_report import (
+    compare_summary as compare_summary,
+    compare_table as compare_table,
+    plot_compare as plot_compare,
+    write_compare_run as write_compare_run,
+)

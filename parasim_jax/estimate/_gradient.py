@@ -1,0 +1,527 @@
+"""Gradient-based estimators on the same normalised box as SPSA, through JAX autodiff.
+
+Three estimators, each an equinox Module with ``init`` / ``step`` (pure, vmappable), run
+from many starts at once by :func:`fit_multistart` in compiled chunks with a progress bar:
+
+* :class:`ProjectedAdam` -- optax Adam on ``H(z)``, each iterate projected (clipped) onto
+  the box ``[lower, upper]``; one reverse-mode gradient per iteration.
+* :class:`BoundedLBFGS` -- optax L-BFGS with its zoom line search on ``H(s(u))``, where
+  ``z = s(u) = lower + (upper - lower) (1 + sin u) / 2`` maps the real line onto the box
+  (MINUIT's transform, the documented smooth transform: no iterate or trial point can leave
+  the bounds, a bound is reached at finite ``u``, and the line search sees a smooth
+  unconstrained problem). One gradient per line-search trial.
+* :class:`LeastSquaresFit` -- an optimistix least-squares solver (default
+  ``optimistix.LevenbergMarquardt``; ``GaussNewton`` or ``Dogleg`` also work) on the
+  weighted residual vector ``r(s(u))`` with ``H = r . r``, the same transform. One
+  forward-mode Jacobian per step.
+
+Stopping (documented tolerances, never only the iteration count), per start:
+
+* ``ftol`` -- the best cost improved by less than a relative ``ftol`` over the last
+  ``patience`` iterations (Adam, L-BFGS);
+* ``gtol`` -- the projected gradient ``|P(z - g) - z|_inf`` (Adam) or ``|dH/du|_inf`` (L-BFGS)
+  is at most ``gtol``;
+* optimistix's Cauchy test for least squares (``rtol``, ``atol`` on the step and on the
+  residual change);
+* ``max_iterations``; and a start whose first cost is not finite stops at once, flagged.
+
+A simulation that fails mid-run costs ``+inf``: Adam returns to its best point and halves
+its step; the L-BFGS line search and the trust region of LM reject the trial. Gradients
+on the failing branch are zero (see :meth:`PEMCost.weighted_residuals`), so nothing NaN
+reaches the other starts of a batch.
+
+Every state carries cumulative evaluation counts (``n_cost``, ``n_grad``, ``n_jac``) so a
+comparison can convert them into measured simulation-equivalents.
+"""
+
+from __future__ import annotations
+
+import abc
+import time
+from typing import Callable, ClassVar
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+import optimistix as optx
+
+from .._parallel import batch_vmap
+from .._types import Array, ArrayLike, Bool, Float, Int
+
+STOP_RUNNING = 0
+STOP_FTOL = 1
+STOP_GTOL = 2
+STOP_SOLVER = 3
+STOP_MAX_ITERATIONS = 4
+STOP_FAILED = 5
+STOP_MESSAGES = {
+    STOP_RUNNING: "still running",
+    STOP_FTOL: "converged: relative cost improvement below ftol over `patience` iterations",
+    STOP_GTOL: "converged: (projected) gradient below gtol",
+    STOP_SOLVER: "converged: the least-squares solver's step and residual tolerances (rtol, atol)",
+    STOP_MAX_ITERATIONS: "stopped at max_iterations",
+    STOP_FAILED: "failed: the cost at the start is not finite (the simulation fails there)",
+}
+
+
+class FitState(eqx.Module):
+    """What every estimator's state has (one start; a leading axis under vmap).
+
+    Attributes:
+        z: the current iterate [normalised units]; ``best_z`` / ``best_cost``: the best
+            point evaluated so far (what the estimator returns).
+        iteration: completed iterations; ``done``: stopped; ``stop``: ``STOP_*`` code.
+        n_cost, n_grad, n_jac: cumulative cost evaluations, gradients, Jacobians.
+        inner: the optimiser's own state (optax / optimistix).
+    """
+
+    z: Float[Array, " p"]
+    best_z: Float[Array, " p"]
+    best_cost: Float[Array, ""]
+    stall: Int[Array, ""]
+    iteration: Int[Array, ""]
+    done: Bool[Array, ""]
+    stop: Int[Array, ""]
+    n_cost: Int[Array, ""]
+    n_grad: Int[Array, ""]
+    n_jac: Int[Array, ""]
+    scale: Float[Array, ""]
+    inner: object
+
+
+class FitHistory(eqx.Module):
+    """Per-iteration record: best cost so far, best point, cumulative counts, done flag."""
+
+    cost: Float[Array, " k"]
+    z: Float[Array, "k p"]
+    n_cost: Int[Array, " k"]
+    n_grad: Int[Array, " k"]
+    n_jac: Int[Array, " k"]
+    done: Bool[Array, " k"]
+
+
+class FitResult(eqx.Module):
+    """The outcome of a fit (leaves have a leading ``n_starts`` axis for a multistart).
+
+    Attributes:
+        z: the best point [normalised units]; ``cost``: its cost (``inf`` if it failed).
+        n_iterations, n_cost, n_grad, n_jac: work done.
+        stop: ``STOP_*`` code (:data:`STOP_MESSAGES`); ``failed``: the start never had a
+            finite cost.
+        history: :class:`FitHistory`, ``iterations + 1`` rows (row 0 is the start).
+        chunk_times: ``(iterations, seconds)`` of each compiled chunk (the first includes
+            compilation), for wall-time curves.
+    """
+
+    z: Array
+    cost: Array
+    n_iterations: Array
+    n_cost: Array
+    n_grad: Array
+    n_jac: Array
+    stop: Array
+    history: FitHistory
+    chunk_times: tuple = eqx.field(static=True, default=())
+
+    @property
+    def failed(self) -> Array:
+        return self.stop == STOP_FAILED
+
+    def messages(self) -> list[str] | str:
+        s = np.asarray(self.stop)
+        if s.ndim == 0:
+            return STOP_MESSAGES[int(s)]
+        return [STOP_MESSAGES[int(v)] for v in s.ravel()]
+
+
+def _box_map(lower, upper):
+    """MINUIT's transform of a box to the real line: ``z = lower + span (1 + sin u) / 2``.
+
+    Unlike a sigmoid it reaches the bounds at finite ``u`` (an optimum on a bound is not a
+    plateau at infinity), it is periodic (no drift to large ``|u|``), and every ``u`` maps
+    inside the box.
+    """
+    span = upper - lower
+
+    def to_box(u):
+        return lower + span * 0.5 * (1.0 + jnp.sin(u))
+
+    def from_box(z):
+        q = jnp.clip((z - lower) / span, 0.0, 1.0)
+        return jnp.arcsin(2.0 * q - 1.0)
+
+    return to_box, from_box
+
+
+class AbstractEstimator(eqx.Module):
+    """A gradient-based estimator: ``init(fn, z0, lower, upper)`` and ``step(fn, state, lower,
+    upper)``, both pure and vmappable. ``fn`` is the scalar cost ``H(z)`` or, for
+    :class:`LeastSquaresFit`, the residual vector ``r(z)`` with ``H = r . r``."""
+
+    max_iterations: eqx.AbstractVar[int]
+    #: Whether the batch may be split over devices with ``shard_map``. Today none may:
+    #: diffrax's checkpointed adjoint (reverse mode) and lineax's QR solve (optimistix
+    #: least squares) both reject shard_map's sharding metadata (equinox PR #1261,
+    #: diffrax #765), so the estimators run their batch with plain ``vmap`` on one device.
+    shardable: eqx.AbstractClassVar[bool]
+    #: ``"cost"`` (fn returns H) or ``"residuals"`` (fn returns r).
+    objective: eqx.AbstractClassVar[str]
+
+    @abc.abstractmethod
+    def init(self, fn: Callable, z0: Array, lower: Array, upper: Array) -> FitState: ...
+
+    @abc.abstractmethod
+    def step(self, fn: Callable, state: FitState, lower: Array, upper: Array) -> FitState: ...
+
+    def _finish(self, state: FitState, converged: Array, code: int) -> FitState:
+        """Set done/stop after an iteration (never overwriting an earlier stop)."""
+        it = state.iteration
+        stop = jnp.where(converged, code, jnp.where(it >= self.max_iterations, STOP_MAX_ITERATIONS, STOP_RUNNING))
+        done = stop != STOP_RUNNING
+        return eqx.tree_at(lambda s: (s.done, s.stop), state, (done, stop.astype(jnp.int32)))
+
+
+def _common_init(z0, cost0, inner, *, n_cost=0, n_grad=0, n_jac=0) -> FitState:
+    ok = jnp.isfinite(cost0)
+    return FitState(
+        z=z0, best_z=z0, best_cost=jnp.where(ok, cost0, jnp.inf), stall=jnp.array(0), iteration=jnp.array(0),
+        done=~ok, stop=jnp.where(ok, STOP_RUNNING, STOP_FAILED).astype(jnp.int32),
+        n_cost=jnp.array(n_cost), n_grad=jnp.array(n_grad), n_jac=jnp.array(n_jac),
+        scale=jnp.asarray(1.0, dtype=z0.dtype), inner=inner,
+    )
+
+
+def _track_best(state: FitState, z, cost, ftol) -> tuple:
+    ok = jnp.isfinite(cost)
+    better = ok & (cost < state.best_cost)
+    improved = ok & (cost < state.best_cost - ftol * jnp.abs(state.best_cost))
+    best_z = jnp.where(better, z, state.best_z)
+    best_cost = jnp.where(better, cost, state.best_cost)
+    stall = jnp.where(improved, 0, state.stall + 1)
+    return best_z, best_cost, stall
+
+
+class ProjectedAdam(AbstractEstimator):
+    """Adam (optax) with every iterate clipped onto the box [normalised units].
+
+    Attributes:
+        learning_rate: Adam's step ``[normalised units]``, decayed exponentially to
+            ``final_learning_rate`` over ``max_iterations``.
+        ftol, patience: stop when the best cost improved by less than ``ftol`` (relative)
+            over ``patience`` iterations.
+        gtol: stop when the projected gradient ``|clip(z - g) - z|_inf <= gtol``.
+    """
+
+    learning_rate: float = 0.02
+    final_learning_rate: float = 0.002
+    b1: float = 0.9
+    b2: float = 0.999
+    max_iterations: int = eqx.field(static=True, default=300)
+    ftol: float = 1e-5
+    patience: int = eqx.field(static=True, default=20)
+    gtol: float = 1e-8
+    shardable: ClassVar[bool] = False
+    objective: ClassVar[str] = "cost"
+
+    def _opt(self):
+        decay = (self.final_learning_rate / self.learning_rate) ** (1.0 / max(self.max_iterations, 1))
+        schedule = optax.exponential_decay(self.learning_rate, transition_steps=1, decay_rate=decay)
+        return optax.adam(schedule, b1=self.b1, b2=self.b2)
+
+    def init(self, fn, z0, lower, upper):
+        z0 = jnp.clip(z0, lower, upper)
+        H0, g0 = jax.value_and_grad(fn)(z0)
+        ok = jnp.isfinite(H0) & jnp.all(jnp.isfinite(g0))
+        g0 = jnp.where(ok, g0, 0.0)
+        return _common_init(z0, jnp.where(ok, H0, jnp.inf), (self._opt().init(z0), g0, g0), n_grad=1)
+
+    def step(self, fn, state, lower, upper):
+        opt_state, g, best_g = state.inner
+        z = state.z
+        updates, opt_state = self._opt().update(g, opt_state, z)
+        z_new = jnp.clip(z + state.scale * updates, lower, upper)
+        H, g_new = jax.value_and_grad(fn)(z_new)
+        ok = jnp.isfinite(H) & jnp.all(jnp.isfinite(g_new))
+        best_z, best_cost, stall = _track_best(state, z_new, jnp.where(ok, H, jnp.inf), self.ftol)
+        best_g = jnp.where(ok & (best_cost == H), g_new, best_g)
+        # a failed simulation: back to the best point with half the step
+        z_new = jnp.where(ok, z_new, state.best_z)
+        g_new = jnp.where(ok, g_new, best_g)
+        scale = jnp.where(ok, state.scale, 0.5 * state.scale)
+        pg = jnp.max(jnp.abs(jnp.clip(z_new - g_new, lower, upper) - z_new))
+        state = FitState(
+            z=z_new, best_z=best_z, best_cost=best_cost, stall=stall, iteration=state.iteration + 1,
+            done=state.done, stop=state.stop, n_cost=state.n_cost, n_grad=state.n_grad + 1, n_jac=state.n_jac,
+            scale=scale, inner=(opt_state, g_new, best_g),
+        )
+        state = self._finish(state, ok & (pg <= self.gtol), STOP_GTOL)
+        stalled = (state.stop == STOP_RUNNING) & (stall >= self.patience)
+        return eqx.tree_at(lambda s: (s.done, s.stop), state,
+                           (state.done | stalled, jnp.where(stalled, STOP_FTOL, state.stop).astype(jnp.int32)))
+
+
+class BoundedLBFGS(AbstractEstimator):
+    """optax L-BFGS (zoom line search) on ``H(lower + (upper - lower) (1 + sin u) / 2)``.
+
+    Attributes:
+        memory_size: L-BFGS history length.
+        max_linesearch_steps: trials per line search (each one gradient evaluation).
+        max_learning_rate: the longest line-search step, in units of the quasi-Newton step
+            (``None``: optax's default, unbounded).
+        ftol, patience: as :class:`ProjectedAdam`.
+        gtol: stop when ``|dH/du|_inf <= gtol``.
+    """
+
+    memory_size: int = eqx.field(static=True, default=10)
+    max_linesearch_steps: int = eqx.field(static=True, default=15)
+    max_learning_rate: float | None = None
+    max_iterations: int = eqx.field(static=True, default=100)
+    ftol: float = 1e-6
+    patience: int = eqx.field(static=True, default=5)
+    gtol: float = 1e-8
+    shardable: ClassVar[bool] = False
+    objective: ClassVar[str] = "cost"
+
+    def _opt(self):
+        return optax.lbfgs(memory_size=self.memory_size,
+                           linesearch=optax.scale_by_zoom_linesearch(
+                               self.max_linesearch_steps, max_learning_rate=self.max_learning_rate))
+
+    def init(self, fn, z0, lower, upper):
+        to_box, from_box = _box_map(lower, upper)
+        u0 = from_box(z0)
+        f = lambda u: fn(to_box(u))
+        H0, g0 = jax.value_and_grad(f)(u0)
+        inner = (u0, self._opt().init(u0), H0, g0)
+        return _common_init(to_box(u0), H0, inner, n_grad=1)
+
+    def step(self, fn, state, lower, upper):
+        to_box, _ = _box_map(lower, upper)
+        f = lambda u: fn(to_box(u))
+        u, opt_state, H, g = state.inner
+        opt = self._opt()
+        updates, new_opt_state = opt.update(g, opt_state, u, value=H, grad=g, value_fn=f)
+        u_new = optax.apply_updates(u, updates)
+        ls = optax.tree_utils.tree_get(new_opt_state, "info")
+        n_trials = ls.num_linesearch_steps
+        H_new = optax.tree_utils.tree_get(new_opt_state, "value")
+        g_new = optax.tree_utils.tree_get(new_opt_state, "grad")
+        ok = (jnp.isfinite(H_new) & jnp.all(jnp.isfinite(g_new)) & jnp.all(jnp.isfinite(u_new))
+              & (H_new < H))
+        # A line search that found no lower finite cost (a failed simulation, or a direction
+        # spoilt by a bad curvature pair) keeps the point and restarts L-BFGS from steepest
+        # descent; `patience` such iterations in a row stop the start.
+        u_new = jnp.where(ok, u_new, u)
+        H_new = jnp.where(ok, H_new, H)
+        g_new = jnp.where(ok, g_new, g)
+        fresh = opt.init(u)
+        new_opt_state = jax.tree.map(lambda a, b: jnp.where(ok, a, b), new_opt_state, fresh)
+        z_new = to_box(u_new)
+        best_z, best_cost, stall = _track_best(state, z_new, H_new, self.ftol)
+        state = FitState(
+            z=z_new, best_z=best_z, best_cost=best_cost, stall=stall, iteration=state.iteration + 1,
+            done=state.done, stop=state.stop, n_cost=state.n_cost, n_grad=state.n_grad + n_trials,
+            n_jac=state.n_jac, scale=state.scale, inner=(u_new, new_opt_state, H_new, g_new),
+        )
+        state = self._finish(state, jnp.max(jnp.abs(g_new)) <= self.gtol, STOP_GTOL)
+        stalled = (state.stop == STOP_RUNNING) & (stall >= self.patience)
+        return eqx.tree_at(lambda s: (s.done, s.stop), state,
+                           (state.done | stalled, jnp.where(stalled, STOP_FTOL, state.stop).astype(jnp.int32)))
+
+
+class LeastSquaresFit(AbstractEstimator):
+    """An optimistix least-squares solver on ``r(lower + (upper - lower) (1 + sin u) / 2)``.
+
+    Attributes:
+        solver: e.g. ``optimistix.LevenbergMarquardt(rtol, atol)`` (default
+            ``rtol = 1e-6, atol = 1e-9``: optimistix's Cauchy termination on the step in ``u``
+            and on the change of the residual), ``optimistix.GaussNewton`` or ``Dogleg``.
+        max_iterations: solver steps (accepted or rejected), each one Jacobian.
+        ftol, patience: also stop when the cost improved by less than ``ftol`` (relative)
+            over ``patience`` steps (the flat directions of an unidentifiable parameter
+            otherwise keep the step-size test from firing).
+    """
+
+    solver: optx.AbstractLeastSquaresSolver = optx.LevenbergMarquardt(rtol=1e-6, atol=1e-9)
+    max_iterations: int = eqx.field(static=True, default=40)
+    ftol: float = 1e-6
+    patience: int = eqx.field(static=True, default=5)
+    shardable: ClassVar[bool] = False  # lineax's QR rejects shard_map's vma metadata
+    objective: ClassVar[str] = "residuals"
+
+    def _fn(self, fn, lower, upper):
+        to_box, _ = _box_map(lower, upper)
+        return lambda u, args: (fn(to_box(u)), None)
+
+    def _solver_state(self, f, u, r_struct, arrays=None):
+        """optimistix's state, rebuilt inside each trace: its Jacobian operator holds a jaxpr
+        (compared by identity), so only the state's arrays are carried between compiled
+        chunks and the static part comes from a fresh ``init`` of the current trace."""
+        fresh = self.solver.init(f, u, None, {}, r_struct, None, frozenset())
+        if arrays is None:
+            return fresh
+        return eqx.combine(arrays, eqx.filter(fresh, eqx.is_array, inverse=True))
+
+    def init(self, fn, z0, lower, upper):
+        to_box, from_box = _box_map(lower, upper)
+        u0 = from_box(z0)
+        f = self._fn(fn, lower, upper)
+        r0 = f(u0, None)[0]
+        r_struct = jax.ShapeDtypeStruct(r0.shape, r0.dtype)
+        inner = (u0, eqx.filter(self._solver_state(f, u0, r_struct), eqx.is_array))
+        return _common_init(to_box(u0), jnp.sum(r0 * r0), inner, n_cost=1)
+
+    def step(self, fn, state, lower, upper):
+        to_box, _ = _box_map(lower, upper)
+        f = self._fn(fn, lower, upper)
+        u, arrays = state.inner
+        r_struct = jax.eval_shape(lambda: f(u, None)[0])
+        sstate = self._solver_state(f, u, r_struct, arrays)
+        u_new, sstate, _ = self.solver.step(f, u, None, {}, sstate, frozenset())
+        converged, _ = self.solver.terminate(f, u_new, None, {}, sstate, frozenset())
+        r = sstate.f_info.residual  # at the last accepted point (the start, after step 1)
+        H = jnp.where(jnp.all(jnp.isfinite(r)), jnp.sum(r * r), jnp.inf)
+        z_new = to_box(u_new)
+        best_z, best_cost, stall = _track_best(state, z_new, H, self.ftol)
+        state = FitState(
+            z=z_new, best_z=best_z, best_cost=best_cost, stall=stall, iteration=state.iteration + 1,
+            done=state.done, stop=state.stop, n_cost=state.n_cost, n_grad=state.n_grad,
+            n_jac=state.n_jac + 1, scale=state.scale, inner=(u_new, eqx.filter(sstate, eqx.is_array)),
+        )
+        state = self._finish(state, converged & (state.iteration > 1), STOP_SOLVER)
+        stalled = (state.stop == STOP_RUNNING) & (stall >= self.patience)
+        return eqx.tree_at(lambda s: (s.done, s.stop), state,
+                           (state.done | stalled, jnp.where(stalled, STOP_FTOL, state.stop).astype(jnp.int32)))
+
+
+# -- drivers ---------------------------------------------------------------------------------
+
+
+def _strong(tree):
+    """Drop weak types (optax's line-search info is weakly typed), so the state that enters
+    a compiled chunk has the type of the state that leaves it and nothing is traced twice."""
+    return jax.tree.map(lambda x: jax.lax.convert_element_type(x, x.dtype) if eqx.is_array(x) else x, tree)
+
+
+def _row(state: FitState) -> FitHistory:
+    return FitHistory(cost=state.best_cost, z=state.best_z, n_cost=state.n_cost, n_grad=state.n_grad,
+                      n_jac=state.n_jac, done=state.done)
+
+
+def _chunk_impl(est, fn, state, lower, upper, n):
+    def body(s, _):
+        new = _strong(est.step(fn, s, lower, upper))
+        # a stopped start stays exactly where it is (its step is computed and discarded)
+        s = jax.tree.map(lambda a, b: jnp.where(s.done, b, a), new, s)
+        return s, _row(s)
+
+    return jax.lax.scan(body, state, None, length=n)
+
+
+def _vmapper(est):
+    return batch_vmap if est.shardable else jax.vmap
+
+
+@eqx.filter_jit
+def _init_batch(est, fn, z0s, lower, upper):
+    def one(z0):
+        s = _strong(est.init(fn, z0, lower, upper))
+        return s, _row(s)
+
+    return _vmapper(est)(one)(z0s)
+
+
+@eqx.filter_jit
+def _chunk_batch(est, fn, states, lower, upper, n):
+    return _vmapper(est)(lambda s: _chunk_impl(est, fn, s, lower, upper, n))(states)
+
+
+def fit_multistart(
+    estimator: AbstractEstimator,
+    fn: Callable,
+    z0s: ArrayLike,
+    lower: ArrayLike = 0.0,
+    upper: ArrayLike = 1.0,
+    *,
+    chunk_size: int = 10,
+    progress: bool = True,
+    desc: str | None = None,
+) -> FitResult:
+    """Run ``estimator`` from every row of ``z0s`` at once, in compiled chunks.
+
+    Args:
+        estimator: :class:`ProjectedAdam`, :class:`BoundedLBFGS`, :class:`LeastSquaresFit`.
+        fn: ``H(z)`` (pure JAX scalar function, differentiable) or, for
+            :class:`LeastSquaresFit`, the residual vector ``r(z)``; e.g.
+            ``cost.normalised`` / ``cost.normalised_residuals`` of a :class:`PEMCost`.
+        z0s: starts ``(n_starts, p)`` [normalised units].
+        lower, upper: the box (scalars or ``(p,)``), default ``[0, 1]``.
+        chunk_size: iterations per compiled chunk (the progress bar moves per chunk);
+            the run ends early once every start has stopped.
+        progress: show a tqdm bar (postfix: best and median cost).
+
+    Returns:
+        :class:`FitResult` with a leading ``n_starts`` axis.
+
+    Raises:
+        ValueError: ``z0s`` not 2-D, a box of the wrong shape or empty, ``chunk_size < 1``.
+    """
+    z0s = jnp.asarray(z0s, dtype=float)
+    if z0s.ndim != 2:
+        raise ValueError(f"z0s must have shape (n_starts, p), got {z0s.shape}")
+    p = z0s.shape[1]
+    lower = jnp.broadcast_to(jnp.asarray(lower, dtype=float), (p,))
+    upper = jnp.broadcast_to(jnp.asarray(upper, dtype=float), (p,))
+    if not bool(jnp.all(upper > lower)):
+        raise ValueError("every upper bound must exceed its lower bound")
+    if chunk_size < 1:
+        raise ValueError(f"chunk_size must be >= 1, got {chunk_size}")
+    name = desc or type(estimator).__name__
+    t0 = time.perf_counter()
+    states, row0 = _init_batch(estimator, fn, z0s, lower, upper)
+    jax.block_until_ready(states.z)
+    times = [(0, time.perf_counter() - t0)]
+    rows = [jax.tree.map(lambda a: a[:, None], row0)]
+    bar = None
+    if progress:
+        from tqdm.auto import tqdm
+
+        bar = tqdm(total=estimator.max_iterations, desc=f"{name} x{z0s.shape[0]}", unit="it")
+    done_its = 0
+    try:
+        while done_its < estimator.max_iterations and not bool(jnp.all(states.done)):
+            n = min(chunk_size, estimator.max_iterations - done_its)
+            t0 = time.perf_counter()
+            states, hist = _chunk_batch(estimator, fn, states, lower, upper, n)
+            jax.block_until_ready(states.z)
+            times.append((n, time.perf_counter() - t0))
+            rows.append(hist)
+            done_its += n
+            if bar is not None:
+                c = np.asarray(states.best_cost)
+                fin = c[np.isfinite(c)]
+                bar.set_postfix({"best": f"{fin.min():.6g}" if fin.size else "inf",
+                                 "median": f"{np.median(c):.5g}",
+                                 "stopped": f"{int(np.sum(np.asarray(states.done)))}/{c.size}"}, refresh=False)
+                bar.update(n)
+    finally:
+        if bar is not None:
+            bar.close()
+    history = jax.tree.map(lambda *xs: jnp.concatenate(xs, axis=1), *rows)
+    stop = jnp.where(states.stop == STOP_RUNNING, STOP_MAX_ITERATIONS, states.stop)
+    return FitResult(
+        z=states.best_z, cost=states.best_cost, n_iterations=states.iteration, n_cost=states.n_cost,
+        n_grad=states.n_grad, n_jac=states.n_jac, stop=stop, history=history, chunk_times=tuple(times),
+    )
+
+
+def fit(estimator: AbstractEstimator, fn: Callable, z0: ArrayLike, lower: ArrayLike = 0.0,
+        upper: ArrayLike = 1.0, **kwargs) -> FitResult:
+    """One start of :func:`fit_multistart` (same arguments; leaves without the start axis)."""
+    z0 = jnp.asarray(z0, dtype=float)
+    if z0.ndim != 1:
+        raise ValueError(f"z0 must have shape (p,), got {z0.shape}")
+    res = fit_multistart(estimator, fn, z0[None], lower, upper, **kwargs)
+    return jax.tree.map(lambda a: a[0], res)
