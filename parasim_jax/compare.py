@@ -16,7 +16,7 @@ import textwrap
 from datetime import datetime, timezone
 from pathlib import Path
 
-from .run import DEFAULT_DATA, _HelpFormatter, _channels, _number, truth_path_for
+from .run import DEFAULT_DATA, _HelpFormatter, _channels, _number, load_data_and_truth
 
 METHODS = ("spsa-paper", "spsa-calibrated", "adam", "lbfgs", "lm")
 
@@ -77,28 +77,11 @@ def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     data_path = Path(args.data)
-    if not data_path.is_file():
-        parser.error(f"--data: the data file {str(data_path)!r} does not exist")
-    truth_path = args.truth
-    if truth_path is not None and not Path(truth_path).is_file():
-        parser.error(f"--truth: the truth file {str(truth_path)!r} does not exist")
-
-    from .data import read_flight_data, read_truth
     from .estimate._compare import CompareConfig, compare_methods
     from .estimate._gradient import BoundedLBFGS, LeastSquaresFit, ProjectedAdam
     from .report._compare_report import compare_table, write_compare_run
 
-    try:
-        data = read_flight_data(data_path)
-    except (ValueError, FileNotFoundError) as e:
-        parser.error(f"--data: {e}")
-    if truth_path is None and truth_path_for(data_path).is_file():
-        truth_path = truth_path_for(data_path)
-    if truth_path is not None:
-        try:
-            read_truth(truth_path)
-        except (ValueError, FileNotFoundError) as e:
-            parser.error(f"--truth: {e}")
+    data, truth_path = load_data_and_truth(parser, data_path, args.truth)
     missing = [c for c in args.channels if c not in data.channels]
     if missing:
         parser.error(f"--channels: the data has no channel(s) {', '.join(missing)}")

@@ -69,6 +69,34 @@ def _channels(text: str) -> tuple[str, ...]:
     return names
 
 
+def load_data_and_truth(parser: argparse.ArgumentParser, data_path, truth_path):
+    """Read and check ``--data`` and ``--truth`` (default: the truth file next to the data,
+    if any) before any long work; bad files exit through ``parser.error`` (status 2).
+
+    Returns:
+        ``(FlightData, truth path or None)``.
+    """
+    data_path = Path(data_path)
+    if not data_path.is_file():
+        parser.error(f"--data: the data file {str(data_path)!r} does not exist")
+    if truth_path is not None and not Path(truth_path).is_file():
+        parser.error(f"--truth: the truth file {str(truth_path)!r} does not exist")
+    from .data import read_flight_data, read_truth
+
+    try:
+        data = read_flight_data(data_path)
+    except (ValueError, FileNotFoundError) as e:
+        parser.error(f"--data: {e}")
+    if truth_path is None and truth_path_for(data_path).is_file():
+        truth_path = truth_path_for(data_path)
+    if truth_path is not None:
+        try:
+            read_truth(truth_path)  # check it now rather than after the long run
+        except (ValueError, FileNotFoundError) as e:
+            parser.error(f"--truth: {e}")
+    return data, truth_path
+
+
 class _HelpFormatter(argparse.ArgumentDefaultsHelpFormatter, argparse.RawDescriptionHelpFormatter):
     """Show defaults, except where the help text explains a computed default (None / False)."""
 
@@ -158,27 +186,10 @@ def main(argv: list[str] | None = None) -> int:
     if args.target_step is not None and not args.calibrate:
         parser.error("--target-step only acts with --calibrate (add --calibrate or drop --target-step)")
     data_path = Path(args.data)
-    if not data_path.is_file():
-        parser.error(f"--data: the data file {str(data_path)!r} does not exist")
-    truth_path = args.truth
-    if truth_path is not None and not Path(truth_path).is_file():
-        parser.error(f"--truth: the truth file {str(truth_path)!r} does not exist")
-
-    from .data import read_flight_data, read_truth
     from .estimate._study import StudyConfig, run_study
     from .report._study_report import outlier_threshold, write_study_run
 
-    try:
-        data = read_flight_data(data_path)
-    except (ValueError, FileNotFoundError) as e:
-        parser.error(f"--data: {e}")
-    if truth_path is None and truth_path_for(data_path).is_file():
-        truth_path = truth_path_for(data_path)
-    if truth_path is not None:
-        try:
-            read_truth(truth_path)  # check it now rather than after the long study
-        except (ValueError, FileNotFoundError) as e:
-            parser.error(f"--truth: {e}")
+    data, truth_path = load_data_and_truth(parser, data_path, args.truth)
     missing = [c for c in args.channels if c not in data.channels]
     if missing:
         parser.error(f"--channels: the data {data_path} has no channel(s) {', '.join(missing)} "

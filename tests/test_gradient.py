@@ -16,6 +16,8 @@ import numpy as np
 import pytest
 
 import parasim_jax as ps
+
+from ._fd import central_fd
 from parasim_jax.estimate import _gradient as G
 from parasim_jax.estimate._gradient import (
     STOP_FAILED, STOP_FTOL, STOP_GTOL, STOP_MAX_ITERATIONS, STOP_SOLVER, BoundedLBFGS, LeastSquaresFit,
@@ -53,13 +55,7 @@ def _points(space):
 
 
 def _central_fd(f, x, rel=1e-6):
-    cols = []
-    for i in range(x.size):
-        h = rel * max(1.0, abs(float(x[i])))
-        e = np.zeros_like(x)
-        e[i] = h
-        cols.append((np.asarray(f(jnp.asarray(x + e))) - np.asarray(f(jnp.asarray(x - e)))) / (2 * h))
-    return np.stack(cols, axis=-1)
+    return central_fd(f, x, rel)
 
 
 _grad = eqx.filter_jit(lambda c, th: c.value_and_gradient(th))

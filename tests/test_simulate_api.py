@@ -9,6 +9,8 @@ import pytest
 
 import parasim_jax as ps
 
+from ._fd import central_fd
+
 # Derivative checks use a fixed-step Tsit5: the discrete solution is then a smooth function of
 # the parameters, so central differences of it converge to what autodiff computes (adaptive
 # step selection would add step-sequence noise to the differences, not to the derivative).
@@ -31,13 +33,7 @@ def _outputs_fn(system, wind, adjoint=diffrax.RecursiveCheckpointAdjoint()):
 
 
 def _central_fd(f, x, rel=1e-5):
-    cols = []
-    for i in range(x.size):
-        h = rel * max(1.0, abs(float(x[i])))
-        e = np.zeros_like(x)
-        e[i] = h
-        cols.append((np.asarray(f(jnp.asarray(x + e))) - np.asarray(f(jnp.asarray(x - e)))) / (2 * h))
-    return np.stack(cols, axis=1)
+    return central_fd(f, x, rel)
 
 
 @pytest.mark.parametrize("case", list(GRAD_CASES))

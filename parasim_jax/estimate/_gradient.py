@@ -182,6 +182,13 @@ class AbstractEstimator(eqx.Module):
         done = stop != STOP_RUNNING
         return eqx.tree_at(lambda s: (s.done, s.stop), state, (done, stop.astype(jnp.int32)))
 
+    def _stop_if_stalled(self, state: FitState) -> FitState:
+        """Stop (``STOP_FTOL``) a running start whose best cost has not improved by ``ftol``
+        for ``patience`` iterations."""
+        stalled = (state.stop == STOP_RUNNING) & (state.stall >= self.patience)
+        return eqx.tree_at(lambda s: (s.done, s.stop), state,
+                           (state.done | stalled, jnp.where(stalled, STOP_FTOL, state.stop).astype(jnp.int32)))
+
 
 def _common_init(z0, cost0, inner, *, n_cost=0, n_grad=0, n_jac=0) -> FitState:
     ok = jnp.isfinite(cost0)
@@ -257,9 +264,7 @@ class ProjectedAdam(AbstractEstimator):
             scale=scale, inner=(opt_state, g_new, best_g),
         )
         state = self._finish(state, ok & (pg <= self.gtol), STOP_GTOL)
-        stalled = (state.stop == STOP_RUNNING) & (stall >= self.patience)
-        return eqx.tree_at(lambda s: (s.done, s.stop), state,
-                           (state.done | stalled, jnp.where(stalled, STOP_FTOL, state.stop).astype(jnp.int32)))
+        return self._stop_if_stalled(state)
 
 
 class BoundedLBFGS(AbstractEstimator):
@@ -326,9 +331,7 @@ class BoundedLBFGS(AbstractEstimator):
             n_jac=state.n_jac, scale=state.scale, inner=(u_new, new_opt_state, H_new, g_new),
         )
         state = self._finish(state, jnp.max(jnp.abs(g_new)) <= self.gtol, STOP_GTOL)
-        stalled = (state.stop == STOP_RUNNING) & (stall >= self.patience)
-        return eqx.tree_at(lambda s: (s.done, s.stop), state,
-                           (state.done | stalled, jnp.where(stalled, STOP_FTOL, state.stop).astype(jnp.int32)))
+        return self._stop_if_stalled(state)
 
 
 class LeastSquaresFit(AbstractEstimator):
@@ -391,9 +394,7 @@ class LeastSquaresFit(AbstractEstimator):
             n_jac=state.n_jac + 1, scale=state.scale, inner=(u_new, eqx.filter(sstate, eqx.is_array)),
         )
         state = self._finish(state, converged & (state.iteration > 1), STOP_SOLVER)
-        stalled = (state.stop == STOP_RUNNING) & (stall >= self.patience)
-        return eqx.tree_at(lambda s: (s.done, s.stop), state,
-                           (state.done | stalled, jnp.where(stalled, STOP_FTOL, state.stop).astype(jnp.int32)))
+        return self._stop_if_stalled(state)
 
 
 # -- drivers ---------------------------------------------------------------------------------
