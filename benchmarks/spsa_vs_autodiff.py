@@ -28,14 +28,13 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import RESULTS_DIR, machine_info, write_json  # noqa: E402
+from _common import RESULTS_DIR, machine_info, repeat_timing, write_json  # noqa: E402
 
 import equinox as eqx  # noqa: E402
-import jax  # noqa: E402
-import jax.numpy as jnp  # noqa: E402
 
 import parasim_jax as ps  # noqa: E402
-from parasim_jax.estimate._compare import CompareConfig, compare_methods  # noqa: E402
+from parasim_jax.estimate._compare import CompareConfig, compare_methods, measure_equivalents  # noqa: E402
+from parasim_jax.estimate._study import study_setup  # noqa: E402
 from parasim_jax.estimate._gradient import BoundedLBFGS, LeastSquaresFit, ProjectedAdam  # noqa: E402
 from parasim_jax.report._compare_report import clean_json, compare_table, write_compare_run  # noqa: E402
 
@@ -60,15 +59,10 @@ def _jac(cost, th):
 
 
 def _time(fn, *args, repeats):
-    t0 = time.perf_counter()
-    jax.block_until_ready(fn(*args))
-    compile_s = time.perf_counter() - t0
-    ts = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        jax.block_until_ready(fn(*args))
-        ts.append(time.perf_counter() - t0)
-    return float(np.median(ts)), compile_s
+    """Median steady time and compile time (first call minus the steady median) [s]."""
+    first, steady, _ = repeat_timing(fn, *args, repeats=repeats)
+    t = float(np.median(steady))
+    return t, first - t
 
 
 def derivative_ratios(cost, space, z0, repeats, n_single=8) -> dict:
@@ -91,15 +85,12 @@ def derivative_ratios(cost, space, z0, repeats, n_single=8) -> dict:
     out["single"]["grad_ratio_range"] = [min(r["grad_ratio"] for r in single), max(r["grad_ratio"] for r in single)]
     out["single"]["jac_ratio_range"] = [min(r["jac_ratio"] for r in single), max(r["jac_ratio"] for r in single)]
     out["single"]["n"] = len(single)
-    row = {}
-    for name, fn in (("eval", _eval), ("grad", _grad), ("jac", _jac)):
-        f = eqx.filter_jit(jax.vmap(fn, in_axes=(None, 0)))
-        t, c = _time(f, cost, th, repeats=repeats)
-        row[f"t_{name}_ms"] = 1e3 * t
-        row[f"compile_{name}_s"] = c
-    row["grad_ratio"] = row["t_grad_ms"] / row["t_eval_ms"]
-    row["jac_ratio"] = row["t_jac_ms"] / row["t_eval_ms"]
-    row["n"] = int(th.shape[0])
+    # the batch: the comparison's own measurement, passed on to it (measured once)
+    eq = measure_equivalents(cost, z0, repeats=repeats)
+    row = {f"t_{n}_ms": 1e3 * eq[f"t_{n}_s"] for n in ("eval", "grad", "jac")}
+    row.update({f"compile_{n}_s": eq[f"compile_{n}_s"] for n in ("eval", "grad", "jac")})
+    row["grad_ratio"], row["jac_ratio"], row["n"] = eq["grad_equivalents"], eq["jac_equivalents"], eq["batch"]
+    out["equivalents"] = eq
     out["batch"] = row
     return out
 
@@ -115,16 +106,15 @@ def main() -> None:
     if args.quick:
         cfg = CompareConfig(n_starts=4, spsa_iterations=10, adam=ProjectedAdam(max_iterations=10),
                             lbfgs=BoundedLBFGS(max_iterations=5), lm=LeastSquaresFit(max_iterations=5))
-    space = ps.paper_parameters({c: float(data.channels[c][0]) for c in ("X", "Y", "Z", "Xdot", "Ydot", "Zdot")})
-    cost = ps.make_pem_cost(data, space)
-    z0 = ps.estimate.initial_guesses(space, n_starts, jax.random.split(jax.random.PRNGKey(cfg.seed))[0])
+    space, cost, z0, _ = study_setup(data, cfg.channels, cfg.n_starts, cfg.seed)  # what compare_methods uses
 
     t0 = time.perf_counter()
     ratios = derivative_ratios(cost, space, z0, args.repeats)
-    print(json.dumps({k: v for k, v in ratios.items() if k != "single_starts"}, indent=1), flush=True)
+    print(json.dumps({k: v for k, v in ratios.items() if k not in ("single_starts", "equivalents")}, indent=1),
+          flush=True)
     t_ratios = time.perf_counter() - t0
 
-    result = compare_methods(data, cfg, progress=True)
+    result = compare_methods(data, cfg, equivalents=ratios.pop("equivalents"), progress=True)
     tmp = Path(tempfile.mkdtemp())
     s = write_compare_run(result, tmp, truth=TRUTH)
     suffix = "_quick" if args.quick else ""

@@ -16,20 +16,10 @@ import textwrap
 from datetime import datetime, timezone
 from pathlib import Path
 
-from .run import DEFAULT_DATA, _HelpFormatter, _channels, _number, load_data_and_truth
+from .estimate._compare import METHODS
+from .run import DEFAULT_DATA, _HelpFormatter, _channels, _number, comma_list, load_data_and_truth
 
-METHODS = ("spsa-paper", "spsa-calibrated", "adam", "lbfgs", "lm")
-
-
-def _methods(text: str) -> tuple[str, ...]:
-    names = tuple(m.strip() for m in text.split(",") if m.strip())
-    bad = [m for m in names if m not in METHODS]
-    if bad or not names:
-        raise argparse.ArgumentTypeError(f"unknown method(s) {', '.join(bad) or '(none given)'}; choose from "
-                                         f"{','.join(METHODS)}")
-    if len(set(names)) != len(names):
-        raise argparse.ArgumentTypeError("a method is given more than once")
-    return names
+_methods = comma_list(METHODS, "method")
 
 
 def build_parser() -> argparse.ArgumentParser:

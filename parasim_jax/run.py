@@ -56,17 +56,25 @@ def _number(kind, *, minimum=None, strict: bool = False):
     return parse
 
 
-def _channels(text: str) -> tuple[str, ...]:
-    names = tuple(c.strip() for c in text.split(",") if c.strip())
-    unknown = [c for c in names if c not in CHANNELS]
-    if unknown:
-        raise argparse.ArgumentTypeError(f"unknown channel(s) {', '.join(unknown)}; choose from {','.join(CHANNELS)}")
-    if not names:
-        raise argparse.ArgumentTypeError(f"no channels given; choose from {','.join(CHANNELS)}")
-    dup = sorted({c for c in names if names.count(c) > 1})
-    if dup:
-        raise argparse.ArgumentTypeError(f"channel(s) {', '.join(dup)} given more than once")
-    return names
+def comma_list(choices: tuple[str, ...], what: str):
+    """An argparse type: a comma-separated, non-empty list of distinct names from ``choices``."""
+
+    def parse(text: str) -> tuple[str, ...]:
+        names = tuple(c.strip() for c in text.split(",") if c.strip())
+        unknown = [c for c in names if c not in choices]
+        if unknown:
+            raise argparse.ArgumentTypeError(f"unknown {what}(s) {', '.join(unknown)}; choose from {','.join(choices)}")
+        if not names:
+            raise argparse.ArgumentTypeError(f"no {what}s given; choose from {','.join(choices)}")
+        dup = sorted({c for c in names if names.count(c) > 1})
+        if dup:
+            raise argparse.ArgumentTypeError(f"{what}(s) {', '.join(dup)} given more than once")
+        return names
+
+    return parse
+
+
+_channels = comma_list(CHANNELS, "channel")
 
 
 def load_data_and_truth(parser: argparse.ArgumentParser, data_path, truth_path):

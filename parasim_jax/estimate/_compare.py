@@ -19,19 +19,15 @@ from __future__ import annotations
 
 import dataclasses
 import time
-from typing import Mapping, Sequence
-
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from ..data._flightdata import PAPER_CHANNELS
-from ._cost import make_pem_cost
 from ._gradient import BoundedLBFGS, LeastSquaresFit, ProjectedAdam, fit_multistart
-from ._parameters import paper_parameters
-from ._spsa import SPSA, GainSchedule, _chunk_batch, _drive, _finalise_batch, _init_batch
-from ._study import initial_guesses
+from ._spsa import SPSA, _chunk_batch, _drive, _finalise_batch, _init_batch
+from ._study import StudyConfig, study_setup
 
 METHODS = ("spsa-paper", "spsa-calibrated", "adam", "lbfgs", "lm")
 METHOD_LABELS = {
@@ -81,10 +77,10 @@ class CompareConfig:
             raise ValueError("n_starts, spsa_iterations and chunk_size must be >= 1")
 
     def spsa(self, method: str) -> SPSA:
+        """The study's SPSA (paper gains), calibrated for ``"spsa-calibrated"``."""
         if method == "spsa-paper":
-            return SPSA(num_iterations=self.spsa_iterations)
-        return SPSA(gains=GainSchedule(), num_iterations=self.spsa_iterations, calibrate=True,
-                    target_step=self.spsa_target_step)
+            return StudyConfig(n_iterations=self.spsa_iterations).spsa()
+        return StudyConfig(n_iterations=self.spsa_iterations, calibrate=True, target_step=self.spsa_target_step).spsa()
 
 
 @dataclasses.dataclass
@@ -289,6 +285,7 @@ def compare_methods(
     *,
     space=None,
     system=None,
+    equivalents: dict | None = None,
     progress: bool = True,
 ) -> CompareResult:
     """Run SPSA (paper and calibrated gains), Adam, L-BFGS and LM from the same starts.
@@ -298,18 +295,15 @@ def compare_methods(
         config: :class:`CompareConfig`.
         space: estimated parameters (default :func:`paper_parameters` of the first sample).
         system: parachute (default ``G12()``).
+        equivalents: a :func:`measure_equivalents` result for this cost and these starts, if
+            already measured (default: measure it here).
         progress: tqdm bars.
 
     Returns:
         :class:`CompareResult` (``runs`` keyed by method, plus the measured equivalents).
     """
-    if space is None:
-        space = paper_parameters({c: float(data.channels[c][0]) for c in ("X", "Y", "Z", "Xdot", "Ydot", "Zdot")})
-    cost = make_pem_cost(data, space, system=system, channels=config.channels)
-    key_init, key_runs = jax.random.split(jax.random.PRNGKey(config.seed))
-    z0 = initial_guesses(space, config.n_starts, key_init)
-    keys = jax.random.split(key_runs, config.n_starts)
-    eq = measure_equivalents(cost, z0)
+    space, cost, z0, keys = study_setup(data, config.channels, config.n_starts, config.seed, space=space, system=system)
+    eq = measure_equivalents(cost, z0) if equivalents is None else equivalents
     runs = {}
     for m in config.methods:
         if m.startswith("spsa"):

@@ -380,7 +380,8 @@ class LeastSquaresFit(AbstractEstimator):
         to_box, _ = _box_map(lower, upper)
         f = self._fn(fn, lower, upper)
         u, arrays = state.inner
-        r_struct = jax.eval_shape(lambda: f(u, None)[0])
+        res = arrays.f_info.residual  # carried, so the solve is not traced again for its shape
+        r_struct = jax.ShapeDtypeStruct(res.shape, res.dtype)
         sstate = self._solver_state(f, u, r_struct, arrays)
         u_new, sstate, _ = self.solver.step(f, u, None, {}, sstate, frozenset())
         converged, _ = self.solver.terminate(f, u_new, None, {}, sstate, frozenset())

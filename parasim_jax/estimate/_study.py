@@ -168,6 +168,23 @@ def initial_guesses(space: ParameterSpace, n_starts: int, key) -> np.ndarray:
     return z
 
 
+def study_setup(data, channels, n_starts: int, seed: int, *, space=None, system=None):
+    """What every multistart run on ``data`` starts from: the parameter space (default
+    :func:`paper_parameters` of the first sample), the PEM cost, the normalised starts and
+    one PRNG key per start, all drawn from ``seed`` as in the paper's study.
+
+    Returns:
+        ``(space, cost, z0 (n_starts, p), keys (n_starts,))``.
+    """
+    if space is None:
+        space = paper_parameters({c: float(data.channels[c][0]) for c in ("X", "Y", "Z", "Xdot", "Ydot", "Zdot")})
+    cost = make_pem_cost(data, space, system=system, channels=channels)
+    key_init, key_runs = jax.random.split(jax.random.PRNGKey(seed))
+    z0 = initial_guesses(space, n_starts, key_init)
+    keys = jax.random.split(key_runs, n_starts)
+    return space, cost, z0, keys
+
+
 def run_study(
     data,
     config: StudyConfig = StudyConfig(),
@@ -189,13 +206,8 @@ def run_study(
         progress: show the progress bar.
     """
     t_start = time.perf_counter()
-    if space is None:
-        space = paper_parameters({c: float(data.channels[c][0]) for c in ("X", "Y", "Z", "Xdot", "Ydot", "Zdot")})
-    cost = make_pem_cost(data, space, system=system, channels=config.channels)
+    space, cost, z0, keys = study_setup(data, config.channels, config.n_starts, config.seed, space=space, system=system)
     spsa = config.spsa()
-    key_init, key_runs = jax.random.split(jax.random.PRNGKey(config.seed))
-    z0 = initial_guesses(space, config.n_starts, key_init)
-    keys = jax.random.split(key_runs, config.n_starts)
     lower, upper = jnp.zeros(len(space)), jnp.ones(len(space))
     objective = cost.normalised
 

@@ -14,7 +14,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from ._study_report import _alpha_t, _load_truth  # noqa: E402
+from ._study_report import _alpha_t, _load_truth, effective_cd  # noqa: E402
 
 #: Parameters the position/velocity data identify (Table 1 and the study): the effective
 #: drag and the initial position and descent rate.
@@ -38,12 +38,6 @@ def clean_json(x):
     return x
 
 
-def _effective_cd(result, theta, alpha_t):
-    sp = result.space
-    cd_star = float(result.cost.system.cd_table(float(alpha_t)))
-    return theta[..., sp.index("cd_offset")] + theta[..., sp.index("cd_scale")] * cd_star
-
-
 def compare_summary(result, truth: Mapping | str | None = None) -> dict:
     """The numbers of ``compare.json`` (stable keys).
 
@@ -57,7 +51,6 @@ def compare_summary(result, truth: Mapping | str | None = None) -> dict:
     sp = result.space
     target = result.spsa_target
     best = result.best_cost
-    alpha_typ = None
     theta_true = None
     if truth is not None:
         tv = {**{k: float(v) for k, v in truth.get("params", {}).items()},
@@ -95,11 +88,11 @@ def compare_summary(result, truth: Mapping | str | None = None) -> dict:
             "stop_reasons": {s: int(n) for s, n in zip(*np.unique(np.asarray(r.stop), return_counts=True))},
             "median_curve": {"time_s": r.time_s.tolist(), "evaluations": np.median(r.evaluations, axis=0).tolist(),
                              "cost": r.median_curve().tolist()},
-            "effective_cd_median": float(np.median(_effective_cd(result, theta[ok], alpha_typ))) if ok.any() else None,
+            "effective_cd_median": float(np.median(effective_cd(result, theta[ok], alpha_typ))) if ok.any() else None,
         }
         if theta_true is not None:
-            cd_true = float(_effective_cd(result, theta_true, alpha_typ))
-            err = {"effective_cd_rel": float(np.median(np.abs(_effective_cd(result, theta[ok], alpha_typ) / cd_true - 1)))}
+            cd_true = float(effective_cd(result, theta_true, alpha_typ))
+            err = {"effective_cd_rel": float(np.median(np.abs(effective_cd(result, theta[ok], alpha_typ) / cd_true - 1)))}
             for n in IDENTIFIABLE:
                 if n in sp.names:
                     j = sp.index(n)

@@ -207,7 +207,10 @@ def _alpha_t(ts, states, system, wind, atmosphere, effects):
 
 
 def effective_cd(result: StudyResult, theta, alpha_t: float) -> np.ndarray:
-    """``C_d = cd_offset + cd_scale C_d*(alpha_T)`` (Eqn 16) for each row of ``theta`` ``(..., p)``."""
+    """``C_d = cd_offset + cd_scale C_d*(alpha_T)`` (Eqn 16) for each row of ``theta`` ``(..., p)``.
+
+    ``result`` is anything with the estimation's ``space`` and ``cost`` (a
+    :class:`StudyResult` or a ``CompareResult``)."""
     theta = np.asarray(theta, dtype=float)
     cd_star = float(result.cost.system.cd_table(float(alpha_t)))
     sp = result.space
