@@ -300,7 +300,138 @@ res.cost, res.messages()                      # its cost and why it stopped
 """),
 ]
 
-NOTEBOOKS = {"simulate_g12_drop.ipynb": SIMULATE_G12_DROP, "choose_an_optimiser.ipynb": CHOOSE_AN_OPTIMISER}
+FIND_THE_MISSING_EFFECT = [
+    md(r"""
+# Find the missing effect: diagnose, discover, add it, watch the error fall
+
+A flight test that the parachute model does not fit. This notebook walks the whole loop on the
+bundled dataset `data/hidden_effects/wind_shear.csv`: a synthetic G-12 drop whose truth hides a
+physical effect the nominal model lacks (its truth file, kept apart, says which). We pretend not
+to know it:
+
+1. fit the nominal model and **compare** it with the measurements;
+2. see **where and how it fails** (residual statistics, whiteness, cross-correlation);
+3. check what the data can **identify** at all;
+4. let the tool **rank the candidate effects** (score tests, refits, AIC/BIC, a library-free hint);
+5. **add** the winner, refit, and watch the cost fall to the noise floor.
+
+Everything below is one call, `ps.diagnose(data, add=[...])`, unpacked; the same runs from a shell
+as `python -m parasim_jax.diagnose --data data/hidden_effects/wind_shear.csv --add wind_shear`.
+"""),
+    code(r"""
+from pathlib import Path
+import numpy as np
+import matplotlib.pyplot as plt
+import parasim_jax as ps
+from parasim_jax.report import _diagnose_report as rep
+
+data = ps.read_flight_data(Path("..") / "data" / "hidden_effects" / "wind_shear.csv")
+print(data.summary())
+"""),
+    md(r"""
+## 1-4. Fit, test, rank
+
+`diagnose` fits the nominal model (Levenberg-Marquardt from four starts), estimates the noise of
+each channel from the residuals' differences, runs every test, score-tests all eleven library
+effects at "effect off", refits the top three by score and ranks them (`refit_all_significant=False`
+keeps this notebook quick; the CLI's default also refits every other significant, distinguishable
+candidate). About a minute on two CPU cores, half of it compiling. We let it add the effect it will find; in a real session you would read the
+ranking first and then call `diagnose(..., add=[...])` (or `--add`) with your choice.
+"""),
+    code(r"""
+diag = ps.diagnose(data, add=["wind_shear"], refit_all_significant=False, progress=False)
+print(diag.verdict)
+"""),
+    md(r"""
+### Where the nominal model fails
+
+Residuals (measured − predicted) of the nominal model in red, with the ±2σ noise band; blue is the
+model with the effect added. The horizontal positions drift away by tens of metres, far outside the
+noise, and the residual autocorrelation is far outside the 99 % band of a white residual.
+"""),
+    code(r"""
+rep.plot_residuals(diag); plt.show()
+rep.plot_whiteness(diag); plt.show()
+"""),
+    code(r"""
+for c, s in diag.nominal.residuals.stats.items():
+    print(f"{c:5s} RMSE {s.rmse:8.3f}  bias {s.bias:+8.3f}  fit {s.fit_percent:6.2f} %  Theil {s.theil:.3g}  "
+          f"Ljung-Box p {s.whiteness_p:.2g}")
+rep.plot_xcorr(diag); plt.show()
+"""),
+    md(r"""
+### What the data can identify
+
+The Fisher information from the autodiff Jacobian gives Cramér–Rao and coloured-residual (HAC)
+standard errors. As the paper found, with positions and velocities only the C_m scale and the
+apparent-mass scales are not identifiable (SE ≥ 10 % of their box), and the C_d offset and scale
+are strongly correlated: the data see the drag at the flight's angle of attack, not its two parts.
+"""),
+    code(r"""
+idf = diag.identifiability
+print(idf.summary(["cd_offset", "cd_scale", "cm_scale", "a11_scale", "a33_scale", "X0", "Z0", "w0"]))
+print("strongest correlations:", idf.strongest_correlations(3))
+rep.plot_identifiability(diag); plt.show()
+"""),
+    md(r"""
+### The ranking
+
+Each candidate's score statistic (no refit), and for the refitted ones the likelihood ratio,
+AIC and BIC against the equally polished nominal model. `distinguishability` is the share of an
+effect's sensitivity the base parameters cannot mimic: an updraft or a density factor is almost
+entirely mimicked by the drag coefficient in a steady descent, so no position/velocity data can
+single them out.
+"""),
+    code(r"""
+print(f"{'effect':15s} {'score':>9s} {'dof':>3s} {'distinct':>8s} {'dAIC':>10s}  estimates")
+for k in diag.ranking:
+    r = diag.candidates[k]
+    daic = f"{r.refit.aic - diag.nominal.aic:+10.1f}" if r.refit else " " * 10
+    est = ", ".join(f"{n}={v[0]:.3g}±{v[2]:.2g}" for n, v in (r.estimates or {}).items())
+    print(f"{k:15s} {r.score:9.1f} {r.score_dof:3d} {r.distinguishability:8.2f} {daic}  {est}")
+rep.plot_ranking(diag); plt.show()
+"""),
+    md(r"""
+### A hint that does not depend on the library
+
+The equation-error force: measured acceleration minus the model's acceleration at the *measured*
+motion, regressed on candidate features by sequentially thresholded least squares. It points at a
+horizontal force that changes over the flight, and converts the mean force into an equivalent wind
+error.
+"""),
+    code(r"""
+print("\n".join(diag.hint.sentences()))
+print("equivalent wind error (north, east) [m/s]:", np.round(diag.hint.equivalent_wind, 2))
+rep.plot_hint(diag); plt.show()
+"""),
+    md(r"""
+## 5. Add the effect and watch the error fall
+
+The cost ladder: the nominal model, then with the wind shear. The residuals become white and the
+cost falls to the noise floor, the expected cost of the true model under the measurement noise.
+Finally the truth file, opened only now.
+"""),
+    code(r"""
+rep.plot_ladder(diag); plt.show()
+truth = ps.read_truth(Path("..") / "data" / "hidden_effects" / "wind_shear.truth.json")
+check = rep.truth_check(diag, truth)
+print("hidden:", truth["hidden_effect"])
+print(f"nominal cost / noise floor: {check['nominal_cost_over_floor']:.2f}")
+print(f"with wind_shear:            {check['wind_shear_cost_over_floor']:.3f}")
+for n, e in check["estimates"].items():
+    print(f"{n}: {e['estimate']:.4f} (truth {e['truth']:.4f}, {e['error_in_se']:+.1f} SE)")
+assert check["found_hidden"] and diag.ladder[-1].residuals.passes
+"""),
+    md(r"""
+**Your own effect.** Anything the library lacks is a small `ps.AbstractEffect` subclass with its
+parameters as fields and a `parameters` table of units and bounds; pass it in the candidates,
+`ps.diagnose(data, {"mine": Mine(), **ps.effect_library()})`, and the loop is the same. The README
+has a worked example (a canopy that disreefs mid-flight).
+"""),
+]
+
+NOTEBOOKS = {"simulate_g12_drop.ipynb": SIMULATE_G12_DROP, "choose_an_optimiser.ipynb": CHOOSE_AN_OPTIMISER,
+             "find_the_missing_effect.ipynb": FIND_THE_MISSING_EFFECT}
 
 
 def main() -> None:

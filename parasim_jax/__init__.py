@@ -54,6 +54,21 @@ from .model._dynamics import (
     vector_field as vector_field,
 )
 from .model._effects import AbstractEffect as AbstractEffect
+from .model._library import (
+    EFFECT_LIBRARY as EFFECT_LIBRARY,
+    AntennaOffset as AntennaOffset,
+    Breathing as Breathing,
+    DensityFactor as DensityFactor,
+    Glide as Glide,
+    MeasurementLag as MeasurementLag,
+    ReynoldsDrag as ReynoldsDrag,
+    Updraft as Updraft,
+    WindBias as WindBias,
+    WindScale as WindScale,
+    WindShear as WindShear,
+    YawTorque as YawTorque,
+    effect_library as effect_library,
+)
 from .model._system import (
     G12 as G12,
     ModelParams as ModelParams,
@@ -78,6 +93,7 @@ from .data import (
     read_flight_data as read_flight_data,
     read_truth as read_truth,
     true_params as true_params,
+    true_effects as true_effects,
     true_y0 as true_y0,
     write_flight_data as write_flight_data,
     write_truth as write_truth,
@@ -88,6 +104,7 @@ from .estimate import (
     GainSchedule as GainSchedule,
     Parameter as Parameter,
     ParameterSpace as ParameterSpace,
+    effect_parameters as effect_parameters,
     PEMCost as PEMCost,
     SPSAResult as SPSAResult,
     StudyConfig as StudyConfig,
@@ -106,6 +123,13 @@ from .estimate import (
     fit_multistart as fit_multistart,
     CompareConfig as CompareConfig,
     compare_methods as compare_methods,
+)
+
+from .diagnose import (
+    CandidateModels as CandidateModels,
+    Diagnosis as Diagnosis,
+    analyse_residuals as analyse_residuals,
+    diagnose as diagnose,
 )
 
 __version__ = "0.1.0"

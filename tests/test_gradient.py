@@ -199,7 +199,7 @@ def test_no_retrace_between_chunks():
         return _quad(z)
 
     est = ESTIMATORS["lbfgs"][0]
-    lo, hi = jnp.zeros(4), jnp.ones(4)
+    lo, hi = jnp.zeros((1, 4)), jnp.ones((1, 4))  # one box per start
     states, _ = G._init_batch(est, fn, jnp.full((1, 4), 0.5), lo, hi)
     states, _ = G._chunk_batch(est, fn, states, lo, hi, 2)
     n = len(traced)

@@ -24,6 +24,7 @@ from ._synthetic import (
     synthetic_wind as synthetic_wind,
     true_params as true_params,
     true_wind as true_wind,
+    true_effects as true_effects,
     true_y0 as true_y0,
     write_truth as write_truth,
 )

@@ -300,6 +300,7 @@ def make_synthetic_flight(
     *,
     channels: Sequence[str] = PAPER_CHANNELS,
     atmosphere: AbstractAtmosphere | None = None,
+    effects: Mapping | None = None,
     name: str | None = None,
 ) -> tuple[FlightData, dict]:
     """Simulate a "true" drop, sample it like a GPS receiver and add noise.
@@ -320,6 +321,11 @@ def make_synthetic_flight(
         system: the parachute (default :func:`parasim_jax.G12`).
         channels: measured channels (default ``X, Y, Z, Xdot, Ydot, Zdot``, as in the paper).
         atmosphere: default ``ISA()`` (datum at sea level).
+        effects: ``{label: AbstractEffect}`` hidden in the truth (e.g. a wind bias). The
+            recorded wind inputs are the wind *before* the effects change it, as an
+            instrument would record it; the truth file lists each effect's class and fields
+            (``truth["effects"]``), and its parameters by name (``"label.field"``) in
+            ``truth["effect_params"]``.
         name: dataset name for the metadata.
 
     Returns:
@@ -362,8 +368,10 @@ def make_synthetic_flight(
         y0 = np.array([float(y0[k]) for k in INITIAL_STATE_NAMES])
     y0 = np.asarray(y0, dtype=float)
 
+    effects = dict(effects or {})
     opts = {k: v for k, v in TRUTH_SOLVER.items() if k != "solver"}
-    traj = simulate(system, y0, ts, params=true_params, wind=wind, atmosphere=atmosphere, **opts)
+    traj = simulate(system, y0, ts, params=true_params, wind=wind, atmosphere=atmosphere,
+                    effects=tuple(effects.values()), **opts)
     if not bool(traj.success):
         raise RuntimeError(f"make_synthetic_flight: the truth simulation failed: {traj.message()}")
     clean = {c: np.asarray(traj.outputs[c]) for c in OUTPUT_NAMES}
@@ -434,6 +442,9 @@ def make_synthetic_flight(
         "system": system_label,
         "atmosphere": {"model": type(atmosphere).__name__, "datum_altitude_m": float(atmosphere.datum_altitude)},
         "solver": dict(TRUTH_SOLVER),
+        "effects": {label: _effect_entry(e) for label, e in effects.items()},
+        "effect_params": {f"{label}.{f}": float(np.asarray(getattr(e, f)))
+                          for label, e in effects.items() for f in type(e).parameters},
         "sampling": {"t0": 0.0, "duration": float(ts[-1]), "rate_hz": float(rate_hz), "n_samples": n,
                      "channels": list(channels)},
         "noise_floor": {
@@ -444,6 +455,15 @@ def make_synthetic_flight(
         },
     }
     return data, truth
+
+
+def _effect_entry(effect) -> dict:
+    fields = {}
+    for k, v in vars(effect).items():
+        a = np.asarray(v)
+        if a.dtype.kind in "fiub":
+            fields[k] = a.tolist()
+    return {"class": type(effect).__name__, "module": type(effect).__module__, "fields": fields}
 
 
 # --- truth files -----------------------------------------------------------------------------
@@ -509,3 +529,22 @@ def true_wind(truth: Mapping) -> TimeTableWind:
         raise ValueError(f"the truth's wind ({w.get('kind')!r}) was not serialised; use the dataset's recorded inputs")
     cols = [w["wind_x"], w["wind_y"], w.get("wind_z", [0.0] * len(w["t"]))]
     return TimeTableWind.from_table(np.asarray(w["t"], float), np.stack([np.asarray(c, float) for c in cols], axis=1))
+
+
+def true_effects(truth: Mapping) -> dict:
+    """The hidden effects of a truth dict as library effects, ``{label: AbstractEffect}``.
+
+    Raises:
+        ValueError: an effect whose class is not in :data:`parasim_jax.EFFECT_LIBRARY`
+            (a user-written one: rebuild it from ``truth["effects"]`` yourself).
+    """
+    from ..model._library import EFFECT_LIBRARY
+
+    by_class = {c.__name__: c for c in EFFECT_LIBRARY.values()}
+    out = {}
+    for label, entry in truth.get("effects", {}).items():
+        cls = by_class.get(entry["class"])
+        if cls is None:
+            raise ValueError(f"hidden effect {label!r} is a {entry['class']}, which is not in the effect library")
+        out[label] = cls(**{k: v for k, v in entry["fields"].items()})
+    return out

@@ -8,6 +8,7 @@ from ._parameters import (
     MODEL_PARAMETER_NAMES as MODEL_PARAMETER_NAMES,
     PAPER_BOUNDS as PAPER_BOUNDS,
     Parameter as Parameter,
+    effect_parameters as effect_parameters,
     ParameterSpace as ParameterSpace,
     paper_parameters as paper_parameters,
 )

@@ -142,14 +142,16 @@ def _box_map(lower, upper):
     Unlike a sigmoid it reaches the bounds at finite ``u`` (an optimum on a bound is not a
     plateau at infinity), it is periodic (no drift to large ``|u|``), and every ``u`` maps
     inside the box.
+    A parameter with ``lower == upper`` is frozen there (zero derivative in ``u``).
     """
     span = upper - lower
+    free = span > 0
 
     def to_box(u):
         return lower + span * 0.5 * (1.0 + jnp.sin(u))
 
     def from_box(z):
-        q = jnp.clip((z - lower) / span, 0.0, 1.0)
+        q = jnp.where(free, jnp.clip((z - lower) / jnp.where(free, span, 1.0), 0.0, 1.0), 0.0)
         return jnp.arcsin(2.0 * q - 1.0)
 
     return to_box, from_box
@@ -427,17 +429,22 @@ def _vmapper(est):
 
 
 @eqx.filter_jit
-def _init_batch(est, fn, z0s, lower, upper):
-    def one(z0):
-        s = _strong(est.init(fn, z0, lower, upper))
+def _init_batch(est, fn, z0s, lower, upper, fn_axes=None):
+    def one(f, z0, lo, hi):
+        s = _strong(est.init(f, z0, lo, hi))
         return s, _row(s)
 
-    return _vmapper(est)(one)(z0s)
+    if fn_axes is None:
+        return _vmapper(est)(lambda z0, lo, hi: one(fn, z0, lo, hi))(z0s, lower, upper)
+    return eqx.filter_vmap(one, in_axes=(fn_axes, 0, 0, 0))(fn, z0s, lower, upper)
 
 
 @eqx.filter_jit
-def _chunk_batch(est, fn, states, lower, upper, n):
-    return _vmapper(est)(lambda s: _chunk_impl(est, fn, s, lower, upper, n))(states)
+def _chunk_batch(est, fn, states, lower, upper, n, fn_axes=None):
+    if fn_axes is None:
+        return _vmapper(est)(lambda s, lo, hi: _chunk_impl(est, fn, s, lo, hi, n))(states, lower, upper)
+    return eqx.filter_vmap(lambda f, s, lo, hi: _chunk_impl(est, f, s, lo, hi, n),
+                           in_axes=(fn_axes, 0, 0, 0))(fn, states, lower, upper)
 
 
 def fit_multistart(
@@ -450,6 +457,7 @@ def fit_multistart(
     chunk_size: int = 10,
     progress: bool = True,
     desc: str | None = None,
+    fn_axes=None,
 ) -> FitResult:
     """Run ``estimator`` from every row of ``z0s`` at once, in compiled chunks.
 
@@ -459,30 +467,41 @@ def fit_multistart(
             :class:`LeastSquaresFit`, the residual vector ``r(z)``; e.g.
             ``cost.normalised`` / ``cost.normalised_residuals`` of a :class:`PEMCost`.
         z0s: starts ``(n_starts, p)`` [normalised units].
-        lower, upper: the box (scalars or ``(p,)``), default ``[0, 1]``.
+        lower, upper: the box (scalars, ``(p,)``, or ``(n_starts, p)`` for a box per
+            start), default ``[0, 1]``. ``lower == upper`` freezes a parameter at that
+            value (e.g. the "no effect" value of an effect that is not in a model), so
+            models that differ only in which parameters are free share one compiled program.
         chunk_size: iterations per compiled chunk (the progress bar moves per chunk);
             the run ends early once every start has stopped.
         progress: show a tqdm bar (postfix: best and median cost).
+        fn_axes: ``None`` (one ``fn`` for every start), or a pytree prefix of ``fn`` for
+            ``equinox.filter_vmap`` saying which of its leaves carry a leading start axis:
+            then each start has its own function (e.g. its own parameter selection), still
+            in one compiled batch.
 
     Returns:
         :class:`FitResult` with a leading ``n_starts`` axis.
 
     Raises:
-        ValueError: ``z0s`` not 2-D, a box of the wrong shape or empty, ``chunk_size < 1``.
+        ValueError: ``z0s`` not 2-D, a box of the wrong shape, an upper bound below its
+            lower bound, ``chunk_size < 1``.
     """
     z0s = jnp.asarray(z0s, dtype=float)
     if z0s.ndim != 2:
         raise ValueError(f"z0s must have shape (n_starts, p), got {z0s.shape}")
-    p = z0s.shape[1]
-    lower = jnp.broadcast_to(jnp.asarray(lower, dtype=float), (p,))
-    upper = jnp.broadcast_to(jnp.asarray(upper, dtype=float), (p,))
-    if not bool(jnp.all(upper > lower)):
-        raise ValueError("every upper bound must exceed its lower bound")
+    try:
+        lower = jnp.broadcast_to(jnp.asarray(lower, dtype=float), z0s.shape)
+        upper = jnp.broadcast_to(jnp.asarray(upper, dtype=float), z0s.shape)
+    except ValueError:
+        raise ValueError(f"lower/upper must be scalars, (p,) or (n_starts, p) = {z0s.shape}, got "
+                         f"{jnp.shape(lower)} and {jnp.shape(upper)}") from None
+    if not bool(jnp.all(upper >= lower)):
+        raise ValueError("every upper bound must be at or above its lower bound")
     if chunk_size < 1:
         raise ValueError(f"chunk_size must be >= 1, got {chunk_size}")
     name = desc or type(estimator).__name__
     t0 = time.perf_counter()
-    states, row0 = _init_batch(estimator, fn, z0s, lower, upper)
+    states, row0 = _init_batch(estimator, fn, z0s, lower, upper, fn_axes)
     jax.block_until_ready(states.z)
     times = [(0, time.perf_counter() - t0)]
     rows = [jax.tree.map(lambda a: a[:, None], row0)]
@@ -496,7 +515,7 @@ def fit_multistart(
         while done_its < estimator.max_iterations and not bool(jnp.all(states.done)):
             n = min(chunk_size, estimator.max_iterations - done_its)
             t0 = time.perf_counter()
-            states, hist = _chunk_batch(estimator, fn, states, lower, upper, n)
+            states, hist = _chunk_batch(estimator, fn, states, lower, upper, n, fn_axes)
             jax.block_until_ready(states.z)
             times.append((n, time.perf_counter() - t0))
             rows.append(hist)

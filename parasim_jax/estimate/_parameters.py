@@ -168,6 +168,11 @@ class ParameterSpace:
         """A copy with more parameters (e.g. an effect's) appended."""
         return ParameterSpace(self.parameters + tuple(extra))
 
+    def with_effects(self, effects: dict) -> "ParameterSpace":
+        """A copy with the estimable parameters of ``effects`` (``{label: effect}``) appended,
+        named ``<label>.<field>`` (see :func:`effect_parameters`)."""
+        return self.extend(effect_parameters(effects))
+
     def select(self, names: Sequence[str]) -> "ParameterSpace":
         """A copy with only ``names`` (in that order); the others become fixed at nominal."""
         return ParameterSpace(tuple(self[n] for n in names))
@@ -219,6 +224,42 @@ class ParameterSpace:
                 row += f"  {float(np.asarray(theta)[i]):.6g}"
             rows.append(row)
         return "\n".join(rows)
+
+
+def effect_parameters(effects: dict) -> tuple[Parameter, ...]:
+    """Estimation parameters of effects, from each class's ``parameters`` table.
+
+    Args:
+        effects: ``{label: AbstractEffect}``. A field listed in the class variable
+            ``parameters = {field: (unit, lower, upper, description)}`` becomes the parameter
+            ``<label>.<field>``; its current value (the default: "no effect") is the nominal.
+
+    Raises:
+        ValueError: a label with a dot, an effect that declares no parameters, a listed
+            field it does not have, or a value outside its bounds.
+    """
+    out = []
+    for label, eff in effects.items():
+        if not isinstance(eff, AbstractEffect):
+            raise ValueError(f"effect {label!r} is not an AbstractEffect: {type(eff).__name__}")
+        if "." in label or not label:
+            raise ValueError(f"effect label {label!r} must be non-empty and contain no '.'")
+        table = type(eff).parameters
+        if not table:
+            raise ValueError(
+                f"effect {label!r} ({type(eff).__name__}) declares no estimable parameters: give its class "
+                "`parameters: ClassVar[dict] = {field: (unit, lower, upper, description)}`"
+            )
+        for field, spec in table.items():
+            if not hasattr(eff, field):
+                raise ValueError(f"effect {label!r} ({type(eff).__name__}) lists parameter {field!r} but has no such field")
+            unit, lower, upper, description = spec
+            value = float(np.asarray(getattr(eff, field)))
+            if not lower <= value <= upper:
+                raise ValueError(f"effect parameter {label}.{field} = {value} lies outside its bounds [{lower}, {upper}]")
+            out.append(Parameter(f"{label}.{field}", unit, value, float(lower), float(upper),
+                                 description=f"{type(eff).__name__}: {description}"))
+    return tuple(out)
 
 
 def paper_parameters(

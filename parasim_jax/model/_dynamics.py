@@ -88,6 +88,7 @@ def flight_conditions(
     wind_ned = wind(t, state[9:12])
     for eff in effects:
         wind_ned = eff.modify_wind(t, state, wind_ned)
+        rho = eff.modify_density(t, state, altitude, rho)
     wind_body = _matvec(dcm.T, wind_ned)
     v_air = jnp.stack([u, v, w]) - wind_body
     airspeed, alpha_T, alpha, beta = flight_angles(v_air)

@@ -1,0 +1,833 @@
+"""The missing-physics search: fit, test, rank candidate effects, add them and refit.
+
+One augmented model holds the base parameters (the paper's 19) and every candidate
+effect's parameters; a model "without" an effect freezes that effect's parameters at their
+"no effect" values (a degenerate box, ``lower == upper``). So the nominal model, each
+augmented model, profile likelihoods and the cost ladder are all the same compiled
+least-squares program, run as one vmapped batch -- and datasets of the same shape share it
+too (the parameter bounds are traced, not baked in).
+
+Statistics use whitened residuals ``rho = e / sigma_c``, with the per-channel noise
+``sigma_c`` estimated robustly from the nominal fit's residual differences (so that a
+model error does not inflate it); ``chi2 = |rho|^2`` is then -2 log-likelihood up to a
+constant, and AIC = chi2 + 2 p, BIC = chi2 + p ln N.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+from typing import Iterable, Mapping, Sequence
+
+import diffrax
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .._simulate import OUTPUT_NAMES, output_channels
+from ..data._flightdata import PAPER_CHANNELS
+from ..estimate._cost import PEMCost, make_pem_cost
+from ..estimate._gradient import LeastSquaresFit, fit_multistart
+from ..estimate._parameters import MODEL_PARAMETER_NAMES, Parameter, ParameterSpace, paper_parameters
+from ..estimate._study import initial_guesses
+from ..model._dynamics import body_to_ned, flight_conditions, vector_field
+from ..model._effects import AbstractEffect
+from ..model._library import effect_library
+from ._hint import ForceHint, force_hint
+from ._identifiability import Identifiability, identifiability
+from ._residuals import ResidualAnalysis, analyse_residuals
+from ._stats import chi2_sf, noise_sigma
+
+_MOTION = ("X", "Y", "Z", "Xdot", "Ydot", "Zdot")
+
+
+# -- compiled pieces (module level, shared by every search of the same shapes) ----------------
+
+
+class _Reduced(eqx.Module):
+    """Weighted residuals of one model as a function of its free parameters only.
+
+    ``w`` holds the model's free parameters [normalised]; they are scattered into the full
+    normalised vector at ``idx`` (padding entries, ``active = 0``, keep their fixed value),
+    so the forward-mode Jacobian has one column per free parameter instead of one per
+    parameter of the augmented model. Under ``filter_vmap`` every start has its own
+    ``z_fixed``/``idx``/``active``; the cost and the box are shared.
+    """
+
+    cost: PEMCost
+    lower: jax.Array
+    span: jax.Array
+    z_fixed: jax.Array
+    idx: jax.Array
+    active: jax.Array
+
+    def __call__(self, w):
+        z = self.z_fixed.at[self.idx].set(jnp.where(self.active > 0, w, self.z_fixed[self.idx]))
+        return self.cost.weighted_residuals(self.lower + z * self.span, diffrax.ForwardMode())[0]
+
+
+@eqx.filter_jit
+def _predict_batch(cost: PEMCost, thetas):
+    def one(th):
+        tr = cost.predict(th)
+        return jnp.stack([tr[c] for c in cost.channels], axis=1), tr.status, tr.states
+
+    return jax.vmap(one)(thetas)
+
+
+@eqx.filter_jit
+def _jacobian(cost: PEMCost, theta):
+    return cost.residual_jacobian(theta)
+
+
+@eqx.filter_jit
+def _conditions(cost: PEMCost, theta, states):
+    _, _, effects = cost.space.assemble(theta, cost.fixed, cost.effects)
+    fc = jax.vmap(lambda t, x: flight_conditions(t, x, cost.system, cost.wind, cost.atmosphere, effects))(cost.ts, states)
+    return fc.airspeed, fc.alpha_T, fc.qbar
+
+
+@eqx.filter_jit
+def _hybrid_acceleration(cost: PEMCost, theta, states, positions, velocities):
+    """The model's NED acceleration at measured position and velocity, model attitude/rates."""
+    params, _, effects = cost.space.assemble(theta, cost.fixed, cost.effects)
+
+    def one(t, x, pos, v_ned):
+        dcm = body_to_ned(x[6], x[7], x[8])
+        uvw = dcm.T @ v_ned
+        xh = x.at[0:3].set(uvw).at[9:12].set(pos)
+        dx = vector_field(t, xh, cost.system, params, cost.wind, cost.atmosphere, effects)
+        return dcm @ (dx[0:3] + jnp.cross(xh[3:6], uvw))
+
+    return jax.vmap(one)(cost.ts, states, positions, velocities)
+
+
+def _canonical(space: ParameterSpace) -> ParameterSpace:
+    # names only: the bounds live in traced arrays, so datasets with different boxes share programs
+    return ParameterSpace(tuple(Parameter(p.name, p.unit, 0.0, 0.0, 1.0) for p in space.parameters))
+
+
+# -- results ----------------------------------------------------------------------------------
+
+
+@dataclasses.dataclass
+class ModelFit:
+    """One fitted model of the search.
+
+    Attributes:
+        effects: labels of the effects switched on (``()``: the nominal model).
+        free: names of the estimated parameters.
+        theta: all parameters [physical units] (frozen ones at their fixed values).
+        pem_cost: the PEM cost (Eqn 21, the study's weights).
+        chi2: ``|rho|^2`` with the search's noise sigmas; ``n_params``: free parameters;
+            ``aic``, ``bic``: from ``chi2``.
+        residuals: :class:`ResidualAnalysis` of the fit.
+        status: 0 if the prediction succeeded.
+    """
+
+    effects: tuple[str, ...]
+    free: tuple[str, ...]
+    theta: np.ndarray
+    pem_cost: float
+    chi2: float
+    n_params: int
+    aic: float
+    bic: float
+    residuals: ResidualAnalysis
+    status: int
+    prediction: np.ndarray = dataclasses.field(repr=False, default=None)
+
+    def to_dict(self, names) -> dict:
+        return {
+            "effects": list(self.effects), "n_params": self.n_params, "pem_cost": self.pem_cost, "chi2": self.chi2,
+            "aic": self.aic, "bic": self.bic, "status": self.status, "residuals_pass": self.residuals.passes,
+            "residual_failures": self.residuals.failures(),
+            "theta": dict(zip(names, map(float, self.theta))),
+        }
+
+
+@dataclasses.dataclass
+class CandidateResult:
+    """The evidence for one candidate effect.
+
+    Attributes:
+        label, description: the effect and the first line of its docstring.
+        parameters: its parameter names.
+        score, score_dof, score_p: the Lagrange-multiplier (score) statistic at "effect off"
+            (no refit), its degrees of freedom and chi-squared p-value.
+        distinguishability: the smallest, over the effect's parameters, fraction of the
+            parameter's sensitivity that the base parameters cannot reproduce
+            (``|M J_b| / |J_b|``, ``M`` the projector off the base Jacobian): near 0 means
+            the base model can mimic the effect (e.g. a density factor vs the drag
+            coefficient), so its score is small however large the effect.
+        mimicked_by: the base parameters that best reproduce the effect's sensitivity.
+        predicted_reduction: the chi-squared reduction the linearised refit predicts, with
+            its step shortened to stay inside the effect's bounds (the refit order).
+        relative_se: the effect's largest Cramer-Rao SE at "effect off" (base parameters
+            free) as a fraction of its bound range: at 1 or more the data cannot see it.
+        refit: the augmented model's :class:`ModelFit` (top candidates only), with
+            ``lr``/``lr_p`` (likelihood ratio against the equally polished nominal model),
+            ``cost_reduction`` (fraction of the nominal PEM cost) and ``estimates``
+            (``{name: (value, se_crlb, se_hac)}``).
+        significant: its p-value (the refit's LR if refit, else the score's) is below the
+            family-wise level divided by the number of candidates (Bonferroni).
+    """
+
+    label: str
+    description: str
+    parameters: tuple[str, ...]
+    score: float
+    score_dof: int
+    score_p: float
+    distinguishability: float
+    mimicked_by: tuple[str, ...]
+    predicted_reduction: float = 0.0
+    relative_se: float = 0.0
+    refit: ModelFit | None = None
+    lr: float | None = None
+    lr_p: float | None = None
+    cost_reduction: float | None = None
+    estimates: dict | None = None
+    significant: bool = False
+
+    @property
+    def score_z(self) -> float:
+        """Wilson-Hilferty normal equivalent of the score statistic (ranks across dof)."""
+        k = max(self.score_dof, 1)
+        x = max(self.score, 0.0)
+        return ((x / k) ** (1 / 3) - (1 - 2 / (9 * k))) / math.sqrt(2 / (9 * k))
+
+    def to_dict(self, names) -> dict:
+        d = {
+            "label": self.label, "description": self.description, "parameters": list(self.parameters),
+            "score": self.score, "score_dof": self.score_dof, "score_p": self.score_p, "score_z": self.score_z,
+            "distinguishability": self.distinguishability, "mimicked_by": list(self.mimicked_by),
+            "predicted_reduction": self.predicted_reduction, "relative_se": self.relative_se,
+            "significant": self.significant,
+        }
+        if self.refit is not None:
+            d.update({
+                "lr": self.lr, "lr_p": self.lr_p, "cost_reduction": self.cost_reduction,
+                "aic": self.refit.aic, "bic": self.refit.bic, "pem_cost": self.refit.pem_cost,
+                "residuals_pass_after": self.refit.residuals.passes,
+                "estimates": {k: {"value": v[0], "se_crlb": v[1], "se_hac": v[2]} for k, v in self.estimates.items()},
+            })
+        return d
+
+
+@dataclasses.dataclass
+class Diagnosis:
+    """Everything the search found for one dataset (see :func:`diagnose`).
+
+    Attributes:
+        dataset: the data's name; ``channels``: the fitted channels.
+        names: all parameter names of the augmented model (base then effects).
+        sigma: the per-channel noise estimates used for the statistics.
+        nominal: the nominal model's :class:`ModelFit` (as polished alongside the refits).
+        identifiability: of the base parameters at the nominal fit.
+        candidates: ``{label: CandidateResult}`` in ranking order.
+        ranking: labels, most likely missing first.
+        found: the labels the evidence points to (the best and any it cannot be told from).
+        indistinguishable: labels that explain the data as well as the best (AIC within
+            ``aic_margin``) and so cannot be told apart from it by these data.
+        verdict: plain words.
+        hint: the library-independent :class:`ForceHint` (None without velocity channels).
+        ladder: ``[ModelFit]`` from the nominal model to the one with every ``add`` effect.
+        timings: seconds per stage.
+    """
+
+    dataset: str
+    channels: tuple[str, ...]
+    names: tuple[str, ...]
+    sigma: dict
+    nominal: ModelFit
+    identifiability: Identifiability
+    candidates: dict
+    ranking: list
+    found: list
+    indistinguishable: list
+    verdict: str
+    hint: ForceHint | None
+    ladder: list
+    timings: dict
+    level: float
+    aic_margin: float
+    search: "CandidateModels" = dataclasses.field(repr=False, default=None)
+
+    @property
+    def best(self) -> str | None:
+        return self.found[0] if self.found else None
+
+    def to_dict(self) -> dict:
+        names = list(self.names)
+        return {
+            "dataset": self.dataset,
+            "channels": list(self.channels),
+            "level": self.level,
+            "aic_margin": self.aic_margin,
+            "noise_sigma": self.sigma,
+            "verdict": self.verdict,
+            "found": self.found,
+            "indistinguishable": self.indistinguishable,
+            "ranking": self.ranking,
+            "nominal": {**self.nominal.to_dict(names), "residuals": self.nominal.residuals.to_dict()},
+            "identifiability": self.identifiability.to_dict(),
+            "candidates": [self.candidates[k].to_dict(names) for k in self.ranking],
+            "hint": None if self.hint is None else self.hint.to_dict(),
+            "ladder": [{**m.to_dict(names), "residuals": m.residuals.to_dict()} for m in self.ladder],
+            "timings_s": self.timings,
+        }
+
+
+# -- the search -------------------------------------------------------------------------------
+
+
+class CandidateModels:
+    """The base model plus every candidate effect, as one parameter space and one cost.
+
+    Args:
+        data: :class:`~parasim_jax.data.FlightData`.
+        candidates: ``{label: AbstractEffect}`` at "no effect" values (default: the whole
+            :func:`~parasim_jax.effect_library`); user-written effects go here too.
+        space: the base parameters (default :func:`paper_parameters` of the first sample).
+        channels: fitted channels (default the paper's positions and velocities).
+        system: the parachute (default ``G12()``).
+        batch: models fitted per compiled batch (fits are padded to it).
+        iterations: Levenberg-Marquardt steps per fit.
+
+    Raises:
+        ValueError: no candidates, a candidate that is not an effect or has no parameters,
+            a label clash.
+    """
+
+    def __init__(self, data, candidates: Mapping[str, AbstractEffect] | None = None, *,
+                 space: ParameterSpace | None = None, channels: Sequence[str] = PAPER_CHANNELS, system=None,
+                 batch: int = 4, iterations: int = 40):
+        self.data = data
+        self.candidates = dict(effect_library() if candidates is None else candidates)
+        if not self.candidates:
+            raise ValueError("give at least one candidate effect")
+        if space is None:
+            missing = [c for c in _MOTION if c not in data.channels]
+            if missing:
+                raise ValueError(f"the default parameter box needs the first sample of {missing}; give `space`")
+            space = paper_parameters({c: float(data.channels[c][0]) for c in _MOTION})
+        self.base = space
+        self.space = space.with_effects(self.candidates)
+        self.channels = tuple(channels)
+        cost = make_pem_cost(data, self.space, effects=self.candidates, channels=self.channels, system=system)
+        self.cost = dataclasses.replace(cost, space=_canonical(self.space))
+        self.pem_weights = np.asarray(cost.weights)  # Eqn 22, for the reported PEM cost
+        self.groups = {lab: tuple(i for i, n in enumerate(self.space.names) if n.startswith(lab + "."))
+                       for lab in self.candidates}
+        self.n_base = len(space)
+        self.lower = np.asarray(self.space.lower, dtype=float)
+        self.span = np.asarray(self.space.span, dtype=float)
+        z = np.asarray(self.space.to_normalised(self.space.nominal), dtype=float)
+        self.z_off = np.clip(z, 0.0, 1.0)
+        self.batch = int(batch)
+        self.iterations = int(iterations)
+        self.patience = 5
+        self.sigma: np.ndarray | None = None
+        self.width = self.n_base + max(len(g) for g in self.groups.values())
+
+    # -- conversions ------------------------------------------------------------------------
+    @property
+    def names(self) -> tuple[str, ...]:
+        return self.space.names
+
+    def theta(self, z) -> np.ndarray:
+        return self.lower + np.asarray(z) * self.span
+
+    def z(self, theta) -> np.ndarray:
+        return np.clip((np.asarray(theta, dtype=float) - self.lower) / self.span, 0.0, 1.0)
+
+    def free_indices(self, effects: Iterable[str] = (), fixed: Iterable[str] = ()) -> np.ndarray:
+        effects = list(effects)
+        unknown = [e for e in effects if e not in self.groups]
+        if unknown:
+            raise KeyError(f"unknown effect(s) {unknown}; candidates are {list(self.groups)}")
+        idx = set(range(self.n_base))
+        for e in effects:
+            idx.update(self.groups[e])
+        idx -= {self.space.index(n) for n in fixed}
+        return np.array(sorted(idx))
+
+    def box(self, effects: Iterable[str] = (), fixed: Mapping[str, float] | None = None):
+        """Normalised ``(lower, upper)``: the base parameters and ``effects`` free in [0, 1],
+        every other effect frozen at "no effect", and ``fixed`` (``{name: physical value}``)
+        frozen at those values."""
+        fixed = dict(fixed or {})
+        free = np.zeros(len(self.space), dtype=bool)
+        free[self.free_indices(effects, fixed)] = True
+        zf = self.z_off.copy()
+        for n, v in fixed.items():
+            i = self.space.index(n)
+            zf[i] = float(np.clip((float(v) - self.lower[i]) / self.span[i], 0.0, 1.0))
+        return np.where(free, 0.0, zf), np.where(free, 1.0, zf)
+
+    # -- evaluation -------------------------------------------------------------------------
+    def predict(self, thetas) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``(yhat (m, n, k), status (m,), states (m, n, 12))`` for physical ``thetas (m, p)``."""
+        thetas = np.atleast_2d(np.asarray(thetas, dtype=float))
+        m = thetas.shape[0]
+        pad = (-m) % self.batch
+        th = np.concatenate([thetas, np.repeat(thetas[-1:], pad, axis=0)]) if pad else thetas
+        out = [_predict_batch(self.cost, jnp.asarray(th[i:i + self.batch])) for i in range(0, th.shape[0], self.batch)]
+        yhat, status, states = (np.concatenate([np.asarray(o[j]) for o in out])[:m] for j in range(3))
+        return yhat, status, states
+
+    def measured(self) -> np.ndarray:
+        return np.asarray(self.cost.y)
+
+    def chi2(self, yhat: np.ndarray) -> float:
+        e = (self.measured() - yhat) / self.sigma
+        return float(np.sum(e * e)) if np.all(np.isfinite(e)) else float("inf")
+
+    def whitened_jacobian(self, theta) -> tuple[np.ndarray, np.ndarray]:
+        """``(rho (n k,), J (n k, p))`` whitened residuals and their Jacobian [physical units]."""
+        r, J = _jacobian(self.cost, jnp.asarray(theta, dtype=float))
+        scale = np.tile(1.0 / (np.sqrt(np.asarray(self.cost.weights)) * self.sigma), len(self.data.t))
+        return np.asarray(r) * scale, np.asarray(J) * scale[:, None]
+
+    def regressors(self, theta, states) -> dict:
+        """Inputs and candidate regressors along the fitted trajectory (for cross-correlation)."""
+        airspeed, alpha_T, qbar = (np.asarray(a) for a in _conditions(self.cost, jnp.asarray(theta), jnp.asarray(states)))
+        out = {}
+        for k in ("wind_x", "wind_y"):
+            if k in self.data.inputs:
+                out[k] = np.asarray(self.data.inputs[k], dtype=float)
+        z = np.asarray(self.data.channels["Z"]) if "Z" in self.data.channels else np.asarray(states)[:, 11]
+        out.update(height=-z, airspeed=airspeed, alpha_T=alpha_T, qbar=qbar, heading=np.asarray(states)[:, 8],
+                   time=np.asarray(self.data.t, dtype=float))
+        return out
+
+    # -- fitting ----------------------------------------------------------------------------
+    def fit(self, models: Sequence[tuple], *, iterations: int | None = None, progress: bool = False,
+            desc: str = "fits") -> list[ModelFit]:
+        """Fit several models at once.
+
+        Args:
+            models: ``[(effects, z0, fixed), ...]``: effect labels switched on, a normalised
+                start ``(p,)`` and ``{name: physical value}`` to freeze (may be ``{}``).
+            iterations: LM steps (default the search's).
+
+        Returns:
+            one :class:`ModelFit` per model (its statistics need :attr:`sigma`, else nan).
+        """
+        iterations = self.iterations if iterations is None else int(iterations)
+        width = max([self.width] + [len(self.free_indices(e, f)) for e, _, f in models])
+        rows = []
+        for effects, z0, fixed in models:
+            lo, hi = self.box(effects, fixed)
+            z_fixed = np.clip(np.asarray(z0, dtype=float), lo, hi)
+            free = self.free_indices(effects, fixed)
+            frozen = np.setdiff1d(np.arange(len(self.space)), free)
+            pad = width - len(free)
+            idx = np.concatenate([free, np.repeat(frozen[:1], pad)]).astype(np.int32)
+            active = np.concatenate([np.ones(len(free)), np.zeros(pad)])
+            w0 = z_fixed[idx]
+            wlo = np.where(active > 0, 0.0, w0)
+            whi = np.where(active > 0, 1.0, w0)
+            rows.append((w0, wlo, whi, z_fixed, idx, active))
+        pad = (-len(rows)) % self.batch
+        rows = rows + [rows[-1]] * pad
+        est = LeastSquaresFit(max_iterations=iterations, patience=self.patience)
+        axes = _Reduced(cost=None, lower=None, span=None, z_fixed=0, idx=0, active=0)
+        zs = []
+        for i in range(0, len(rows), self.batch):
+            chunk = rows[i:i + self.batch]
+            w0, wlo, whi, zf, idx, act = (np.stack([r[j] for r in chunk]) for j in range(6))
+            fn = _Reduced(self.cost, jnp.asarray(self.lower), jnp.asarray(self.span), jnp.asarray(zf),
+                          jnp.asarray(idx), jnp.asarray(act))
+            res = fit_multistart(est, fn, w0, wlo, whi, chunk_size=10, progress=progress, desc=desc, fn_axes=axes)
+            w = np.asarray(res.z)
+            for zf_j, idx_j, act_j, w_j in zip(zf, idx, act, w):
+                z = zf_j.copy()
+                z[idx_j[act_j > 0]] = w_j[act_j > 0]
+                zs.append(z)
+        zs = np.stack(zs)[: len(models)]
+        thetas = self.theta(zs)
+        return self.summarise([m[0] for m in models], thetas, [m[2] for m in models])
+
+    def summarise(self, effects_list, thetas, fixed_list=None) -> list[ModelFit]:
+        thetas = np.atleast_2d(thetas)
+        fixed_list = fixed_list or [{}] * len(thetas)
+        yhat, status, states = self.predict(thetas)
+        y = self.measured()
+        w = self.pem_weights
+        n_res = y.size
+        out = []
+        for eff, th, fx, yh, st, xs in zip(effects_list, thetas, fixed_list, yhat, status, states):
+            free = self.free_indices(eff, fx)
+            ok = int(st) == 0 and np.all(np.isfinite(yh))
+            pem = float(np.sum((y - yh) ** 2 * w)) if ok else float("inf")
+            if not ok:
+                c2 = float("inf")
+            else:
+                c2 = self.chi2(yh) if self.sigma is not None else float("nan")
+            k = len(free)
+            ra = analyse_residuals(self.data.t, y, yh, self.channels, self.regressors(th, xs)) if ok else None
+            out.append(ModelFit(effects=tuple(eff), free=tuple(self.names[i] for i in free), theta=th, pem_cost=pem,
+                                chi2=c2, n_params=k, aic=c2 + 2 * k, bic=c2 + k * math.log(n_res), residuals=ra,
+                                status=int(st), prediction=yh))
+        return out
+
+    def set_noise(self, yhat=None, sigma=None) -> np.ndarray:
+        """Set the per-channel noise sigma -- given, or estimated from a fit's residuals
+        (:func:`noise_sigma`) -- and from then on fit by maximum likelihood: the fits'
+        weights become ``1 / sigma^2`` (the reported PEM cost keeps Eqn 22's weights)."""
+        if sigma is None:
+            e = self.measured() - yhat
+            sigma = [max(noise_sigma(e[:, j]), 1e-12) for j in range(e.shape[1])]
+        self.sigma = np.asarray(sigma, dtype=float)
+        if self.sigma.shape != (len(self.channels),) or not np.all(self.sigma > 0):
+            raise ValueError(f"sigma must be {len(self.channels)} positive numbers, got {sigma}")
+        self.cost = eqx.tree_at(lambda c: c.weights, self.cost, jnp.asarray(1.0 / self.sigma**2))
+        return self.sigma
+
+    def identifiability(self, theta, effects: Iterable[str] = ()) -> Identifiability:
+        """Identifiability of the free parameters (base + ``effects``) at ``theta``."""
+        rho, J = self.whitened_jacobian(theta)
+        idx = self.free_indices(effects)
+        return identifiability(J[:, idx], rho, len(self.data.t), [self.names[i] for i in idx],
+                               [self.space.units[i] for i in idx], np.asarray(theta)[idx], self.span[idx])
+
+    def profile(self, theta, name: str, values: Sequence[float], effects: Iterable[str] = (), **kw) -> dict:
+        """Profile likelihood: refit everything else with ``name`` held at each value.
+
+        Returns:
+            ``{"values", "chi2", "delta_chi2", "ci95"}``; ``ci95`` is the range where
+            ``delta_chi2 < 3.84`` on the grid (``None`` at a grid end means "beyond").
+        """
+        effects = tuple(effects)
+        z0 = self.z(theta)
+        fits = self.fit([(effects, z0, {name: float(v)}) for v in values], **kw)
+        c2 = np.array([f.chi2 for f in fits])
+        free_fit = self.fit([(effects, z0, {})], **kw)[0]
+        best = min(float(np.min(c2)), free_fit.chi2)
+        d = c2 - best
+        inside = np.flatnonzero(d < 3.84)
+        ci = (None, None)
+        if inside.size:
+            lo_i, hi_i = inside[0], inside[-1]
+            ci = (None if lo_i == 0 else float(values[lo_i]), None if hi_i == len(values) - 1 else float(values[hi_i]))
+        return {"name": name, "values": [float(v) for v in values], "chi2": c2.tolist(), "delta_chi2": d.tolist(),
+                "ci95": ci}
+
+    # -- tests ------------------------------------------------------------------------------
+    def score_tests(self, theta) -> dict:
+        """Score (Lagrange-multiplier) test of every candidate at "effect off" (no refit).
+
+        ``LM = rho^T X (X^T X)^+ X^T rho`` with ``X = M J_b``, ``J_b`` the Jacobian columns of
+        the effect's parameters and ``M`` the projector off the base parameters' columns:
+        the part of the residual the effect could explain that the base cannot, in units of
+        the noise; chi-squared with rank(X) degrees of freedom when the effect is absent.
+        """
+        rho, J = self.whitened_jacobian(theta)
+        base = J[:, : self.n_base]
+        U, s, _ = np.linalg.svd(base, full_matrices=False)
+        Q = U[:, s > 1e-10 * s[0]]
+        out = {}
+        for lab, idx in self.groups.items():
+            Jb = J[:, list(idx)]
+            X = Jb - Q @ (Q.T @ Jb)
+            Ux, sx, _ = np.linalg.svd(X, full_matrices=False)
+            keep = sx > 1e-8 * max(float(np.max(np.linalg.norm(Jb, axis=0))), 1e-300)
+            proj = Ux[:, keep].T @ rho
+            stat = float(proj @ proj)
+            dof = int(np.sum(keep))
+            # the linearised refit's step, shortened to stay inside the effect's box: the
+            # cost reduction it predicts is the score statistic when the step fits, and much
+            # less when the effect is so nearly mimicked by the base parameters that the
+            # linear step is absurdly large
+            beta = np.linalg.lstsq(X, rho, rcond=1e-10)[0] if dof else np.zeros(len(idx))
+            off = self.theta(self.z_off)[list(idx)]
+            lo, hi = self.lower[list(idx)], self.lower[list(idx)] + self.span[list(idx)]
+            with np.errstate(divide="ignore", invalid="ignore"):
+                room = np.where(beta > 0, (hi - off) / beta, np.where(beta < 0, (lo - off) / beta, np.inf))
+            tstep = float(min(1.0, np.min(room))) if dof else 0.0
+            g = float(beta @ (X.T @ rho))
+            predicted = max(2 * tstep * g - tstep**2 * float(beta @ (X.T @ (X @ beta))), 0.0)
+            norms = np.linalg.norm(Jb, axis=0)
+            dist = float(np.min(np.where(norms > 0, np.linalg.norm(X, axis=0) / np.where(norms > 0, norms, 1), 0.0)))
+            # which base parameters reproduce the effect's first sensitivity best
+            col = Jb[:, int(np.argmax(norms))]
+            coef = np.linalg.lstsq(base * self.span[: self.n_base], col, rcond=1e-10)[0]
+            contrib = np.abs(coef) * np.linalg.norm(base * self.span[: self.n_base], axis=0)
+            mimic = tuple(self.names[i] for i in np.argsort(-contrib)[:2]) if dist < 0.5 else ()
+            # how well the data could estimate the effect at all: its Cramer-Rao SE (with the
+            # base parameters free) as a fraction of its bound range
+            cols = list(range(self.n_base)) + list(idx)
+            Js = J[:, cols] * self.span[cols]
+            cov = np.linalg.pinv(Js.T @ Js, rcond=1e-12)
+            rel_se = float(np.max(np.sqrt(np.maximum(np.diag(cov)[self.n_base:], 0.0))))
+            out[lab] = (stat, dof, chi2_sf(stat, dof) if dof else 1.0, dist, mimic, predicted, rel_se)
+        return out
+
+
+def _first_line(obj) -> str:
+    doc = (type(obj).__doc__ or type(obj).__name__).strip()
+    return doc.split("\n\n")[0].replace("\n", " ")
+
+
+def diagnose(
+    data,
+    candidates: Mapping[str, AbstractEffect] | None = None,
+    *,
+    theta: np.ndarray | Mapping[str, float] | None = None,
+    space: ParameterSpace | None = None,
+    channels: Sequence[str] = PAPER_CHANNELS,
+    system=None,
+    top: int = 3,
+    refit_all_significant: bool = True,
+    also_from_estimate: bool = False,
+    min_distinguishability: float = 0.1,
+    add: Sequence[str] = (),
+    level: float = 0.01,
+    aic_margin: float = 10.0,
+    n_starts: int = 4,
+    iterations: int = 40,
+    seed: int = 0,
+    hint: bool = True,
+    progress: bool = True,
+    search: CandidateModels | None = None,
+) -> Diagnosis:
+    """Diagnose what the model is missing for ``data``: residual analysis, identifiability,
+    a score test of every candidate effect, refits of the top ones, a ranking in plain words,
+    the library-independent force hint and (with ``add``) the cost ladder.
+
+    Args:
+        data: :class:`~parasim_jax.data.FlightData` (measured channels and wind inputs).
+        candidates: ``{label: effect}`` to test (default the whole effect library); add your
+            own :class:`~parasim_jax.AbstractEffect` here.
+        theta: the current estimate of the base parameters (physical vector of the base
+            space, or ``{name: value}``); default: fit the nominal model by
+            Levenberg-Marquardt from ``n_starts`` starts (the nominal model and random
+            theta_1..7, drawn from ``seed``).
+        space: the base parameters (default the paper's 19 for this data).
+        channels, system: as :func:`~parasim_jax.make_pem_cost`.
+        top: the candidates refitted whatever their score (the first ``top`` by the score's
+            bounded predicted reduction).
+        refit_all_significant: also refit every other candidate whose score is significant
+            and whose ``distinguishability`` is at least ``min_distinguishability`` and whose
+            ``relative_se`` is below 1 (the score is a local test; the refit decides).
+            ``False``: only the ``top``.
+        also_from_estimate: refit every model also from the full current estimate
+            (initial states included) and keep the better fit (doubles the refits).
+        add: effects to switch on one after another for the cost ladder (``--add``).
+        level: family-wise significance level (Bonferroni over candidates, channels).
+        aic_margin: candidates whose refit AIC is within this of the best's cannot be told
+            apart from it.
+        n_starts, iterations: the nominal fit's starts and the LM steps of every fit.
+        hint: compute the equation-error force hint (needs X..Zdot and the wind inputs).
+        progress: progress bars.
+        search: reuse a :class:`CandidateModels` (same data) instead of building one.
+
+    Returns:
+        :class:`Diagnosis`.
+    """
+    timings = {}
+    t0 = time.perf_counter()
+    if search is None:
+        search = CandidateModels(data, candidates, space=space, channels=channels, system=system,
+                                 batch=4, iterations=iterations)
+    add = list(add)
+    unknown = [a for a in add if a not in search.groups]
+    if unknown:
+        raise KeyError(f"--add: unknown effect(s) {unknown}; candidates are {list(search.groups)}")
+    if top < 1:
+        raise ValueError(f"top must be >= 1, got {top}")
+    timings["setup"] = time.perf_counter() - t0
+
+    # 1. the nominal fit
+    t0 = time.perf_counter()
+    nb = search.n_base
+    if theta is None:
+        z0 = np.tile(search.z_off, (max(n_starts, 1), 1))
+        if n_starts > 1:
+            zb = initial_guesses(search.base, n_starts - 1, jax.random.PRNGKey(seed))
+            z0[1:, :nb] = zb
+        fits = search.fit([((), z, {}) for z in z0], progress=progress, desc="nominal fit")
+        start = min(fits, key=lambda f: f.pem_cost)
+        theta0 = start.theta
+    else:
+        th = search.base.vector(theta) if isinstance(theta, Mapping) else np.asarray(theta, dtype=float)
+        if th.shape != (nb,):
+            raise ValueError(f"theta must hold the {nb} base parameters {search.base.names}, got shape {th.shape}")
+        theta0 = np.concatenate([th, search.theta(search.z_off)[nb:]])
+    yhat0, status0, _ = search.predict(theta0[None])
+    if int(status0[0]) != 0:
+        raise ValueError("the nominal model's simulation fails at the starting estimate; check the data and theta")
+    search.set_noise(yhat0[0])
+    timings["nominal_fit"] = time.perf_counter() - t0
+
+    # 2. score tests and identifiability at the nominal estimate
+    t0 = time.perf_counter()
+    scores = search.score_tests(theta0)
+    ident = search.identifiability(theta0)
+    timings["score_tests_and_identifiability"] = time.perf_counter() - t0
+    results = {lab: CandidateResult(label=lab, description=_first_line(search.candidates[lab]),
+                                    parameters=tuple(search.names[i] for i in search.groups[lab]),
+                                    score=s[0], score_dof=s[1], score_p=s[2], distinguishability=s[3],
+                                    mimicked_by=s[4], predicted_reduction=s[5], relative_se=s[6])
+               for lab, s in scores.items()}
+    m = len(results)
+    by_score = sorted(results, key=lambda k: -results[k].predicted_reduction)
+
+    # 3. refit the candidates and the nominal model from the same point, in batches. The
+    #    score test is local (a glide, for one, barely shows at "effect off" when the fitted
+    #    heading is arbitrary), so by default every candidate whose score is significant and
+    #    that the base parameters cannot mimic is refitted, and at least the `top` by score.
+    t0 = time.perf_counter()
+    if refit_all_significant:
+        chosen = by_score[:top] + [k for k in by_score[top:] if results[k].score_p < level / m
+                                   and results[k].distinguishability >= min_distinguishability
+                                   and results[k].relative_se < 1.0]
+    else:
+        chosen = by_score[:top]
+    # A parameter the nominal fit pushed onto a bound (compensating for the missing effect)
+    # cannot leave it in the sine coordinates of the box, so every refit starts 2 % inside.
+    # Every refit starts from the current estimate's model factors (theta_1..7, pulled 2 %
+    # inside the box: a factor the nominal fit pushed onto a bound cannot leave it in the
+    # sine coordinates) with the initial states re-initialised from the data's first sample.
+    # The current estimate's initial states have been bent to mimic the missing effect (its
+    # heading and position offsets), and from there some effects (a glide) are not found.
+    z_est = search.z(theta0)
+    z_est[:nb] = np.clip(z_est[:nb], 0.02, 0.98)
+    z_start = search.z_off.copy()
+    factors = [search.space.index(n) for n in MODEL_PARAMETER_NAMES if n in search.base.names]
+    z_start[factors] = z_est[factors]
+    starts = [z_start] + ([z_est] if also_from_estimate else [])
+    labels = [()] + [(lab,) for lab in chosen]
+    fits = search.fit([(lab, z, {}) for lab in labels for z in starts], progress=progress, desc="refits")
+    best = [min(fits[i * len(starts):(i + 1) * len(starts)], key=lambda f: f.chi2) for i in range(len(labels))]
+    nominal = best[0]
+    first = search.summarise([()], theta0[None])[0]
+    if first.chi2 < nominal.chi2:  # the polish did not improve on the starting estimate
+        nominal = first
+    for lab, f in zip(chosen, best[1:]):
+        r = results[lab]
+        r.refit = f
+        r.lr = max(nominal.chi2 - f.chi2, 0.0)
+        r.lr_p = chi2_sf(r.lr, len(r.parameters))
+        r.cost_reduction = 1.0 - f.pem_cost / nominal.pem_cost
+        idf = search.identifiability(f.theta, (lab,))
+        r.estimates = {n: (float(f.theta[search.space.index(n)]), float(idf.se_crlb[idf.names.index(n)]),
+                           float(idf.se_hac[idf.names.index(n)])) for n in r.parameters}
+    for r in results.values():
+        p = r.lr_p if r.refit is not None else r.score_p
+        r.significant = bool(p < level / m)
+    timings["refits"] = time.perf_counter() - t0
+
+    # 4. ranking and verdict
+    refitted = sorted([k for k in results if results[k].refit is not None], key=lambda k: results[k].refit.aic)
+    ranking = refitted + [k for k in by_score if k not in refitted]
+    significant = [k for k in refitted if results[k].significant]
+    found, alike = [], []
+    if significant:
+        best = significant[0]
+        alike = [k for k in significant[1:] if results[k].refit.aic - results[best].refit.aic < aic_margin]
+        found = [best] + alike
+    results = {k: results[k] for k in ranking}
+
+    # 5. the library-independent hint
+    t0 = time.perf_counter()
+    force = _hint(search, nominal) if hint else None
+    timings["hint"] = time.perf_counter() - t0
+
+    # 6. the ladder
+    t0 = time.perf_counter()
+    ladder = []
+    if add:
+        steps = [tuple(add[: i + 1]) for i in range(len(add))]
+        ladder = [nominal] + search.fit([(s, z_start, {}) for s in steps], progress=progress, desc="ladder")
+    timings["ladder"] = time.perf_counter() - t0
+    timings["total"] = sum(timings.values())
+
+    diag = Diagnosis(
+        dataset=data.name if hasattr(data, "name") else "data", channels=search.channels, names=search.names,
+        sigma=dict(zip(search.channels, map(float, search.sigma))), nominal=nominal, identifiability=ident,
+        candidates=results, ranking=ranking, found=found, indistinguishable=alike, verdict="", hint=force,
+        ladder=ladder, timings=timings, level=level, aic_margin=aic_margin, search=search,
+    )
+    diag.verdict = verdict(diag)
+    return diag
+
+
+def _hint(search: CandidateModels, fit: ModelFit) -> ForceHint | None:
+    data = search.data
+    need = [c for c in _MOTION if c not in data.channels]
+    if need:
+        return None
+    _, _, states = search.predict(fit.theta[None])
+    states = states[0]
+    pos = np.stack([np.asarray(data.channels[c]) for c in ("X", "Y", "Z")], axis=1)
+    vel = np.stack([np.asarray(data.channels[c]) for c in ("Xdot", "Ydot", "Zdot")], axis=1)
+    t = np.asarray(data.t, dtype=float)
+    wx = np.asarray(data.inputs.get("wind_x", np.zeros_like(t)), dtype=float)
+    wy = np.asarray(data.inputs.get("wind_y", np.zeros_like(t)), dtype=float)
+
+    def accel(v_s):
+        return np.asarray(_hybrid_acceleration(search.cost, jnp.asarray(fit.theta), jnp.asarray(states),
+                                               jnp.asarray(pos), jnp.asarray(v_s)))
+
+    from ._hint import savgol_derivative
+
+    v_s = np.stack([savgol_derivative(vel[:, i], t, smooth=True) for i in range(3)], axis=1)
+    span = max(t[-1] - t[0], 1e-9)
+    # velocity features from the model's trajectory, not the measurements: the measurement
+    # noise is in the residual force too, and a regressor carrying it would explain it
+    out = output_channels(jnp.asarray(states))
+    vm = np.stack([np.asarray(out[c]) for c in ("Xdot", "Ydot", "Zdot")], axis=1)
+    features = {
+        "const": np.ones_like(t), "height": -pos[:, 2] / 1000.0, "wind_x": wx, "wind_y": wy,
+        "air_x": vm[:, 0] - wx, "air_y": vm[:, 1] - wy, "air_z": vm[:, 2],
+        "sin_t": np.sin(2 * np.pi * (t - t[0]) / span), "cos_t": np.cos(2 * np.pi * (t - t[0]) / span),
+    }
+    return force_hint(t, vel, accel, features)
+
+
+def verdict(diag: Diagnosis) -> str:
+    """The diagnosis in plain words."""
+    c = diag.candidates
+    nom = diag.nominal
+    lines = []
+    if nom.residuals.passes:
+        lines.append("The nominal model's residuals pass the whiteness and cross-correlation tests "
+                     f"(level {diag.level:g}).")
+    else:
+        fails = nom.residuals.failures()
+        lines.append(f"The nominal model does not fit: {len(fails)} residual test(s) fail, e.g. "
+                     + "; ".join(fails[:3]) + ".")
+    if not diag.found:
+        p = min((r.lr_p if r.refit is not None else r.score_p) for r in c.values())
+        lines.append(f"No candidate effect is significant (smallest p = {p:.2g}, Bonferroni level "
+                     f"{diag.level / len(c):.2g}); nothing in the library explains the residuals better than noise.")
+    else:
+        best = c[diag.found[0]]
+        est = ", ".join(f"{n} = {v[0]:.4g} +- {v[2]:.2g}" for n, v in best.estimates.items())
+        lines.append(
+            f"Most likely missing: {best.label} -- {best.description} Evidence: score statistic {best.score:.1f} "
+            f"({best.score_dof} dof, p = {best.score_p:.2g}); adding it lowers the cost by "
+            f"{100 * best.cost_reduction:.1f} % (likelihood ratio {best.lr:.1f}, p = {best.lr_p:.2g}; "
+            f"AIC {best.refit.aic - nom.aic:+.1f}, BIC {best.refit.bic - nom.bic:+.1f}); estimate {est}; "
+            + ("the residuals then pass the tests." if best.refit.residuals.passes
+               else "the residuals still fail some tests, so something else may be missing too.")
+        )
+        if diag.indistinguishable:
+            others = ", ".join(f"{k} (AIC {c[k].refit.aic - best.refit.aic:+.1f})" for k in diag.indistinguishable)
+            lines.append(f"These data cannot tell {best.label} apart from {others}: they explain the residuals "
+                         f"about equally well (AIC within {diag.aic_margin:g}). Consider them together; data that "
+                         "separate them (another flight, attitude channels) would decide.")
+    weak = [r for r in c.values() if r.distinguishability < 0.2 and r.mimicked_by]
+    if weak:
+        lines.append("Cannot be separated from the base parameters with these channels: "
+                     + "; ".join(f"{r.label} (mimicked by {' and '.join(r.mimicked_by)}, "
+                                 f"{100 * r.distinguishability:.0f} % distinguishable)" for r in weak) + ".")
+    if diag.hint is not None and any(diag.hint.significant.values()):
+        lines.append("Library-independent hint (equation-error force): " + " | ".join(
+            s for s, ax in zip(diag.hint.sentences(), ("north", "east", "down")) if diag.hint.significant[ax]))
+    return "\n".join(lines)

@@ -1,0 +1,294 @@
+"""Figures, tables and the run folder of the missing-physics diagnosis."""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+from ._compare_report import clean_json  # noqa: E402
+
+_UNITS = {"X": "m", "Y": "m", "Z": "m", "Xdot": "m/s", "Ydot": "m/s", "Zdot": "m/s",
+          "phi": "rad", "theta": "rad", "psi": "rad", "p": "rad/s", "q": "rad/s", "r": "rad/s"}
+
+
+def _after(diag):
+    """The model to show "after": the last ladder step, else the best candidate's refit."""
+    if diag.ladder:
+        return diag.ladder[-1]
+    if diag.found:
+        return diag.candidates[diag.found[0]].refit
+    return None
+
+
+def _label(fit) -> str:
+    return "nominal" if not fit.effects else "+ " + " + ".join(fit.effects)
+
+
+def plot_residuals(diag, path=None):
+    """Residual time series per channel, before (nominal) and after, with the +-2 sigma band."""
+    after = _after(diag)
+    ch = diag.channels
+    fig, axes = plt.subplots(len(ch), 1, figsize=(9, 1.8 * len(ch)), sharex=True)
+    axes = np.atleast_1d(axes)
+    t = diag.nominal.residuals.t
+    for j, (ax, c) in enumerate(zip(axes, ch)):
+        ax.plot(t, diag.nominal.residuals.residuals[:, j], color="tab:red", lw=1, label=_label(diag.nominal))
+        if after is not None:
+            ax.plot(t, after.residuals.residuals[:, j], color="tab:blue", lw=1, label=_label(after))
+        s = diag.sigma[c]
+        ax.axhspan(-2 * s, 2 * s, color="0.85", zorder=0, label="±2σ noise")
+        ax.set_ylabel(f"{c} [{_UNITS.get(c, '')}]")
+    axes[0].legend(loc="upper left", fontsize=8, ncol=3)
+    axes[0].set_title(f"{diag.dataset}: residuals (measured − predicted)")
+    axes[-1].set_xlabel("t [s]")
+    fig.tight_layout()
+    return _save(fig, path)
+
+
+def plot_whiteness(diag, path=None):
+    """Residual autocorrelation per channel with the 99 % band (MATLAB ``resid``), before and after."""
+    after = _after(diag)
+    ch = diag.channels
+    fig, axes = plt.subplots(2, math.ceil(len(ch) / 2), figsize=(10, 5), sharey=True)
+    for ax, c in zip(np.ravel(axes), ch):
+        ra = diag.nominal.residuals
+        lags = np.arange(ra.max_lag + 1)
+        ax.stem(lags[1:], ra.acf[c][1:], linefmt="tab:red", markerfmt=".", basefmt=" ", label="nominal")
+        if after is not None:
+            ax.plot(lags[1:], after.residuals.acf[c][1:], "o-", color="tab:blue", ms=3, lw=1, label=_label(after))
+        ax.axhspan(-ra.band, ra.band, color="0.85", zorder=0)
+        ax.set_title(f"{c}: LB p = {ra.stats[c].whiteness_p:.1g}" + (
+            f" → {after.residuals.stats[c].whiteness_p:.2g}" if after is not None else ""), fontsize=9)
+        ax.set_xlabel("lag [samples]")
+    np.ravel(axes)[0].legend(fontsize=7)
+    fig.suptitle("Residual autocorrelation with the 99 % band of a white residual")
+    fig.tight_layout()
+    return _save(fig, path)
+
+
+def plot_xcorr(diag, path=None):
+    """Largest |cross-correlation| of each channel's residual with each regressor (nominal
+    and after); a dot marks a significant correlation."""
+    after = _after(diag)
+    fits = [diag.nominal] + ([after] if after is not None else [])
+    fig, axes = plt.subplots(1, len(fits), figsize=(5.5 * len(fits), 3.8), squeeze=False)
+    for ax, f in zip(axes[0], fits):
+        ra = f.residuals
+        regs = list(next(iter(ra.xcorr.values())).keys())
+        M = np.array([[ra.xcorr[c][u]["max_abs"] for u in regs] for c in ra.channels])
+        im = ax.imshow(M, vmin=0, vmax=1, cmap="magma_r", aspect="auto")
+        for i, c in enumerate(ra.channels):
+            for k, u in enumerate(regs):
+                if ra.xcorr[c][u]["correlated"]:
+                    ax.plot(k, i, "o", color="cyan", ms=4)
+        ax.set_xticks(range(len(regs)), regs, rotation=45, ha="right", fontsize=8)
+        ax.set_yticks(range(len(ra.channels)), ra.channels)
+        ax.set_title(f"{_label(f)}: max |r|, 99 % band {ra.band:.2f}", fontsize=9)
+    fig.colorbar(im, ax=axes[0].tolist(), shrink=0.8)
+    return _save(fig, path)
+
+
+def plot_ranking(diag, path=None):
+    """The evidence per candidate: score statistic and, for refitted ones, the AIC drop."""
+    labels = diag.ranking
+    c = diag.candidates
+    fig, axes = plt.subplots(1, 2, figsize=(11, 0.35 * len(labels) + 1.5), sharey=True)
+    y = np.arange(len(labels))[::-1]
+    score = [max(c[k].score, 1e-3) for k in labels]
+    col = ["tab:green" if k in diag.found else ("tab:orange" if c[k].significant else "0.6") for k in labels]
+    axes[0].barh(y, score, color=col)
+    axes[0].set_xscale("log")
+    axes[0].set_xlabel("score statistic at 'effect off' (log)")
+    axes[0].set_yticks(y, labels)
+    crit = [c[k].refit.aic - diag.nominal.aic if c[k].refit is not None else 0.0 for k in labels]
+    axes[1].barh(y, [-v for v in crit], color=col)
+    axes[1].set_xscale("symlog")
+    axes[1].set_xlabel("AIC drop after the refit (symlog; 0 = not refitted or no gain)")
+    fig.suptitle(f"{diag.dataset}: candidate effects (green: found, orange: significant)")
+    fig.tight_layout()
+    return _save(fig, path)
+
+
+def plot_identifiability(diag, path=None):
+    """Parameter correlation matrix and SE as a fraction of the bound range (base model)."""
+    idf = diag.identifiability
+    fig, axes = plt.subplots(1, 2, figsize=(12, 5), gridspec_kw={"width_ratios": [1.2, 1]})
+    im = axes[0].imshow(np.nan_to_num(idf.corr), vmin=-1, vmax=1, cmap="RdBu_r")
+    axes[0].set_xticks(range(len(idf.names)), idf.names, rotation=90, fontsize=7)
+    axes[0].set_yticks(range(len(idf.names)), idf.names, fontsize=7)
+    axes[0].set_title("correlation of the estimates (Cramér–Rao)")
+    fig.colorbar(im, ax=axes[0], shrink=0.8)
+    rel = np.minimum(idf.relative_se("hac"), 10.0)
+    axes[1].barh(np.arange(len(idf.names))[::-1], rel, color=["tab:red" if r >= 0.1 else "tab:blue" for r in rel])
+    axes[1].set_yticks(np.arange(len(idf.names))[::-1], idf.names, fontsize=7)
+    axes[1].set_xscale("log")
+    axes[1].axvline(0.1, color="k", ls="--", lw=0.8)
+    axes[1].set_xlabel("SE (coloured-residual) / bound range; red: not identifiable (≥ 0.1)")
+    fig.tight_layout()
+    return _save(fig, path)
+
+
+def plot_ladder(diag, path=None):
+    """The cost ladder from the nominal model through each added effect."""
+    fits = diag.ladder
+    fig, ax = plt.subplots(figsize=(6, 3.5))
+    ax.bar(range(len(fits)), [f.pem_cost for f in fits], color="tab:blue")
+    ax.set_xticks(range(len(fits)), [_label(f) for f in fits], rotation=20, ha="right")
+    ax.set_yscale("log")
+    ax.set_ylabel("PEM cost (Eqn 21)")
+    for i, f in enumerate(fits):
+        ax.text(i, f.pem_cost, "pass" if f.residuals.passes else "fail", ha="center", va="bottom", fontsize=8)
+    ax.set_title("cost ladder (pass/fail: residual tests)")
+    fig.tight_layout()
+    return _save(fig, path)
+
+
+def plot_hint(diag, path=None):
+    """The equation-error specific force per NED axis and its sparse-regression fit."""
+    h = diag.hint
+    fig, axes = plt.subplots(3, 1, figsize=(9, 6), sharex=True)
+    for i, (ax, name) in enumerate(zip(axes, ("north", "east", "down"))):
+        ax.plot(h.t, h.residual_force[:, i], color="0.4", lw=1)
+        ax.set_ylabel(f"{name} [m/s²]")
+        terms = ", ".join(h.terms[name]) or "none"
+        ax.set_title(f"{name}: features kept: {terms} (R² {h.r2[name]:.2f})", fontsize=9)
+    axes[-1].set_xlabel("t [s]")
+    fig.suptitle("Equation-error force: measured acceleration − model acceleration at the measured motion")
+    fig.tight_layout()
+    return _save(fig, path)
+
+
+def _save(fig, path):
+    if path is not None:
+        fig.savefig(path, dpi=110)
+        plt.close(fig)
+        return Path(path)
+    return fig
+
+
+def truth_check(diag, truth) -> dict:
+    """Compare with a synthetic truth: the hidden effect, its estimate in standard errors,
+    and each relevant model's PEM cost over the noise floor."""
+    from ..data import noise_floor
+
+    floor = noise_floor(truth, diag.search.pem_weights, len(diag.nominal.residuals.t), channels=diag.channels)
+    hidden = dict(truth.get("effect_params", {}))
+    labels = sorted({k.split(".")[0] for k in hidden})
+    out = {"noise_floor": floor, "hidden_effects": labels, "hidden_params": hidden,
+           "nominal_cost_over_floor": diag.nominal.pem_cost / floor, "found_hidden": None, "estimates": {}}
+    if labels:
+        out["found_hidden"] = all(lab in diag.found for lab in labels)
+        for lab in labels:
+            r = diag.candidates.get(lab)
+            if r is None or r.refit is None:
+                continue
+            out[f"{lab}_cost_over_floor"] = r.refit.pem_cost / floor
+            for n, (v, se_c, se_h) in r.estimates.items():
+                tv = hidden.get(n)
+                se = se_h if math.isfinite(se_h) and se_h > 0 else se_c
+                out["estimates"][n] = {"estimate": v, "truth": tv, "se": se,
+                                       "error_in_se": (v - tv) / se if tv is not None and se > 0 else None}
+    else:
+        out["found_hidden"] = not diag.found
+    return out
+
+
+def diagnosis_markdown(diag, truth_summary=None) -> str:
+    d = diag
+    lines = [f"# Diagnosis of `{d.dataset}`", "", "## Verdict", "", *d.verdict.split("\n"), ""]
+    lines += ["## Residuals of the nominal model", "",
+              "| channel | RMSE | bias | fit % | Theil U | noise σ | Ljung–Box p | white |", "|---|---|---|---|---|---|---|---|"]
+    for c, s in d.nominal.residuals.stats.items():
+        lines.append(f"| {c} | {s.rmse:.4g} | {s.bias:+.3g} | {s.fit_percent:.2f} | {s.theil:.3g} | {s.sigma:.3g} | "
+                     f"{s.whiteness_p:.2g} | {'yes' if s.white else 'no'} |")
+    lines += ["", "## Candidate effects", "",
+              "| rank | effect | score | dof | score p | distinguishable | refit cost drop | LR p | ΔAIC | ΔBIC | estimates (± SE) |",
+              "|---|---|---|---|---|---|---|---|---|---|---|"]
+    for i, k in enumerate(d.ranking, 1):
+        r = d.candidates[k]
+        if r.refit is not None:
+            est = "; ".join(f"{n} = {v[0]:.4g} ± {v[2]:.2g}" for n, v in r.estimates.items())
+            extra = (f"{100 * r.cost_reduction:.1f} % | {r.lr_p:.2g} | {r.refit.aic - d.nominal.aic:+.1f} | "
+                     f"{r.refit.bic - d.nominal.bic:+.1f} | {est}")
+        else:
+            extra = "not refitted | | | | "
+        mark = " **(found)**" if k in d.found else ""
+        lines.append(f"| {i} | {k}{mark} | {r.score:.1f} | {r.score_dof} | {r.score_p:.2g} | "
+                     f"{100 * r.distinguishability:.0f} % | {extra} |")
+    idf = d.identifiability
+    lines += ["", "## Identifiability of the base parameters (at the nominal fit)", "", "```", idf.summary(), "```", "",
+              "Strongest correlations: " + "; ".join(f"{a}–{b} {c:+.3f}" for a, b, c in idf.strongest_correlations(5)),
+              "", "Least-informed combinations (eigenvectors of the range-scaled information):", ""]
+    for u in idf.unidentifiable_directions():
+        comp = ", ".join(f"{k} {v:+.2f}" for k, v in u["components"].items())
+        lines.append(f"- SE along it {u['se_fraction_of_range']:.3g} × range: {comp}")
+    if d.hint is not None:
+        lines += ["", "## Library-independent hint (equation-error force, sparse regression)", ""]
+        lines += [f"- {s}" for s in d.hint.sentences()]
+        lines.append(f"- equivalent horizontal wind error: ({d.hint.equivalent_wind[0]:+.2f}, "
+                     f"{d.hint.equivalent_wind[1]:+.2f}) m/s (north, east)")
+    if d.ladder:
+        lines += ["", "## Cost ladder", "", "| model | PEM cost | χ² | AIC | BIC | residual tests |", "|---|---|---|---|---|---|"]
+        for f in d.ladder:
+            lines.append(f"| {_label(f)} | {f.pem_cost:.5g} | {f.chi2:.1f} | {f.aic:.1f} | {f.bic:.1f} | "
+                         f"{'pass' if f.residuals.passes else 'fail'} |")
+    if truth_summary is not None:
+        t = truth_summary
+        lines += ["", "## Against the synthetic truth", "",
+                  f"- hidden effect(s): {', '.join(t['hidden_effects']) or 'none'}; found: {t['found_hidden']}",
+                  f"- nominal cost / noise floor: {t['nominal_cost_over_floor']:.3f}"]
+        for lab in t["hidden_effects"]:
+            if f"{lab}_cost_over_floor" in t:
+                lines.append(f"- with {lab}: cost / noise floor {t[f'{lab}_cost_over_floor']:.3f}")
+        for n, e in t["estimates"].items():
+            lines.append(f"- {n}: {e['estimate']:.4g} (truth {e['truth']:.4g}, {e['error_in_se']:+.1f} SE)")
+    lines += ["", "## Timings", "", ", ".join(f"{k} {v:.1f} s" for k, v in d.timings.items()), ""]
+    return "\n".join(lines)
+
+
+def write_diagnosis_run(diag, out_dir, truth=None) -> dict:
+    """Write ``diagnosis.json`` (also as ``summary.json``), ``report.md``, ``ranking.csv``
+    and ``figures/*.png``. Returns the JSON dict."""
+    out = Path(out_dir)
+    (out / "figures").mkdir(parents=True, exist_ok=True)
+    from ..data import read_truth
+
+    truth_dict = read_truth(truth) if isinstance(truth, (str, Path)) else truth
+    s = diag.to_dict()
+    ts = truth_check(diag, truth_dict) if truth_dict is not None else None
+    if ts is not None:
+        s["truth"] = ts
+    s = clean_json(s)
+    for name in ("diagnosis.json", "summary.json"):
+        (out / name).write_text(json.dumps(s, indent=2) + "\n")
+    with open(out / "ranking.csv", "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["rank", "effect", "score", "score_dof", "score_p", "distinguishability", "refitted",
+                    "cost_reduction", "lr", "lr_p", "delta_aic", "delta_bic", "significant", "found"])
+        for i, k in enumerate(diag.ranking, 1):
+            r = diag.candidates[k]
+            ref = r.refit is not None
+            w.writerow([i, k, r.score, r.score_dof, r.score_p, r.distinguishability, ref,
+                        r.cost_reduction if ref else "", r.lr if ref else "", r.lr_p if ref else "",
+                        r.refit.aic - diag.nominal.aic if ref else "", r.refit.bic - diag.nominal.bic if ref else "",
+                        r.significant, k in diag.found])
+    fig = out / "figures"
+    plot_residuals(diag, fig / "residuals.png")
+    plot_whiteness(diag, fig / "whiteness.png")
+    plot_xcorr(diag, fig / "cross_correlation.png")
+    plot_ranking(diag, fig / "ranking.png")
+    plot_identifiability(diag, fig / "identifiability.png")
+    if diag.ladder:
+        plot_ladder(diag, fig / "ladder.png")
+    if diag.hint is not None:
+        plot_hint(diag, fig / "force_hint.png")
+    (out / "report.md").write_text(diagnosis_markdown(diag, ts))
+    return s

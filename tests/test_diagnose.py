@@ -1,0 +1,264 @@
+"""The missing-physics loop on data with a hidden effect: the nominal model fails its
+residual tests, the hidden effect is found (or named with the candidates the data cannot
+tell it from), adding it brings the residuals to white and the cost to the noise floor, and
+its estimate agrees with the truth; on the control nothing is reported.
+
+The five bundled scenarios (``data/hidden_effects``) are diagnosed once per session with
+the defaults of ``python -m parasim_jax.diagnose``; they share one set of compiled programs.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import equinox as eqx
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import parasim_jax as ps
+from parasim_jax.data import make_synthetic_flight, noise_floor, read_flight_data, read_truth
+from parasim_jax.diagnose import acf, analyse_residuals, chi2_sf, identifiability, ljung_box, noise_sigma
+from parasim_jax.diagnose._stats import norm_isf
+
+DATA = Path(__file__).resolve().parents[1] / "data" / "hidden_effects"
+SCENARIOS = ("wind_bias", "wind_scale", "wind_shear", "glide")
+
+
+@pytest.fixture(scope="session")
+def diagnoses():
+    out = {}
+    for name in SCENARIOS + ("control",):
+        data = read_flight_data(DATA / f"{name}.csv")
+        out[name] = (ps.diagnose(data, progress=False), read_truth(DATA / f"{name}.truth.json"))
+    return out
+
+
+# -- statistics against independent expectations ---------------------------------------------
+
+
+def test_statistics_helpers():
+    np.testing.assert_allclose(chi2_sf(3.841458820694124, 1), 0.05, rtol=1e-9)
+    np.testing.assert_allclose(chi2_sf(9.21034037197618, 2), 0.01, rtol=1e-9)  # exp(-x/2) for 2 dof
+    np.testing.assert_allclose(norm_isf(0.005), 2.5758293035489, rtol=1e-9)
+    np.testing.assert_allclose(norm_isf(1e-10), 6.361340902404056, rtol=1e-8)
+    rng = np.random.default_rng(0)
+    t = np.arange(400.0)
+    e = 0.3 * rng.standard_normal(400)
+    # differencing ignores a slow drift: the noise estimate is the white part's
+    assert abs(noise_sigma(e + 0.02 * t + np.sin(t / 30)) / 0.3 - 1) < 0.1
+    r = acf(np.sin(t / 5.0), 5)
+    assert r[0] == 1.0 and r[1] > 0.9
+
+
+def test_whiteness_has_its_nominal_size_and_catches_colour():
+    rng = np.random.default_rng(1)
+    n, trials = 121, 400
+    L = 20
+    p = np.array([chi2_sf(*ljung_box(acf(rng.standard_normal(n), L), n)) for _ in range(trials)])
+    # under white noise the p-values are uniform: 5 % of them below 0.05 (binomial 3 sigma)
+    assert abs(np.mean(p < 0.05) - 0.05) < 3 * math.sqrt(0.05 * 0.95 / trials)
+    # a slowly varying error (AR(1), coefficient 0.8) is caught; a weak colour (0.3) is not
+    # reliably caught over 20 lags of 121 samples -- the test's power is in the slow errors a
+    # missing effect leaves
+    ar = np.zeros(n)
+    w = rng.standard_normal(n)
+    for k in range(1, n):
+        ar[k] = 0.8 * ar[k - 1] + w[k]
+    assert chi2_sf(*ljung_box(acf(ar, L), n)) < 1e-6
+
+
+def test_residual_analysis_on_known_cases():
+    rng = np.random.default_rng(2)
+    t = np.arange(121.0)
+    y = np.stack([np.sin(t / 10), t], axis=1)
+    ra = analyse_residuals(t, y, y, ("X", "Y"))
+    assert ra.stats["X"].rmse == 0 and ra.stats["X"].fit_percent == 100 and ra.stats["X"].theil == 0
+    noisy = y + rng.standard_normal(y.shape) * [0.05, 0.5]
+    ra = analyse_residuals(t, noisy, y, ("X", "Y"), {"time": t, "wind_x": np.cos(t / 7)})
+    assert ra.passes, ra.failures()
+    biased = noisy + np.stack([0.002 * t, np.zeros_like(t)], axis=1)
+    ra = analyse_residuals(t, biased, y, ("X", "Y"), {"time": t})
+    assert not ra.stats["X"].white and ra.xcorr["X"]["time"]["correlated"] and ra.stats["Y"].white
+    with pytest.raises(ValueError, match="NaN or inf"):
+        analyse_residuals(t, y * np.nan, y, ("X", "Y"))
+    with pytest.raises(ValueError, match="do not match"):
+        analyse_residuals(t, y, y[:, :1], ("X", "Y"))
+
+
+def test_identifiability_of_a_linear_model_is_ols():
+    # y = X b + noise: the Cramer-Rao SE is the OLS SE; two collinear columns are flagged
+    rng = np.random.default_rng(3)
+    n = 200
+    X = np.stack([np.ones(n), np.linspace(-1, 1, n), rng.standard_normal(n)], axis=1)
+    idf = identifiability(X, rng.standard_normal(n), n, ["a", "b", "c"], ["-"] * 3, np.zeros(3), np.ones(3))
+    np.testing.assert_allclose(idf.se_crlb, np.sqrt(np.diag(np.linalg.inv(X.T @ X))), rtol=1e-10)
+    assert np.all(np.abs(idf.se_hac / idf.se_crlb - 1) < 0.35)
+    Xc = np.stack([X[:, 1], 2 * X[:, 1], X[:, 2]], axis=1)
+    idf = identifiability(Xc, rng.standard_normal(n), n, ["a", "b", "c"], ["-"] * 3, np.zeros(3), np.ones(3))
+    assert np.isinf(idf.se_crlb[0]) and np.isinf(idf.se_crlb[1]) and np.isfinite(idf.se_crlb[2])
+    d = idf.unidentifiable_directions(1)[0]
+    assert set(d["components"]) >= {"a", "b"}
+
+
+def test_frozen_parameters_and_per_start_functions():
+    # lower == upper freezes a parameter; fn_axes gives every start its own function
+    class Quad(eqx.Module):
+        centre: jnp.ndarray
+
+        def __call__(self, z):
+            return z - self.centre
+
+    fn = Quad(jnp.array([[0.2, 0.7], [0.6, 0.3]]))
+    lo = np.array([[0.0, 0.0], [0.5, 0.0]])
+    hi = np.array([[1.0, 1.0], [0.5, 1.0]])
+    res = ps.fit_multistart(ps.LeastSquaresFit(max_iterations=20), fn, np.full((2, 2), 0.4), lo, hi, progress=False,
+                            fn_axes=Quad(0))
+    np.testing.assert_allclose(res.z, [[0.2, 0.7], [0.5, 0.3]], atol=1e-6)
+
+
+# -- the hidden-effect scenarios -------------------------------------------------------------
+
+
+@pytest.mark.parametrize("name", SCENARIOS)
+def test_hidden_effect_is_found_and_explains_the_data(diagnoses, name):
+    diag, truth = diagnoses[name]
+    hidden = sorted({k.split(".")[0] for k in truth["effect_params"]})
+    assert hidden == [name]
+    # the nominal model does not fit
+    assert not diag.nominal.residuals.passes
+    # found: ranked first, or named together with the candidates the data cannot tell apart
+    assert name in diag.found, (diag.found, diag.verdict)
+    assert diag.found[0] == name or name in diag.indistinguishable
+    if diag.found[0] != name:
+        assert "cannot tell" in diag.verdict and name in diag.verdict
+    r = diag.candidates[name]
+    assert r.significant and r.refit is not None
+    # adding it: white, uncorrelated residuals and a cost within 10 % of the noise floor
+    assert r.refit.residuals.passes, r.refit.residuals.failures()
+    floor = noise_floor(truth, diag.search.pem_weights, len(diag.nominal.residuals.t))
+    assert r.refit.pem_cost <= 1.10 * floor, r.refit.pem_cost / floor
+    # the estimate lies within 3 standard errors (coloured-residual SE) of the truth
+    for n, (value, se_crlb, se_hac) in r.estimates.items():
+        assert abs(value - truth["effect_params"][n]) <= 3 * se_hac, (n, value, se_hac)
+
+
+def test_glide_magnitude_is_estimated(diagnoses):
+    # the glide's body direction trades off against the heading psi0, which position data
+    # hardly see; its magnitude does not, so it is checked too (delta method on the HAC
+    # covariance of the refit)
+    diag, truth = diagnoses["glide"]
+    r = diag.candidates["glide"]
+    idf = diag.search.identifiability(r.refit.theta, ("glide",))
+    i, j = idf.names.index("glide.x"), idf.names.index("glide.y")
+    x, y = r.estimates["glide.x"][0], r.estimates["glide.y"][0]
+    c = math.hypot(x, y)
+    g = np.array([x / c, y / c])
+    rho, J = diag.search.whitened_jacobian(r.refit.theta)
+    free = diag.search.free_indices(("glide",))
+    cov = np.linalg.pinv(J[:, free].T @ J[:, free])
+    se = float(np.sqrt(g @ cov[np.ix_([i, j], [i, j])] @ g))
+    assert abs(c - math.hypot(truth["effect_params"]["glide.x"], truth["effect_params"]["glide.y"])) <= 3 * se
+
+
+def test_control_reports_nothing(diagnoses):
+    diag, truth = diagnoses["control"]
+    assert diag.nominal.residuals.passes, diag.nominal.residuals.failures()
+    assert diag.found == [] and not any(r.significant for r in diag.candidates.values())
+    assert "No candidate effect is significant" in diag.verdict
+
+
+def test_paper_identifiability_finding(diagnoses):
+    # with positions and velocities only, C_m and the apparent-mass scales are not
+    # identifiable and the C_d offset and scale are strongly correlated (the paper's finding)
+    diag, _ = diagnoses["control"]
+    idf = diag.identifiability
+    rel = dict(zip(idf.names, idf.relative_se("hac")))
+    for n in ("cm_scale", "a11_scale", "a15_scale", "a33_scale", "a55_scale"):
+        assert rel[n] > 0.1, (n, rel[n])
+    assert rel["X0"] < 0.1 and rel["Z0"] < 0.1
+    i, j = idf.names.index("cd_offset"), idf.names.index("cd_scale")
+    assert abs(idf.corr[i, j]) > 0.9, idf.corr[i, j]
+
+
+def test_attitude_and_rate_channels_make_cm_identifiable():
+    # "what data would make them identifiable": the same flight with attitude and rate
+    # channels (sigma 0.01 rad, 0.005 rad/s) shrinks the C_m scale's standard error (the yaw
+    # rate r is left out: the axisymmetric model has none, and Eqn 22 cannot scale a zero)
+    channels_all = tuple(c for c in ps.OUTPUT_NAMES if c != "r")
+    data, truth = make_synthetic_flight(seed=7, duration=60.0, channels=channels_all)
+    base = ps.paper_parameters({c: float(data.channels[c][0]) for c in ("X", "Y", "Z", "Xdot", "Ydot", "Zdot")})
+    theta = base.vector({**truth["params"], **truth["y0"]})
+    se = {}
+    for label, channels in (("pos_vel", ps.PAPER_CHANNELS), ("all", channels_all)):
+        cost = ps.make_pem_cost(data, base, channels=channels)
+        sig = np.array([truth["noise"]["sigmas"][c] for c in channels])
+        cost = eqx.tree_at(lambda c: c.weights, cost, jnp.asarray(1 / sig**2))
+        r, J = cost.residual_jacobian(theta)
+        idf = identifiability(np.asarray(J), np.asarray(r), len(data.t), base.names, base.units, theta, base.span)
+        se[label] = dict(zip(base.names, idf.se_crlb))
+    assert se["all"]["cm_scale"] < 0.2 * se["pos_vel"]["cm_scale"], (se["all"]["cm_scale"], se["pos_vel"]["cm_scale"])
+
+
+def test_user_written_effect_goes_through_the_whole_loop():
+    # An effect the library does not have: the canopy disreefs at t = 40 s, adding drag.
+    class Disreef(ps.AbstractEffect):
+        """Extra drag dC_d after the reefing line is cut at ``t_cut`` (smooth over 2 s)."""
+
+        extra_cd: jnp.ndarray = eqx.field(default=0.0, converter=jnp.asarray)
+        t_cut: jnp.ndarray = eqx.field(default=40.0, converter=jnp.asarray)
+        parameters = {"extra_cd": ("-", -0.3, 0.3, "drag coefficient added after the cut")}
+
+        def force_moment(self, t, state, fc, system):
+            dcd = self.extra_cd * 0.5 * (1.0 + jnp.tanh((t - self.t_cut) / 4.0))
+            F = -0.5 * fc.rho * fc.airspeed * system.S_ref * dcd * fc.v_air
+            return F, jnp.cross(system.R_CB, F)
+
+    data, truth = make_synthetic_flight(seed=11, effects={"disreef": Disreef(extra_cd=0.08)})
+    cands = {"disreef": Disreef(), **ps.effect_library(["wind_bias", "updraft", "density"])}
+    diag = ps.diagnose(data, cands, add=["disreef"], progress=False)
+    assert not diag.nominal.residuals.passes
+    assert diag.found and diag.found[0] == "disreef", diag.verdict
+    after = diag.ladder[-1]
+    # the nominal fit absorbs much of the step in its C_d (so the drop is modest), but the
+    # Z/Zdot residuals are coloured until the effect is added
+    assert after.residuals.passes and after.pem_cost < diag.nominal.pem_cost
+    floor = noise_floor(truth, diag.search.pem_weights, len(data.t))
+    assert after.pem_cost <= 1.10 * floor
+    v, _, se = diag.candidates["disreef"].estimates["disreef.extra_cd"]
+    assert abs(v - 0.08) <= 3 * se
+
+
+def test_diagnose_cli(diagnoses, tmp_path, capsys):
+    from parasim_jax.diagnose._cli import main
+
+    with pytest.raises(SystemExit) as e:
+        main(["--help"])
+    assert e.value.code == 0
+    assert "--add" in capsys.readouterr().out
+    with pytest.raises(SystemExit) as e:
+        main(["--data", str(DATA / "control.csv"), "--add", "warp_drive"])
+    assert e.value.code == 2
+    with pytest.raises(SystemExit) as e:
+        main(["--data", str(tmp_path / "nope.csv")])
+    assert e.value.code == 2
+    out = tmp_path / "run"
+    # the current estimate from the session's nominal fit (a user's fitted model), as JSON
+    diag, _ = diagnoses["wind_bias"]
+    est = tmp_path / "estimate.json"
+    est.write_text(json.dumps(dict(zip(diag.search.base.names, map(float, diag.nominal.theta)))))
+    assert main(["--data", str(DATA / "wind_bias.csv"), "--add", "wind_bias", "--output", str(out), "--quiet",
+                 "--only-top", "--estimate", str(est)]) == 0
+    s = json.loads((out / "diagnosis.json").read_text())
+    assert s == json.loads((out / "summary.json").read_text())
+    assert s["found"][0] == "wind_bias" and s["truth"]["found_hidden"] is True
+    assert [m["effects"] for m in s["ladder"]] == [[], ["wind_bias"]]
+    assert s["ladder"][1]["pem_cost"] < 0.1 * s["ladder"][0]["pem_cost"] and s["ladder"][1]["residuals_pass"]
+    for k in ("score", "score_p", "lr_p", "aic", "bic", "cost_reduction"):
+        assert k in s["candidates"][0]
+    for f in ("residuals", "whiteness", "cross_correlation", "ranking", "identifiability", "ladder", "force_hint"):
+        assert (out / "figures" / f"{f}.png").is_file(), f
+    assert "Most likely missing: wind_bias" in (out / "report.md").read_text()
+    assert "wind_bias" in capsys.readouterr().out
