@@ -498,16 +498,25 @@ class CandidateModels:
     def profile(self, theta, name: str, values: Sequence[float], effects: Iterable[str] = (), **kw) -> dict:
         """Profile likelihood: refit everything else with ``name`` held at each value.
 
+        ``theta`` should be the fitted optimum of the same model (its chi2 is the reference).
+
         Returns:
             ``{"values", "chi2", "delta_chi2", "ci95"}``; ``ci95`` is the range where
             ``delta_chi2 < 3.84`` on the grid (``None`` at a grid end means "beyond").
         """
+        if self.sigma is None:
+            raise ValueError("set the noise first (set_noise, or run diagnose), so that chi2 is defined")
         effects = tuple(effects)
         z0 = self.z(theta)
-        fits = self.fit([(effects, z0, {name: float(v)}) for v in values], **kw)
-        c2 = np.array([f.chi2 for f in fits])
-        free_fit = self.fit([(effects, z0, {})], **kw)[0]
-        best = min(float(np.min(c2)), free_fit.chi2)
+        # two starts per point, keeping the better: theta itself, and theta's model factors
+        # with the initial states re-initialised (a single start can stall off the profile)
+        z1 = self.z_off.copy()
+        factors = [self.space.index(n) for n in MODEL_PARAMETER_NAMES if n in self.base.names]
+        z1[factors] = np.clip(z0[factors], 0.02, 0.98)
+        fits = self.fit([(effects, z, {name: float(v)}) for v in values for z in (z0, z1)], **kw)
+        c2 = np.array([min(fits[2 * i].chi2, fits[2 * i + 1].chi2) for i in range(len(values))])
+        # the reference is the best of the profile and of theta itself (normally the fit's optimum)
+        best = min(float(np.min(c2)), self.summarise([effects], np.asarray(theta)[None])[0].chi2)
         d = c2 - best
         inside = np.flatnonzero(d < 3.84)
         ci = (None, None)
