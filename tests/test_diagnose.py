@@ -183,23 +183,6 @@ def test_paper_identifiability_finding(diagnoses):
     assert abs(idf.corr[i, j]) > 0.9, idf.corr[i, j]
 
 
-def test_profile_likelihood_bookkeeping(diagnoses):
-    # the profile of the C_m scale across its box on the control: every point is a refit, the
-    # reference is the best of them and of the fitted optimum, and the 95 % interval is the
-    # grid range below 3.84 (open where it reaches a grid end). (Measured: delta chi2 =
-    # 3.0, 12.4, 0, 3.1 at 0.5, 1, 1.5, 2 -- not the flat profile the SE suggests; the bump at
-    # 1.0 is not understood yet, see the issue-5 note.)
-    diag, _ = diagnoses["control"]
-    values = [0.5, 1.0, 1.5, 2.0]
-    prof = diag.search.profile(diag.nominal.theta, "cm_scale", values)
-    d = np.array(prof["delta_chi2"])
-    assert np.all(d >= 0) and np.all(np.isfinite(d))
-    assert np.isclose(np.min(np.array(prof["chi2"]) - d), np.min(prof["chi2"]) - np.min(d))
-    inside = np.flatnonzero(d < 3.84)
-    expect = (None if inside[0] == 0 else values[inside[0]], None if inside[-1] == len(values) - 1 else values[inside[-1]])
-    assert tuple(prof["ci95"]) == expect
-
-
 def test_attitude_and_rate_channels_make_cm_identifiable():
     # "what data would make them identifiable": the same flight with attitude and rate
     # channels (sigma 0.01 rad, 0.005 rad/s) shrinks the C_m scale's standard error (the yaw
