@@ -327,8 +327,11 @@ class SPSA(eqx.Module):
             n = self.n_calibration
             deltas = self.perturbation.sample(sub, (n,) + theta0.shape, theta0.dtype)
             c1 = gains.perturbation_size(1)
+            # H(theta0) rides in the same batch as the calibration points: one compiled solve
             points = jnp.clip(jnp.concatenate([theta0 + c1 * deltas, theta0 - c1 * deltas]), lower, upper)
-            y = jax.vmap(cost)(points)
+            y_all = jax.vmap(cost)(jnp.concatenate([points, theta0[None]]))
+            _check_scalar(y_all[-1])
+            y, y0 = y_all[:-1], y_all[-1]
             ghat = ((y[:n] - y[n:]) / (2 * c1))[:, None] / deltas
             finite = jnp.all(jnp.isfinite(ghat), axis=1, keepdims=True)
             n_finite = jnp.sum(finite)
@@ -337,9 +340,8 @@ class SPSA(eqx.Module):
             ok = (n_finite > 0) & (mag > 0) & jnp.isfinite(a_new)
             gains = eqx.tree_at(lambda g: g.a, gains, jnp.where(ok, a_new, gains.a))
             n_eval += 2 * n
-        y0 = cost(theta0)
-        if jnp.shape(y0) != ():
-            raise ValueError(f"cost must return a scalar, got shape {jnp.shape(y0)}")
+        else:
+            y0 = _check_scalar(cost(theta0))
         zero = jnp.array(0, dtype=jnp.result_type(int))
         return SPSAState(
             k=zero + 1,
@@ -472,6 +474,12 @@ class SPSA(eqx.Module):
             gains=state.gains,
             state=state,
         )
+
+
+def _check_scalar(y):
+    if jnp.shape(y) != ():
+        raise ValueError(f"cost must return a scalar, got shape {jnp.shape(y)}")
+    return y
 
 
 def _bounds(lower, upper, shape, dtype):
