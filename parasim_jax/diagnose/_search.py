@@ -495,6 +495,16 @@ class CandidateModels:
         return identifiability(J[:, idx], rho, len(self.data.t), [self.names[i] for i in idx],
                                [self.space.units[i] for i in idx], np.asarray(theta)[idx], self.span[idx])
 
+    def refit_start(self, theta) -> np.ndarray:
+        """The normalised start of a refit from the estimate ``theta``: its model factors
+        theta_1..7, pulled 2 % inside their box (a factor on a bound cannot leave it in the
+        sine coordinates of the box), with the initial states and effects at ``z_off`` (the
+        data's first sample, effects off)."""
+        z = self.z_off.copy()
+        factors = [self.space.index(n) for n in MODEL_PARAMETER_NAMES if n in self.base.names]
+        z[factors] = np.clip(self.z(theta)[factors], 0.02, 0.98)
+        return z
+
     def profile(self, theta, name: str, values: Sequence[float], effects: Iterable[str] = (), **kw) -> dict:
         """Profile likelihood: refit everything else with ``name`` held at each value.
 
@@ -510,9 +520,7 @@ class CandidateModels:
         z0 = self.z(theta)
         # two starts per point, keeping the better: theta itself, and theta's model factors
         # with the initial states re-initialised (a single start can stall off the profile)
-        z1 = self.z_off.copy()
-        factors = [self.space.index(n) for n in MODEL_PARAMETER_NAMES if n in self.base.names]
-        z1[factors] = np.clip(z0[factors], 0.02, 0.98)
+        z1 = self.refit_start(theta)
         fits = self.fit([(effects, z, {name: float(v)}) for v in values for z in (z0, z1)], **kw)
         c2 = np.array([min(fits[2 * i].chi2, fits[2 * i + 1].chi2) for i in range(len(values))])
         # the reference is the best of the profile and of theta itself (normally the fit's optimum)
@@ -706,9 +714,7 @@ def diagnose(
     # heading and position offsets), and from there some effects (a glide) are not found.
     z_est = search.z(theta0)
     z_est[:nb] = np.clip(z_est[:nb], 0.02, 0.98)
-    z_start = search.z_off.copy()
-    factors = [search.space.index(n) for n in MODEL_PARAMETER_NAMES if n in search.base.names]
-    z_start[factors] = z_est[factors]
+    z_start = search.refit_start(theta0)
     starts = [z_start] + ([z_est] if also_from_estimate else [])
     labels = [()] + [(lab,) for lab in chosen]
     fits = search.fit([(lab, z, {}) for lab in labels for z in starts], progress=progress, desc="refits")
