@@ -7,7 +7,8 @@ same 121 output times) at parameter points drawn like the study's starts, and mu
 median time per simulation by the study's evaluation count. The study itself is run twice:
 with the paper's gains (a = 1, c = 0.01; in our normalised units most of its steps overshoot
 to the box corners, where the apparent-mass scales make the ODE stiff) and with Spall's
-calibrated gains (``--calibrate``), which is what we recommend.
+calibrated gains (``--calibrate``), which is what we recommend. Each study runs in a fresh
+Python process, so every compile counts, as it does for ``python -m parasim_jax.run``.
 
 Usage: ``python benchmarks/bench_study.py [--quick]`` -> ``results/study.{json,md}``.
 """
@@ -15,6 +16,8 @@ Usage: ``python benchmarks/bench_study.py [--quick]`` -> ``results/study.{json,m
 from __future__ import annotations
 
 import argparse
+import json
+import subprocess
 import sys
 import time
 from pathlib import Path
@@ -29,6 +32,7 @@ import jax.numpy as jnp  # noqa: E402
 from scipy.integrate import solve_ivp  # noqa: E402
 
 import parasim_jax as ps  # noqa: E402
+from parasim_jax.estimate._study import study_setup  # noqa: E402
 
 DATA = Path(__file__).resolve().parents[1] / "data" / "synthetic_g12.csv"
 TARGET_S = 30.0
@@ -74,22 +78,56 @@ def time_scipy(cost, space, n_samples: int, seed: int = 0) -> dict:
             "min_s": float(np.min(times)), "max_s": float(np.max(times)), "median_nfev": float(np.median(nfev))}
 
 
+CONFIGS = {
+    "paper_gains": {},
+    "calibrated_gains": {"calibrate": True},
+}
+
+
+def child(name: str, n_starts: int, n_it: int) -> int:
+    """Run one study in this (fresh) process and print its numbers as JSON on the last line."""
+    data = ps.read_flight_data(DATA)
+    out, r = time_study(data, ps.StudyConfig(n_starts=n_starts, n_iterations=n_it, **CONFIGS[name]))
+    print(json.dumps(out))
+    return 0
+
+
+def run_fresh(name: str, n_starts: int, n_it: int) -> dict:
+    """One study in a fresh Python process, so that every compile (the nominal prediction's
+    included) counts, as it does for a user's ``python -m parasim_jax.run``."""
+    t0 = time.perf_counter()
+    proc = subprocess.run([sys.executable, __file__, "--child", name, "--starts", str(n_starts), "--iterations", str(n_it)],
+                          capture_output=True, text=True)
+    if proc.returncode != 0:
+        raise RuntimeError(f"study {name} failed:\n{proc.stderr[-3000:]}")
+    out = json.loads(proc.stdout.strip().splitlines()[-1])
+    out["process_wall_s"] = time.perf_counter() - t0  # imports and interpreter start included
+    return out
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--quick", action="store_true", help="8 starts x 10 iterations, 3 scipy samples")
     ap.add_argument("--scipy-samples", type=int, default=8)
     ap.add_argument("--out", type=Path, default=RESULTS_DIR)
+    ap.add_argument("--child", choices=sorted(CONFIGS), help=argparse.SUPPRESS)
+    ap.add_argument("--starts", type=int, default=40, help=argparse.SUPPRESS)
+    ap.add_argument("--iterations", type=int, default=100, help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
+    if args.child:
+        return child(args.child, args.starts, args.iterations)
     data = ps.read_flight_data(DATA)
     n_starts, n_it = (8, 10) if args.quick else (40, 100)
-    res = {"machine": machine_info(), "data": DATA.name, "quick": args.quick, "devices": len(jax.local_devices())}
-    res["paper_gains"], r = time_study(data, ps.StudyConfig(n_starts=n_starts, n_iterations=n_it))
-    res["calibrated_gains"], _ = time_study(data, ps.StudyConfig(n_starts=n_starts, n_iterations=n_it, calibrate=True))
-    sc = time_scipy(r.cost, r.space, 3 if args.quick else args.scipy_samples)
+    res = {"machine": machine_info(), "data": DATA.name, "quick": args.quick, "devices": len(jax.local_devices()),
+           "protocol": "each study in a fresh process (all compiles count); scipy timed afterwards in this process"}
+    for name in CONFIGS:
+        res[name] = run_fresh(name, n_starts, n_it)
+    space, cost, _, _ = study_setup(data, ps.PAPER_CHANNELS, 1, 0)
+    sc = time_scipy(cost, space, 3 if args.quick else args.scipy_samples)
     n_eval = res["calibrated_gains"]["n_evaluations"]
     sc["extrapolated_study_s"] = sc["median_s_per_simulation"] * n_eval
     res["scipy"] = sc
-    for k in ("paper_gains", "calibrated_gains"):
+    for k in CONFIGS:
         res[k]["speedup_vs_scipy_extrapolated"] = sc["median_s_per_simulation"] * res[k]["n_evaluations"] / res[k]["wall_s"]
 
     rows = [("study (paper gains a=1, c=0.01)", res["paper_gains"]), ("study (calibrated gains)", res["calibrated_gains"])]
@@ -97,10 +135,10 @@ def main(argv=None) -> int:
              f"{n_starts} starts x {n_it} iterations on `{DATA.name}` (121 samples, 1 Hz), {res['devices']} device(s); "
              f"{res['machine']['platform']}, {res['machine']['cpu_count']} CPUs, {res['machine']['date']}"
              f"{' (QUICK)' if args.quick else ''}.", "",
-             "| run | wall incl. compile [s] | compile [s] | iterations [s] | evaluations | median cost / noise floor | speed-up vs scipy (extrapolated) |",
-             "|---|---|---|---|---|---|---|"]
+             "| run | study wall incl. compile [s] | compile [s] | iterations [s] | process wall incl. imports [s] | evaluations | median cost / noise floor | speed-up vs scipy (extrapolated) |",
+             "|---|---|---|---|---|---|---|---|"]
     for name, v in rows:
-        lines.append(f"| {name} | {v['wall_s']:.1f} | {v['compile_s']:.1f} | {v['run_s']:.1f} | {v['n_evaluations']} | "
+        lines.append(f"| {name} | {v['wall_s']:.1f} | {v['compile_s']:.1f} | {v['run_s']:.1f} | {v['process_wall_s']:.1f} | {v['n_evaluations']} | "
                      f"{v['median_final_cost_over_noise_floor']:.3f} | {v['speedup_vs_scipy_extrapolated']:.0f}x |")
     lines += ["", f"scipy RK45 per simulation (same vector field, jitted, via NumPy; {sc['samples']} samples): median "
               f"{sc['median_s_per_simulation'] * 1e3:.0f} ms (min {sc['min_s'] * 1e3:.0f}, max {sc['max_s'] * 1e3:.0f}; "

@@ -604,6 +604,20 @@ def study_summary(result: StudyResult, data, traj: Trajectory | None = None, tru
                          "error_percent": (est - known[n]) / abs(known[n]) * 100 if known[n] != 0 else None,
                          "truth_in_bounds": bool(sp.lower[i] <= known[n] <= sp.upper[i])}
         cost_true = _num(result.cost(np.asarray(theta_true)))
+        if nf is not None and cost_true is not None and cost_true > 0:
+            # the realised floor: the true model's cost given this record's noise (the expected
+            # floor's finite-sample draw); no fit of these data can do much better than it
+            r = np.asarray(result.final_cost)[inl] / cost_true
+            r = r[np.isfinite(r)]
+            nf["realised"] = {
+                "value": cost_true, "over_expected": cost_true / nf["value"],
+                "definition": "H(theta_true) on these data (the cost of the true model given this noise realisation)",
+                "final_cost_ratio": (
+                    {"median": float(np.median(r)), "q25": float(np.percentile(r, 25)),
+                     "q75": float(np.percentile(r, 75)), "min": float(r.min()), "max": float(r.max()),
+                     "fraction_within_10_percent": float(np.mean(r < 1.10))}
+                    if r.size else None),
+            }
         tr = {
             "params": dict(truth.get("params", {})), "y0": dict(truth.get("y0", {})),
             "cost_at_truth": cost_true,
@@ -744,7 +758,16 @@ def _write_report(path: Path, s: dict, figures: dict) -> None:
         if q is not None:
             lines.append(f"Final cost / noise floor over the inliers: median **{q['median']:.3g}**, quartiles "
                          f"{q['q25']:.3g}..{q['q75']:.3g} (range {q['min']:.3g}..{q['max']:.3g}).")
-        if truth is not None and truth.get("cost_at_truth") is not None:
+        real = nf.get("realised")
+        if real is not None:
+            lines.append(f"The cost of the true parameters on these data (the realised floor, this record's draw of "
+                         f"the noise) is {real['value']:.4g} = {real['over_expected']:.3g} x the expected floor.")
+            rq = real["final_cost_ratio"]
+            if rq is not None:
+                lines.append(f"Final cost / realised floor over the inliers: median **{rq['median']:.3g}**, quartiles "
+                             f"{rq['q25']:.3g}..{rq['q75']:.3g} (range {rq['min']:.3g}..{rq['max']:.3g}); "
+                             f"{rq['fraction_within_10_percent']:.0%} of the inliers are within 10 % of it.")
+        elif truth is not None and truth.get("cost_at_truth") is not None:
             lines.append(f"The cost at the true parameters on this data is {truth['cost_at_truth']:.4g}.")
     eff = s["effective_cd"]
     lines += [

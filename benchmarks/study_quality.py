@@ -1,0 +1,156 @@
+"""Estimation quality of the SPSA study on the bundled synthetic flight (known truth, no hidden effect).
+
+What the issue asks (item 10): with the paper's settings, the inlier starts' final cost relative
+to the noise floor; with a stated iteration budget, the inliers within 10 % of the noise floor,
+the effective C_d within 2 % of the truth, its spread collapsing while C_m and the apparent-mass
+scales keep theirs.
+
+Two references for "the noise floor" are reported side by side:
+
+* the *expected* floor ``E[H(theta_true)] = N sum_i P_ii sigma_i^2`` (``ps.noise_floor``);
+* the *realised* floor ``H(theta_true)``: the cost of the true model given this dataset's noise.
+
+On a finite record they differ (here by 15 %: the noise realisation is about two standard
+deviations above its mean), and no estimator can beat the best fit on these data, which we
+measure by Levenberg-Marquardt started at the truth.
+
+Usage: ``python benchmarks/study_quality.py [--quick]`` -> ``results/study_quality.{json,md}``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _common import RESULTS_DIR, machine_info, write_json  # noqa: E402
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+
+import parasim_jax as ps  # noqa: E402
+
+DATA = Path(__file__).resolve().parents[1] / "data" / "synthetic_g12.csv"
+# The budget we state for the 10 % target: Spall's calibration, a larger stability constant A
+# (a nearly constant step for the first hundred iterations), ten times the paper's iterations.
+BUDGET = dict(n_iterations=1000, calibrate=True, target_step=0.1, A=100.0)
+
+
+def summarise(res, floor: float, realised: float, truth, cd_star: float) -> dict:
+    inl = res.inliers
+    fc = np.asarray(res.final_cost)[inl]
+    sp = res.space
+
+    def cd(th):
+        return th[:, sp.index("cd_offset")] + th[:, sp.index("cd_scale")] * cd_star
+
+    true_cd = truth["params"]["cd_offset"] + truth["params"]["cd_scale"] * cd_star
+    t1 = res.table1()
+    q = lambda x: {k: float(v) for k, v in zip(("min", "q25", "median", "q75", "max"), np.quantile(x, [0, .25, .5, .75, 1]))}
+    return {
+        "config": {k: getattr(res.config, k) for k in ("n_starts", "n_iterations", "a", "c", "A", "alpha", "gamma",
+                                                        "calibrate", "target_step", "blocking")},
+        "n_inliers": int(inl.sum()), "n_outliers": int((~inl).sum()),
+        "cost_over_expected_floor": q(fc / floor),
+        "cost_over_realised_floor": q(fc / realised),
+        "fraction_within_10pct_of_expected_floor": float(np.mean(fc / floor < 1.10)),
+        "fraction_within_10pct_of_realised_floor": float(np.mean(fc / realised < 1.10)),
+        "effective_cd": {"truth": float(true_cd), "median_estimate": float(np.median(cd(res.theta[inl]))),
+                         "median_model": float(cd(res.median_theta()[None])[0]),
+                         "error_percent_median": float((np.median(cd(res.theta[inl])) - true_cd) / true_cd * 100),
+                         "fraction_within_2pct": float(np.mean(np.abs(cd(res.theta[inl]) - true_cd) / true_cd < 0.02)),
+                         "std_estimate_over_std_initial": float(np.std(cd(res.theta[inl])) / np.std(cd(res.theta0[inl])))},
+        "std_ratio_estimate_over_initial": {n: t1[n]["estimate"]["std"] / t1[n]["initial"]["std"] for n in t1},
+        "wall_s": res.wall_s, "n_evaluations": res.n_evaluations,
+    }
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--quick", action="store_true", help="8 starts, 20 / 50 iterations")
+    ap.add_argument("--out", type=Path, default=RESULTS_DIR)
+    args = ap.parse_args(argv)
+    data = ps.read_flight_data(DATA)
+    truth = ps.read_truth(DATA.with_suffix(".truth.json"))
+    n_starts = 8 if args.quick else 40
+    paper_cfg = ps.StudyConfig(n_starts=n_starts, n_iterations=20 if args.quick else 100)
+    budget = dict(BUDGET, n_iterations=50 if args.quick else BUDGET["n_iterations"])
+    budget_cfg = ps.StudyConfig(n_starts=n_starts, **budget)
+
+    paper = ps.run_study(data, paper_cfg, progress=not args.quick)
+    cost, space = paper.cost, paper.space
+    floor = ps.noise_floor(truth, np.asarray(cost.weights), len(data))
+    known = {**truth["params"], **truth["y0"]}
+    theta_true = np.array([known[n] for n in space.names])
+    realised = float(cost(jnp.asarray(theta_true)))
+    # the best fit these data allow: Levenberg-Marquardt from the truth (pulled 2 % inside the box)
+    t0 = time.perf_counter()
+    z_true = np.clip(np.asarray(space.to_normalised(jnp.asarray(theta_true))), 0.02, 0.98)
+    lm = ps.fit(ps.LeastSquaresFit(max_iterations=60), cost.normalised_residuals, z_true, progress=False)
+    lm_s = time.perf_counter() - t0
+    best = float(lm.cost)
+    # the flight's typical total angle of attack, along the true model's trajectory
+    tr = cost.predict(jnp.asarray(theta_true))
+    fc = jax.vmap(lambda t, s: ps.flight_conditions(t, s, cost.system, cost.wind, cost.atmosphere))(tr.ts, tr.states)
+    alpha_typ = float(np.median(np.abs(np.asarray(fc.alpha_T))))
+    cd_star = float(cost.system.cd_table(alpha_typ))
+
+    run = ps.run_study(data, budget_cfg, progress=not args.quick)
+    res = {
+        "machine": machine_info(), "data": DATA.name, "quick": args.quick,
+        "expected_floor": floor, "realised_floor": realised, "realised_over_expected": realised / floor,
+        "best_fit_over_expected_floor": best / floor, "best_fit_over_realised_floor": best / realised,
+        "best_fit": {"method": "LeastSquaresFit (Levenberg-Marquardt) from the truth", "iterations": int(lm.n_iterations),
+                     "wall_s": lm_s},
+        "alpha_T_typical_deg": float(np.degrees(alpha_typ)), "cd_star": cd_star,
+        "paper_settings": summarise(paper, floor, realised, truth, cd_star),
+        "stated_budget": summarise(run, floor, realised, truth, cd_star),
+    }
+
+    def row(name, v):
+        e, r = v["cost_over_expected_floor"], v["cost_over_realised_floor"]
+        c = v["config"]
+        gains = f"a={c['a']:g}" if not c["calibrate"] else f"calibrated, target step {c['target_step']:g}"
+        return (f"| {name} | {c['n_starts']} x {c['n_iterations']}, {gains}, A={c['A']:g} | {v['n_outliers']} | "
+                f"{e['median']:.3f} ({e['q25']:.3f}..{e['q75']:.3f}, max {e['max']:.3f}) | "
+                f"{r['median']:.3f} ({r['q25']:.3f}..{r['q75']:.3f}, max {r['max']:.3f}) | "
+                f"{v['fraction_within_10pct_of_expected_floor']:.0%} / {v['fraction_within_10pct_of_realised_floor']:.0%} | "
+                f"{v['effective_cd']['error_percent_median']:+.2f} % ({v['effective_cd']['fraction_within_2pct']:.0%}) | "
+                f"{v['effective_cd']['std_estimate_over_std_initial']:.3f} | {v['wall_s']:.0f} |")
+
+    lines = [
+        "# SPSA estimation quality on the bundled synthetic flight", "",
+        f"`{DATA.name}` with its truth; {res['machine']['platform']}, {res['machine']['cpu_count']} CPUs, "
+        f"{res['machine']['date']}{' (QUICK)' if args.quick else ''}.", "",
+        f"- Expected noise floor E[H(theta_true)] = {floor:.4f}; realised floor H(theta_true) on these data = "
+        f"{realised:.4f} = **{realised / floor:.3f} x** the expected floor.",
+        f"- Best attainable fit (Levenberg-Marquardt from the truth, {int(lm.n_iterations)} iterations): "
+        f"{best:.4f} = **{best / floor:.3f} x** the expected floor = {best / realised:.3f} x the realised floor. "
+        "So on this dataset no estimator gets within 10 % of the *expected* floor; the 10 % target is "
+        "measured against the realised floor.",
+        f"- Effective C_d evaluated at the flight's typical alpha_T (median along the true trajectory) = {np.degrees(alpha_typ):.2f} deg "
+        f"(C_d* = {cd_star:.4f}).", "",
+        "| run | budget | outliers | inlier cost / expected floor: median (quartiles, max) | "
+        "inlier cost / realised floor | inliers within 10 % (expected / realised) | effective C_d error (inliers within 2 %) | "
+        "STD(C_d,eff) estimate / initial | wall [s] |",
+        "|---|---|---|---|---|---|---|---|---|",
+        row("paper's settings", res["paper_settings"]),
+        row("stated budget", res["stated_budget"]), "",
+        "STD of the estimates over the STD of the initial guesses (inliers), stated budget: " +
+        ", ".join(f"{n} {v:.2f}" for n, v in res["stated_budget"]["std_ratio_estimate_over_initial"].items()) + ".",
+    ]
+    md = "\n".join(lines) + "\n"
+    print(md)
+    suffix = "_quick" if args.quick else ""
+    args.out.mkdir(parents=True, exist_ok=True)
+    write_json(args.out / f"study_quality{suffix}.json", res)
+    (args.out / f"study_quality{suffix}.md").write_text(md)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
