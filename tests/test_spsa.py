@@ -321,3 +321,13 @@ def test_peer_noisyopt_skewed_quartic():
     assert np.all(lo <= 0.0) and np.all(hi >= 0.0), (lo, hi)
     ks = scipy.stats.ks_2samp(theirs, ours)
     assert ks.pvalue > 0.01, ks
+
+
+@pytest.mark.parametrize("calibrate", [False, True])
+def test_init_rejects_a_non_scalar_cost_and_counts_the_calibration(calibrate):
+    with pytest.raises(ValueError, match="cost must return a scalar"):
+        SPSA(calibrate=calibrate).init(lambda th: 2.0 * th, jnp.ones(3), jr.PRNGKey(0))
+    # H(theta0) is evaluated once, inside the calibration batch when calibrating
+    s = SPSA(calibrate=calibrate, n_calibration=4).init(lambda th: jnp.sum(th**2), jnp.ones(3), jr.PRNGKey(0))
+    assert float(s.cost) == pytest.approx(3.0, rel=1e-15)
+    assert int(s.n_evaluations) == (1 + 2 * 4 if calibrate else 1)
