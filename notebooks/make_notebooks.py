@@ -420,7 +420,11 @@ print(f"nominal cost / noise floor: {check['nominal_cost_over_floor']:.2f}")
 print(f"with wind_shear:            {check['wind_shear_cost_over_floor']:.3f}")
 for n, e in check["estimates"].items():
     print(f"{n}: {e['estimate']:.4f} (truth {e['truth']:.4f}, {e['error_in_se']:+.1f} SE)")
+# the checks the test suite makes of this scenario (tests/test_diagnose.py makes them of the others)
+assert not diag.nominal.residuals.passes
 assert check["found_hidden"] and diag.ladder[-1].residuals.passes
+assert check["wind_shear_cost_over_floor"] <= 1.10
+assert all(abs(e["error_in_se"]) <= 3 for e in check["estimates"].values())
 """),
     md(r"""
 **Your own effect.** Anything the library lacks is a small `ps.AbstractEffect` subclass with its

@@ -24,7 +24,9 @@ from parasim_jax.diagnose import acf, analyse_residuals, chi2_sf, identifiabilit
 from parasim_jax.diagnose._stats import norm_isf
 
 DATA = Path(__file__).resolve().parents[1] / "data" / "hidden_effects"
-SCENARIOS = ("wind_bias", "wind_scale", "wind_shear", "glide")
+# wind_shear is the notebook's scenario: notebooks/find_the_missing_effect.ipynb (executed by the
+# suite) asserts the same for it, so the session fixture does not diagnose it a second time
+SCENARIOS = ("wind_bias", "wind_scale", "glide")
 
 
 @pytest.fixture(scope="session")
