@@ -82,7 +82,7 @@ def machine_info() -> dict:
     def _git(*cmd):
         try:
             return subprocess.run(["git", *cmd], capture_output=True, text=True, timeout=10,
-                                  cwd=Path(__file__).resolve().parent).stdout.strip()
+                                  cwd=Path(__file__).resolve().parents[1]).stdout.strip()
         except Exception:  # pragma: no cover - git missing
             return ""
 
@@ -107,6 +107,14 @@ def machine_info() -> dict:
         "git_commit": _git("rev-parse", "HEAD"),
         "git_dirty": bool(_git("status", "--porcelain", "--", "parasim_jax")),
     }
+
+
+def write_results(out_dir: Path, stem: str, res: dict, md: str, quick: bool = False) -> None:
+    """Print the markdown report and save ``<stem>[_quick].json`` and ``.md`` in ``out_dir``."""
+    print(md)
+    suffix = "_quick" if quick else ""
+    write_json(out_dir / f"{stem}{suffix}.json", res)
+    (out_dir / f"{stem}{suffix}.md").write_text(md)
 
 
 def write_json(path: Path, data: dict) -> None:

@@ -25,7 +25,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import RESULTS_DIR, machine_info, write_json  # noqa: E402
+from _common import RESULTS_DIR, machine_info, write_results  # noqa: E402
 
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
@@ -147,11 +147,7 @@ def main(argv=None) -> int:
               f"{'MET' if res['paper_gains']['target_wall_le_30s_met'] else 'NOT MET'} ({res['paper_gains']['wall_s']:.1f} s), "
               f"calibrated {'MET' if res['calibrated_gains']['target_wall_le_30s_met'] else 'NOT MET'} ({res['calibrated_gains']['wall_s']:.1f} s)."]
     md = "\n".join(lines) + "\n"
-    print(md)
-    suffix = "_quick" if args.quick else ""
-    args.out.mkdir(parents=True, exist_ok=True)
-    write_json(args.out / f"study{suffix}.json", res)
-    (args.out / f"study{suffix}.md").write_text(md)
+    write_results(args.out, "study", res, md, args.quick)
     return 0
 
 

@@ -27,12 +27,13 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import RESULTS_DIR, machine_info, write_json  # noqa: E402
+from _common import RESULTS_DIR, machine_info, write_results  # noqa: E402
 
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 
 import parasim_jax as ps  # noqa: E402
+from parasim_jax.report._study_report import effective_cd  # noqa: E402
 
 DATA = Path(__file__).resolve().parents[1] / "data" / "synthetic_g12.csv"
 # The budget we state for the 10 % target: Spall's calibration, a larger stability constant A
@@ -40,15 +41,14 @@ DATA = Path(__file__).resolve().parents[1] / "data" / "synthetic_g12.csv"
 BUDGET = dict(n_iterations=1000, calibrate=True, target_step=0.1, A=100.0)
 
 
-def summarise(res, floor: float, realised: float, truth, cd_star: float) -> dict:
+def summarise(res, floor: float, realised: float, theta_true, alpha_typ: float) -> dict:
     inl = res.inliers
     fc = np.asarray(res.final_cost)[inl]
-    sp = res.space
 
     def cd(th):
-        return th[:, sp.index("cd_offset")] + th[:, sp.index("cd_scale")] * cd_star
+        return effective_cd(res, th, alpha_typ)
 
-    true_cd = truth["params"]["cd_offset"] + truth["params"]["cd_scale"] * cd_star
+    true_cd = float(cd(theta_true))
     t1 = res.table1()
     q = lambda x: {k: float(v) for k, v in zip(("min", "q25", "median", "q75", "max"), np.quantile(x, [0, .25, .5, .75, 1]))}
     return {
@@ -84,8 +84,7 @@ def main(argv=None) -> int:
     paper = ps.run_study(data, paper_cfg, progress=not args.quick)
     cost, space = paper.cost, paper.space
     floor = ps.noise_floor(truth, np.asarray(cost.weights), len(data))
-    known = {**truth["params"], **truth["y0"]}
-    theta_true = np.array([known[n] for n in space.names])
+    theta_true = np.asarray(space.vector({**truth["params"], **truth["y0"]}))
     realised = float(cost(jnp.asarray(theta_true)))
     # the best fit these data allow: Levenberg-Marquardt from the truth (pulled 2 % inside the box)
     t0 = time.perf_counter()
@@ -107,8 +106,8 @@ def main(argv=None) -> int:
         "best_fit": {"method": "LeastSquaresFit (Levenberg-Marquardt) from the truth", "iterations": int(lm.n_iterations),
                      "wall_s": lm_s},
         "alpha_T_typical_deg": float(np.degrees(alpha_typ)), "cd_star": cd_star,
-        "paper_settings": summarise(paper, floor, realised, truth, cd_star),
-        "stated_budget": summarise(run, floor, realised, truth, cd_star),
+        "paper_settings": summarise(paper, floor, realised, theta_true, alpha_typ),
+        "stated_budget": summarise(run, floor, realised, theta_true, alpha_typ),
     }
 
     def row(name, v):
@@ -144,11 +143,7 @@ def main(argv=None) -> int:
         ", ".join(f"{n} {v:.2f}" for n, v in res["stated_budget"]["std_ratio_estimate_over_initial"].items()) + ".",
     ]
     md = "\n".join(lines) + "\n"
-    print(md)
-    suffix = "_quick" if args.quick else ""
-    args.out.mkdir(parents=True, exist_ok=True)
-    write_json(args.out / f"study_quality{suffix}.json", res)
-    (args.out / f"study_quality{suffix}.md").write_text(md)
+    write_results(args.out, "study_quality", res, md, args.quick)
     return 0
 
 

@@ -206,6 +206,14 @@ def _alpha_t(ts, states, system, wind, atmosphere, effects):
     return jax.vmap(lambda t, y: flight_conditions(t, y, system, wind, atmosphere, effects).alpha_T)(ts, states)
 
 
+def _ratio_stats(r: np.ndarray) -> dict | None:
+    """Median, quartiles and range of finite cost ratios (``None`` if there are none)."""
+    if not r.size:
+        return None
+    return {"median": float(np.median(r)), "q25": float(np.percentile(r, 25)),
+            "q75": float(np.percentile(r, 75)), "min": float(r.min()), "max": float(r.max())}
+
+
 def effective_cd(result: StudyResult, theta, alpha_t: float) -> np.ndarray:
     """``C_d = cd_offset + cd_scale C_d*(alpha_T)`` (Eqn 16) for each row of ``theta`` ``(..., p)``.
 
@@ -581,10 +589,7 @@ def study_summary(result: StudyResult, data, traj: Trajectory | None = None, tru
             "value": floor, "n_samples": n, "weights": weights,
             "definition": "E[H] at the true parameters = N sum_i P_ii sigma_i^2 (pure measurement noise)",
             "expected_after_fit": floor * (1.0 - p / (n * k)),
-            "final_cost_ratio": (
-                {"median": float(np.median(ratio)), "q25": float(np.percentile(ratio, 25)),
-                 "q75": float(np.percentile(ratio, 75)), "min": float(ratio.min()), "max": float(ratio.max())}
-                if ratio.size else None),
+            "final_cost_ratio": _ratio_stats(ratio),
             "ratio_over": "inlier starts",
         }
     tr = None
@@ -609,14 +614,13 @@ def study_summary(result: StudyResult, data, traj: Trajectory | None = None, tru
             # floor's finite-sample draw); no fit of these data can do much better than it
             r = np.asarray(result.final_cost)[inl] / cost_true
             r = r[np.isfinite(r)]
+            stats = _ratio_stats(r)
+            if stats is not None:
+                stats["fraction_within_10_percent"] = float(np.mean(r < 1.10))
             nf["realised"] = {
                 "value": cost_true, "over_expected": cost_true / nf["value"],
                 "definition": "H(theta_true) on these data (the cost of the true model given this noise realisation)",
-                "final_cost_ratio": (
-                    {"median": float(np.median(r)), "q25": float(np.percentile(r, 25)),
-                     "q75": float(np.percentile(r, 75)), "min": float(r.min()), "max": float(r.max()),
-                     "fraction_within_10_percent": float(np.mean(r < 1.10))}
-                    if r.size else None),
+                "final_cost_ratio": stats,
             }
         tr = {
             "params": dict(truth.get("params", {})), "y0": dict(truth.get("y0", {})),
