@@ -35,29 +35,26 @@ def test_temperature_offset_lowers_density():
     assert float(ps.ISA(temperature_offset=15.0).density(0.0)) == pytest.approx(1.225 * 288.15 / 303.15, rel=2e-4)
 
 
-def test_isa_density_equals_the_layer_formulas_to_rounding():
-    # the density evaluates the layers' pressure profiles as polynomials (no pow/exp in the
-    # vector field); against the closed forms p/P0 = (T/T0)^(-g/(L R)) and P11/P0 exp(-g (H - 11 km)/(R T11))
-    # written out here in NumPy, over the whole range and at the tropopause from both sides
+def _isa_closed_form(h, dT=0.0):
+    """rho(h) from the layer formulas written out in NumPy: p/P0 = (T/T0)^(-g/(L R)) below the
+    tropopause and P11/P0 exp(-g (H - 11 km)/(R T11)) above, rho = p / (R (T + dT))."""
     g, R, T0, L, P0, H11 = 9.80665, 287.05287, 288.15, -0.0065, 101325.0, 11000.0
     T11 = T0 + L * H11
-    h = np.concatenate([np.linspace(-2000.0, 20000.0, 20001), [11019.05, 11019.1, 11019.15]])
     H = 6356766.0 * h / (6356766.0 + h)
     T = np.where(H > H11, T11, T0 + L * np.minimum(H, H11))
     p = np.where(H > H11, P0 * (T11 / T0) ** (-g / (L * R)) * np.exp(-g * (H - H11) / (R * T11)),
                  P0 * (T / T0) ** (-g / (L * R)))
+    return p / (R * (T + dT))
+
+
+def test_isa_density_equals_the_layer_formulas_to_rounding():
+    # the density evaluates the layers' pressure profiles as polynomials (no pow/exp in the
+    # vector field): equal to the closed forms over the whole range and at the tropopause
+    h = np.concatenate([np.linspace(-2000.0, 20000.0, 20001), [11019.05, 11019.1, 11019.15]])
     for dT in (0.0, 15.0):
         rho = np.asarray(jax.vmap(ps.ISA(temperature_offset=dT).density)(h))
-        np.testing.assert_allclose(rho, p / (R * (T + dT)), rtol=2e-14, atol=0)
-    # and its derivative is the closed form's (central differences of the closed form)
-    d = np.asarray(jax.vmap(jax.grad(ps.ISA().density))(h[1:-4:997]))
-    hh = h[1:-4:997]
-
-    def closed(x):
-        Hx = 6356766.0 * x / (6356766.0 + x)
-        Tx = np.where(Hx > H11, T11, T0 + L * np.minimum(Hx, H11))
-        px = np.where(Hx > H11, P0 * (T11 / T0) ** (-g / (L * R)) * np.exp(-g * (Hx - H11) / (R * T11)),
-                      P0 * (Tx / T0) ** (-g / (L * R)))
-        return px / (R * Tx)
-
-    np.testing.assert_allclose(d, (closed(hh + 0.01) - closed(hh - 0.01)) / 0.02, rtol=1e-7)
+        np.testing.assert_allclose(rho, _isa_closed_form(h, dT), rtol=2e-14, atol=0)
+    # and so is its derivative (central differences of the closed form)
+    hh = np.linspace(-1990.0, 19990.0, 23)
+    d = np.asarray(jax.vmap(jax.grad(ps.ISA().density))(hh))
+    np.testing.assert_allclose(d, (_isa_closed_form(hh + 0.01) - _isa_closed_form(hh - 0.01)) / 0.02, rtol=1e-7)
