@@ -14,6 +14,8 @@ On a finite record they differ (here by 15 %: the noise realisation is about two
 deviations above its mean), and no estimator can beat the best fit on these data, which we
 measure by Levenberg-Marquardt started at the truth.
 
+A third run repeats the stated budget with the initial yaw rate r0's box narrowed to +-0.05 rad/s.
+
 Usage: ``python benchmarks/study_quality.py [--quick]`` -> ``results/study_quality.{json,md}``.
 """
 
@@ -39,6 +41,7 @@ DATA = Path(__file__).resolve().parents[1] / "data" / "synthetic_g12.csv"
 # The budget we state for the 10 % target: Spall's calibration, a larger stability constant A
 # (a nearly constant step for the first hundred iterations), ten times the paper's iterations.
 BUDGET = dict(n_iterations=1000, calibrate=True, target_step=0.1, A=100.0)
+YAW_RATE_BOUND = 0.05  # rad/s, r0's half-width in the third run (the default is 0.3)
 
 
 def summarise(res, floor: float, realised: float, theta_true, alpha_typ: float) -> dict:
@@ -99,6 +102,11 @@ def main(argv=None) -> int:
     cd_star = float(cost.system.cd_table(alpha_typ))
 
     run = ps.run_study(data, budget_cfg, progress=not args.quick)
+    # the same with the initial yaw rate's box narrowed (benchmarks/yaw_rate_box.py: the
+    # lagging starts are iterates that wandered to a large, conserved spin r0)
+    first = {c: float(data.channels[c][0]) for c in ("X", "Y", "Z", "Xdot", "Ydot", "Zdot")}
+    narrow = ps.run_study(data, budget_cfg, space=ps.paper_parameters(first, yaw_rate_bound=YAW_RATE_BOUND),
+                          progress=not args.quick)
     res = {
         "machine": machine_info(), "data": DATA.name, "quick": args.quick,
         "expected_floor": floor, "realised_floor": realised, "realised_over_expected": realised / floor,
@@ -108,6 +116,8 @@ def main(argv=None) -> int:
         "alpha_T_typical_deg": float(np.degrees(alpha_typ)), "cd_star": cd_star,
         "paper_settings": summarise(paper, floor, realised, theta_true, alpha_typ),
         "stated_budget": summarise(run, floor, realised, theta_true, alpha_typ),
+        "stated_budget_narrow_yaw_rate": dict(summarise(narrow, floor, realised, theta_true, alpha_typ),
+                                              r0_half_width_rad_s=YAW_RATE_BOUND),
     }
 
     def row(name, v):
@@ -138,7 +148,9 @@ def main(argv=None) -> int:
         "STD(C_d,eff) estimate / initial | wall [s] |",
         "|---|---|---|---|---|---|---|---|---|",
         row("paper's settings", res["paper_settings"]),
-        row("stated budget", res["stated_budget"]), "",
+        row("stated budget", res["stated_budget"]),
+        row(f"stated budget, r0 box +-{YAW_RATE_BOUND:g} rad/s (`--yaw-rate-bound {YAW_RATE_BOUND:g}`)",
+            res["stated_budget_narrow_yaw_rate"]), "",
         "STD of the estimates over the STD of the initial guesses (inliers), stated budget: " +
         ", ".join(f"{n} {v:.2f}" for n, v in res["stated_budget"]["std_ratio_estimate_over_initial"].items()) + ".",
     ]

@@ -151,6 +151,10 @@ def build_parser() -> argparse.ArgumentParser:
                     help="comma-separated measured channels in the cost (Eqn 21)")
     st.add_argument("--chunk-size", type=_number(int, minimum=1), default=10, metavar="N",
                     help="iterations per compiled chunk (the progress bar's step)")
+    st.add_argument("--yaw-rate-bound", type=_number(float, minimum=0, strict=True), default=None,
+                    metavar="RAD_S", help="half-width of the initial yaw rate r0's box [rad/s] (default: "
+                    "the 0.3 of p0 and q0). The model conserves r, so r0 is a spin for the whole descent, "
+                    "and SPSA iterates that wander to a large spin can stall in a worse local minimum")
     st.add_argument("--quiet", action="store_true", help="no progress bar")
     g = p.add_argument_group("SPSA gains (a_k = a / (A + k)^alpha, c_k = c / k^gamma)")
     g.add_argument("--a", type=_number(float, minimum=0, strict=True), default=1.0, metavar="A_GAIN",
@@ -216,7 +220,13 @@ def main(argv: list[str] | None = None) -> int:
     out_dir = args.output or Path("runs") / f"{datetime.now(timezone.utc).strftime('%Y%m%d-%H%M%SZ')}-study"
     wall0 = time.perf_counter()
     try:
-        result = run_study(data, config, progress=not args.quiet)
+        space = None
+        if args.yaw_rate_bound is not None:
+            from .estimate._parameters import paper_parameters
+
+            space = paper_parameters({c: float(data.channels[c][0]) for c in ("X", "Y", "Z", "Xdot", "Ydot", "Zdot")},
+                                     yaw_rate_bound=args.yaw_rate_bound)
+        result = run_study(data, config, space=space, progress=not args.quiet)
     except ValueError as e:  # e.g. a nominal prediction that fails on this data
         parser.error(f"the study cannot start on {data_path}: {e}")
     extra = {"argv": list(sys.argv[1:] if argv is None else argv),

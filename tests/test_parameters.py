@@ -23,6 +23,12 @@ def test_paper_space_has_the_19_unknowns_of_eqn_19_with_the_papers_bounds():
     assert sp["Z0"].nominal == -1100.0 and sp["Z0"].lower == -1120.0 and sp["Z0"].upper == -1080.0
     assert sp["w0"].nominal == 8.3 and sp["u0"].nominal == 3.0
     assert sp["Z0"].unit == "m" and sp["w0"].unit == "m/s" and sp["cd_scale"].unit == "-"
+    # the yaw rate's box defaults to the other rates' and can be narrowed on its own
+    assert (sp["r0"].lower, sp["r0"].upper) == (-0.3, 0.3)
+    narrow = paper_parameters(FIRST, yaw_rate_bound=0.02)
+    assert (narrow["r0"].lower, narrow["r0"].upper) == (-0.02, 0.02) and narrow["q0"].upper == 0.3
+    with pytest.raises(ValueError, match="positive"):
+        paper_parameters(FIRST, yaw_rate_bound=0.0)
 
 
 def test_normalisation_maps_the_box_to_the_unit_cube_and_back():

@@ -28,8 +28,8 @@ DATA = REPO / "data" / "synthetic_g12.csv"
 TRUTH = REPO / "data" / "synthetic_g12.truth.json"
 OPTIONS = ("--data", "--truth", "--output", "--starts", "--iterations", "--seed", "--a", "--c", "--A", "--alpha",
            "--gamma", "--no-blocking", "--calibrate", "--target-step", "--averaging", "--channels", "--chunk-size",
-           "--quiet")
-TINY = ("--starts", "4", "--iterations", "6", "--chunk-size", "3", "--calibrate", "--quiet")
+           "--yaw-rate-bound", "--quiet")
+TINY = ("--starts", "4", "--iterations", "6", "--chunk-size", "3", "--calibrate", "--yaw-rate-bound", "0.05", "--quiet")
 
 
 def _cmd(*args):
@@ -187,7 +187,8 @@ def test_cli_help_lists_every_option():
     (("--starts", "0"), ["--starts", ">= 1", "'0'"]),
     (("--iterations", "many"), ["--iterations", "integer", "'many'"]),
     (("--a", "nan"), ["--a", "finite"]),
-], ids=["missing-data", "unknown-channel", "zero-starts", "bad-int", "nan-gain"])
+    (("--yaw-rate-bound", "0"), ["--yaw-rate-bound", "> 0", "'0'"]),
+], ids=["missing-data", "unknown-channel", "zero-starts", "bad-int", "nan-gain", "zero-yaw-rate-bound"])
 def test_cli_bad_inputs_exit_2(args, fragments, tmp_path):
     proc = _run_cli(*args, "--quiet", "--output", tmp_path / "out")
     assert proc.returncode == 2, (proc.returncode, proc.stderr)
@@ -213,6 +214,8 @@ def test_cli_run_folder(cli_run):
         assert (out / name).is_file(), name
     s = json.loads((out / "summary.json").read_text())
     assert tuple(s) == rep.SUMMARY_KEYS and s["schema_version"] == 1 and s["tool"] == "python -m parasim_jax.run"
+    box = {p["name"]: (p["lower"], p["upper"]) for p in s["parameter_space"]}
+    assert box["r0"] == (-0.05, 0.05) and box["q0"] == (-0.3, 0.3)  # --yaw-rate-bound 0.05
     assert s["data"]["path"] == str(DATA.resolve()) and s["data"]["name"] == "synthetic_g12"
     cfg = s["config"]
     assert set(cfg) == set(StudyConfig.__dataclass_fields__)

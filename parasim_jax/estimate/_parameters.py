@@ -270,6 +270,7 @@ def paper_parameters(
     rate_bound: float = 0.3,
     tilt_bound: float = 0.3,
     heading_bound: float = 0.5,
+    yaw_rate_bound: float | None = None,
 ) -> ParameterSpace:
     """The paper's 19 unknowns (Eqn 19) with its bounds for theta_1..theta_7.
 
@@ -283,6 +284,12 @@ def paper_parameters(
       [rad]; ``psi0``: 0 +- ``heading_bound`` [rad]. The canopy is axisymmetric, so heading
       and body velocity trade off against each other (a flat direction of the cost); the
       narrow heading box keeps that degeneracy small.
+    * ``r0``: 0 +- ``yaw_rate_bound`` [rad/s] (default ``rate_bound``). The model has no yaw
+      moment and ``Ixx = Iyy``, so ``r`` is conserved: ``r0`` is a spin that lasts the whole
+      descent. Positions and velocities constrain it only through the gyroscopic coupling,
+      and SPSA iterates that wander to a large spin (every start begins at ``r0 = 0``) tend to
+      stall in a worse local minimum (``benchmarks/results/yaw_rate_box.md``); narrow it when
+      the canopy's spin is known to be small.
 
     Args:
         first_sample: ``{"X": ..., "Y": ..., "Z": ..., "Xdot": ..., "Ydot": ..., "Zdot": ...}``
@@ -291,7 +298,10 @@ def paper_parameters(
     missing = [k for k in ("X", "Y", "Z", "Xdot", "Ydot", "Zdot") if k not in first_sample]
     if missing:
         raise ValueError(f"paper_parameters needs the first sample of {missing}")
-    if not all(m > 0 for m in (position_margin, velocity_margin, rate_bound, tilt_bound, heading_bound)):
+    if yaw_rate_bound is None:
+        yaw_rate_bound = rate_bound
+    if not all(m > 0 for m in (position_margin, velocity_margin, rate_bound, tilt_bound, heading_bound,
+                               yaw_rate_bound)):
         raise ValueError("margins and bounds must be positive")
     defaults = ModelParams()
     params = [
@@ -303,7 +313,7 @@ def paper_parameters(
         "X0": first_sample["X"], "Y0": first_sample["Y"], "Z0": first_sample["Z"],
     }
     half = {"u0": velocity_margin, "v0": velocity_margin, "w0": velocity_margin,
-            "p0": rate_bound, "q0": rate_bound, "r0": rate_bound,
+            "p0": rate_bound, "q0": rate_bound, "r0": yaw_rate_bound,
             "phi0": tilt_bound, "theta0": tilt_bound, "psi0": heading_bound,
             "X0": position_margin, "Y0": position_margin, "Z0": position_margin}
     for n, unit in zip(INITIAL_STATE_NAMES, _STATE_UNITS):
