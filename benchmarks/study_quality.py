@@ -104,8 +104,7 @@ def main(argv=None) -> int:
     run = ps.run_study(data, budget_cfg, progress=not args.quick)
     # the same with the initial yaw rate's box narrowed (benchmarks/yaw_rate_box.py: the
     # lagging starts are iterates that wandered to a large, conserved spin r0)
-    first = {c: float(data.channels[c][0]) for c in ("X", "Y", "Z", "Xdot", "Ydot", "Zdot")}
-    narrow = ps.run_study(data, budget_cfg, space=ps.paper_parameters(first, yaw_rate_bound=YAW_RATE_BOUND),
+    narrow = ps.run_study(data, budget_cfg, space=ps.paper_parameters(data, yaw_rate_bound=YAW_RATE_BOUND),
                           progress=not args.quick)
     res = {
         "machine": machine_info(), "data": DATA.name, "quick": args.quick,

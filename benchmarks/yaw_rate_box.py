@@ -35,13 +35,13 @@ def main() -> None:
     data = ps.read_flight_data(DATA)
     truth = ps.read_truth(DATA.with_suffix(".truth.json"))
     known = {**truth["params"], **truth["y0"]}
-    first = {c: float(data.channels[c][0]) for c in ("X", "Y", "Z", "Xdot", "Ydot", "Zdot")}
     cfg = ps.StudyConfig(n_starts=n_starts, n_iterations=n_iter, chunk_size=100 if not args.quick else 20,
                          calibrate=True, target_step=0.1, A=100.0, seed=0)
     runs = []
     for b in BOUNDS:
-        res = ps.run_study(data, cfg, space=ps.paper_parameters(first, yaw_rate_bound=b), progress=False)
-        realised = float(res.cost(np.array([known[n] for n in res.space.names])))
+        res = ps.run_study(data, cfg, space=ps.paper_parameters(data, yaw_rate_bound=b), progress=False)
+        if not runs:  # H(theta_true): the boxes differ, the cost does not
+            realised = float(res.cost(res.space.vector(known)))
         ratio = res.final_cost / realised
         inl = ratio[res.inliers]
         r0 = res.theta[:, res.space.index("r0")]

@@ -224,8 +224,7 @@ def main(argv: list[str] | None = None) -> int:
         if args.yaw_rate_bound is not None:
             from .estimate._parameters import paper_parameters
 
-            space = paper_parameters({c: float(data.channels[c][0]) for c in ("X", "Y", "Z", "Xdot", "Ydot", "Zdot")},
-                                     yaw_rate_bound=args.yaw_rate_bound)
+            space = paper_parameters(data, yaw_rate_bound=args.yaw_rate_bound)
         result = run_study(data, config, space=space, progress=not args.quiet)
     except ValueError as e:  # e.g. a nominal prediction that fails on this data
         parser.error(f"the study cannot start on {data_path}: {e}")

@@ -313,7 +313,7 @@ class CandidateModels:
             missing = [c for c in _MOTION if c not in data.channels]
             if missing:
                 raise ValueError(f"the default parameter box needs the first sample of {missing}; give `space`")
-            space = paper_parameters({c: float(data.channels[c][0]) for c in _MOTION})
+            space = paper_parameters(data)
         self.base = space
         self.space = space.with_effects(self.candidates)
         self.channels = tuple(channels)

@@ -262,8 +262,11 @@ def effect_parameters(effects: dict) -> tuple[Parameter, ...]:
     return tuple(out)
 
 
+_FIRST_SAMPLE = ("X", "Y", "Z", "Xdot", "Ydot", "Zdot")
+
+
 def paper_parameters(
-    first_sample: dict[str, float],
+    first_sample,
     *,
     position_margin: float = 20.0,
     velocity_margin: float = 3.0,
@@ -280,7 +283,7 @@ def paper_parameters(
     * ``X0, Y0, Z0``: the measured position +- ``position_margin`` [m];
     * ``u0, v0, w0``: the measured NED velocity (= body velocity at zero attitude) +-
       ``velocity_margin`` [m/s] (velocities from differenced positions if not measured);
-    * ``p0, q0, r0``: 0 +- ``rate_bound`` [rad/s]; ``phi0, theta0``: 0 +- ``tilt_bound``
+    * ``p0, q0``: 0 +- ``rate_bound`` [rad/s]; ``phi0, theta0``: 0 +- ``tilt_bound``
       [rad]; ``psi0``: 0 +- ``heading_bound`` [rad]. The canopy is axisymmetric, so heading
       and body velocity trade off against each other (a flat direction of the cost); the
       narrow heading box keeps that degeneracy small.
@@ -293,9 +296,13 @@ def paper_parameters(
 
     Args:
         first_sample: ``{"X": ..., "Y": ..., "Z": ..., "Xdot": ..., "Ydot": ..., "Zdot": ...}``
-            at the first sample time (SI, NED).
+            at the first sample time (SI, NED), or a :class:`~parasim_jax.data.FlightData`
+            (its first sample is taken).
     """
-    missing = [k for k in ("X", "Y", "Z", "Xdot", "Ydot", "Zdot") if k not in first_sample]
+    if hasattr(first_sample, "channels"):  # FlightData
+        ch = first_sample.channels
+        first_sample = {k: float(ch[k][0]) for k in _FIRST_SAMPLE if k in ch}
+    missing = [k for k in _FIRST_SAMPLE if k not in first_sample]
     if missing:
         raise ValueError(f"paper_parameters needs the first sample of {missing}")
     if yaw_rate_bound is None:

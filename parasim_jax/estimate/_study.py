@@ -177,7 +177,7 @@ def study_setup(data, channels, n_starts: int, seed: int, *, space=None, system=
         ``(space, cost, z0 (n_starts, p), keys (n_starts,))``.
     """
     if space is None:
-        space = paper_parameters({c: float(data.channels[c][0]) for c in ("X", "Y", "Z", "Xdot", "Ydot", "Zdot")})
+        space = paper_parameters(data)
     cost = make_pem_cost(data, space, system=system, channels=channels)
     key_init, key_runs = jax.random.split(jax.random.PRNGKey(seed))
     z0 = initial_guesses(space, n_starts, key_init)
