@@ -17,10 +17,15 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import subprocess
 import sys
 import time
 from pathlib import Path
+
+# The caller's XLA_FLAGS, before parasim_jax adds its own at import: each study's fresh process
+# starts from these, so that its own import of parasim_jax decides (and ENV can opt out).
+_CALLER_XLA_FLAGS = os.environ.get("XLA_FLAGS")
 
 import numpy as np
 
@@ -81,7 +86,12 @@ def time_scipy(cost, space, n_samples: int, seed: int = 0) -> dict:
 CONFIGS = {
     "paper_gains": {},
     "calibrated_gains": {"calibrate": True},
+    "calibrated_gains_new_emitters": {"calibrate": True},
 }
+# Environment of each study's process: the last run is the baseline of parasim_jax's CPU
+# compile setting (XLA's classic kernel emitters, parasim_jax/__init__.py): the same study
+# with XLA's default emitters.
+ENV = {"calibrated_gains_new_emitters": {"PARASIM_JAX_CPU_FAST_COMPILE": "0"}}
 
 
 def child(name: str, n_starts: int, n_it: int) -> int:
@@ -96,8 +106,12 @@ def run_fresh(name: str, n_starts: int, n_it: int) -> dict:
     """One study in a fresh Python process, so that every compile (the nominal prediction's
     included) counts, as it does for a user's ``python -m parasim_jax.run``."""
     t0 = time.perf_counter()
+    env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
+    if _CALLER_XLA_FLAGS is not None:
+        env["XLA_FLAGS"] = _CALLER_XLA_FLAGS
+    env.update(ENV.get(name, {}))
     proc = subprocess.run([sys.executable, __file__, "--child", name, "--starts", str(n_starts), "--iterations", str(n_it)],
-                          capture_output=True, text=True)
+                          capture_output=True, text=True, env=env)
     if proc.returncode != 0:
         raise RuntimeError(f"study {name} failed:\n{proc.stderr[-3000:]}")
     out = json.loads(proc.stdout.strip().splitlines()[-1])
@@ -130,7 +144,8 @@ def main(argv=None) -> int:
     for k in CONFIGS:
         res[k]["speedup_vs_scipy_extrapolated"] = sc["median_s_per_simulation"] * res[k]["n_evaluations"] / res[k]["wall_s"]
 
-    rows = [("study (paper gains a=1, c=0.01)", res["paper_gains"]), ("study (calibrated gains)", res["calibrated_gains"])]
+    rows = [("study (paper gains a=1, c=0.01)", res["paper_gains"]), ("study (calibrated gains)", res["calibrated_gains"]),
+            ("baseline: calibrated gains, XLA's default CPU emitters (PARASIM_JAX_CPU_FAST_COMPILE=0)", res["calibrated_gains_new_emitters"])]
     lines = ["# SPSA study benchmark", "",
              f"{n_starts} starts x {n_it} iterations on `{DATA.name}` (121 samples, 1 Hz), {res['devices']} device(s); "
              f"{res['machine']['platform']}, {res['machine']['cpu_count']} CPUs, {res['machine']['date']}"
@@ -145,7 +160,12 @@ def main(argv=None) -> int:
               f"median nfev {sc['median_nfev']:.0f}); x {n_eval} evaluations = {sc['extrapolated_study_s']:.0f} s (extrapolated).", "",
               f"Target: the full study in <= {TARGET_S:g} s wall including compile: paper gains "
               f"{'MET' if res['paper_gains']['target_wall_le_30s_met'] else 'NOT MET'} ({res['paper_gains']['wall_s']:.1f} s), "
-              f"calibrated {'MET' if res['calibrated_gains']['target_wall_le_30s_met'] else 'NOT MET'} ({res['calibrated_gains']['wall_s']:.1f} s)."]
+              f"calibrated {'MET' if res['calibrated_gains']['target_wall_le_30s_met'] else 'NOT MET'} ({res['calibrated_gains']['wall_s']:.1f} s).", "",
+              f"parasim_jax's classic-emitter setting vs XLA's default emitters, same study: wall "
+              f"{res['calibrated_gains']['wall_s']:.1f} s vs {res['calibrated_gains_new_emitters']['wall_s']:.1f} s "
+              f"(x{res['calibrated_gains_new_emitters']['wall_s'] / res['calibrated_gains']['wall_s']:.2f}); compile "
+              f"{res['calibrated_gains']['compile_s']:.1f} s vs {res['calibrated_gains_new_emitters']['compile_s']:.1f} s; iterations "
+              f"{res['calibrated_gains']['run_s']:.1f} s vs {res['calibrated_gains_new_emitters']['run_s']:.1f} s."]
     md = "\n".join(lines) + "\n"
     write_results(args.out, "study", res, md, args.quick)
     return 0

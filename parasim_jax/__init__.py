@@ -4,23 +4,60 @@ The simulator implements the NPS 6-DOF G-12 model of Kothandaraman & Rotea (J. A
 42(5), 2005), Eqns 1-18. Double precision is switched on at import (ODE solutions and
 finite-difference-like optimisers need it); set ``PARASIM_JAX_X64=0`` before importing to
 keep JAX's default single precision. On CPU it also asks XLA for one host device per core
-(``PARASIM_JAX_CPU_DEVICES=1`` to opt out) so that :func:`batch_vmap` can use every core.
+(``PARASIM_JAX_CPU_DEVICES=1`` to opt out) so that :func:`batch_vmap` can use every core, and
+for XLA's classic CPU kernel emitters, which compile this model's programs about a third
+faster at the same run time (``PARASIM_JAX_CPU_FAST_COMPILE=0`` to opt out; see
+:func:`_xla_flags`). Both only take effect if set before JAX's CPU backend starts, and
+neither overrides a flag already in ``XLA_FLAGS``.
 """
 
 import os as _os
 
 
-def _request_cpu_devices():
-    # One XLA host device per core (see _parallel.py); only effective before the backend starts.
+# jaxlib releases whose XLA knows --xla_cpu_use_fusion_emitters (an unknown flag aborts the
+# process when the backend starts, so it is only passed to releases it was tested with).
+_FAST_COMPILE_JAXLIB = ("0.10.",)
+
+
+def _xla_flags(flags: str, environ, cpu_count: int, jaxlib_version: str) -> str:
+    """``XLA_FLAGS`` with parasim_jax's CPU settings added (a pure function, for testing).
+
+    * ``--xla_force_host_platform_device_count=N`` (N = ``PARASIM_JAX_CPU_DEVICES``, default
+      the core count): one XLA host device per core, used by :func:`batch_vmap`.
+    * ``--xla_cpu_use_fusion_emitters=false`` (unless ``PARASIM_JAX_CPU_FAST_COMPILE=0``, and
+      only for the jaxlib releases in ``_FAST_COMPILE_JAXLIB``): XLA's classic CPU emitters.
+      The study's programs are a few hundred small kernels, each compiled as its own LLVM
+      module by the newer emitters; the classic ones compile them in about 0.65x the time
+      and run them as fast (``benchmarks/bench_study.py``, measured A/B in the closing note
+      of issue 3). Results agree with the other emitters to ~1e-9 relative.
+
+    A flag the user already put in ``XLA_FLAGS`` is left as it is.
+    """
+    out = flags.split()
+    if "xla_force_host_platform_device_count" not in flags:
+        n = int(environ.get("PARASIM_JAX_CPU_DEVICES", cpu_count or 1))
+        if n > 1:
+            out.append(f"--xla_force_host_platform_device_count={n}")
+    fast = environ.get("PARASIM_JAX_CPU_FAST_COMPILE", "1") != "0"
+    if fast and "xla_cpu_use_fusion_emitters" not in flags and jaxlib_version.startswith(_FAST_COMPILE_JAXLIB):
+        out.append("--xla_cpu_use_fusion_emitters=false")
+    return " ".join(out)
+
+
+def _set_xla_flags():
+    from importlib import metadata
+
+    try:
+        version = metadata.version("jaxlib")
+    except metadata.PackageNotFoundError:  # pragma: no cover - jax needs jaxlib
+        version = ""
     flags = _os.environ.get("XLA_FLAGS", "")
-    if "xla_force_host_platform_device_count" in flags:
-        return
-    n = int(_os.environ.get("PARASIM_JAX_CPU_DEVICES", _os.cpu_count() or 1))
-    if n > 1:
-        _os.environ["XLA_FLAGS"] = f"{flags} --xla_force_host_platform_device_count={n}".strip()
+    new = _xla_flags(flags, _os.environ, _os.cpu_count() or 1, version)
+    if new != flags:
+        _os.environ["XLA_FLAGS"] = new
 
 
-_request_cpu_devices()
+_set_xla_flags()
 
 import jax as _jax  # noqa: E402
 
