@@ -1,4 +1,5 @@
-"""Batches across all local devices: ``batch_vmap`` = ``vmap`` sharded over devices.
+"""Batches across all local devices: ``batch_vmap`` = ``vmap`` sharded over devices
+(``batch_shard`` for a function that maps over its batch itself).
 
 XLA's CPU backend runs one small-op program on one core. parasim_jax therefore asks XLA, at
 import and only if the CPU backend has not started yet, for one host "device" per core
@@ -36,21 +37,31 @@ def batch_vmap(fn, devices=None):
         fn: a function of array pytrees (all arguments batched along axis 0).
         devices: devices to use (default ``jax.local_devices()``).
     """
+    return functools.wraps(fn)(batch_shard(jax.vmap(fn), devices))
+
+
+def batch_shard(fn, devices=None):
+    """Split a batch over devices for a function ``fn`` that itself maps over the batch.
+
+    ``fn`` takes and returns pytrees whose leaves share a leading batch axis, and treats
+    the members independently (as ``jax.vmap(g)`` does, or a loop written over a batched
+    state); each device gets a contiguous share of the batch (padded as in
+    :func:`batch_vmap`) and runs ``fn`` on it.
+    """
 
     @functools.wraps(fn)
     def wrapped(*args):
         devs = list(devices) if devices is not None else jax.local_devices()
         n_dev = len(devs)
-        vf = jax.vmap(fn)
         if n_dev == 1:
-            return vf(*args)
+            return fn(*args)
         n = _batch_size(args)
         pad = (-n) % n_dev
         if pad:
             args = jax.tree_util.tree_map(lambda a: jnp.concatenate([a, jnp.repeat(a[-1:], pad, axis=0)]), args)
         mesh = Mesh(np.array(devs), ("batch",))
         spec = PartitionSpec("batch")
-        out = jax.shard_map(vf, mesh=mesh, in_specs=spec, out_specs=spec, check_vma=False)(*args)
+        out = jax.shard_map(fn, mesh=mesh, in_specs=spec, out_specs=spec, check_vma=False)(*args)
         if pad:
             out = jax.tree_util.tree_map(lambda a: a[:n], out)
         return out

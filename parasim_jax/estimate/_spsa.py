@@ -47,7 +47,7 @@ import jax.numpy as jnp
 import jax.random as jr
 import numpy as np
 from jaxtyping import Array, ArrayLike, Bool, Float, Int, PRNGKeyArray
-from .._parallel import batch_vmap
+from .._parallel import batch_shard, batch_vmap
 
 __all__ = [
     "AbstractPerturbation",
@@ -287,11 +287,8 @@ class SPSA(eqx.Module):
             ``jax.vmap(cost)``.
         """
         delta = self.perturbation.sample(key, theta.shape, theta.dtype)
-        points = jnp.stack([theta + c_k * delta, theta - c_k * delta])
-        points = jnp.clip(points, lower, upper)
-        y = jax.vmap(cost)(points)
-        g = (y[0] - y[1]) / (2 * c_k) / delta
-        return g, y
+        y = jax.vmap(cost)(_perturbed_points(theta, delta, c_k, lower, upper))
+        return _gradient(y, c_k, delta), y
 
     def init(
         self,
@@ -318,60 +315,110 @@ class SPSA(eqx.Module):
         theta0 = _as_float(theta0)
         if theta0.ndim != 1:
             raise ValueError(f"theta0 must have shape (p,), got {theta0.shape}")
-        lower, upper = _bounds(lower, upper, theta0.shape, theta0.dtype)
-        theta0 = jnp.clip(theta0, lower, upper)
-        gains = self.gains
-        n_eval = 1
+        return _unbatch(self.init_batch(cost, theta0[None], _batch_of_one(key), lower, upper))
+
+    def init_batch(
+        self,
+        cost: Cost,
+        theta0s: ArrayLike,
+        keys: PRNGKeyArray,
+        lower: ArrayLike | None = None,
+        upper: ArrayLike | None = None,
+    ) -> SPSAState:
+        """:meth:`init` for a batch of starts ``(n, p)`` with one key each, sharing the box.
+
+        Member ``i`` equals ``init(cost, theta0s[i], keys[i], ...)``; the cost evaluations of
+        all members (the calibration points and ``H(theta0)``) are one ``jax.vmap(cost)`` call.
+        """
+        theta0s = _as_float(theta0s)
+        if theta0s.ndim != 2:
+            raise ValueError(f"theta0s must have shape (n_starts, p), got {theta0s.shape}")
+        n, p = theta0s.shape
+        lower, upper = _bounds(lower, upper, (p,), theta0s.dtype)
+        theta0s = jnp.clip(theta0s, lower, upper)
         if self.calibrate:
-            key, sub = jr.split(key)
-            n = self.n_calibration
-            deltas = self.perturbation.sample(sub, (n,) + theta0.shape, theta0.dtype)
-            c1 = gains.perturbation_size(1)
+            keys, deltas = jax.vmap(self._calibration_perturbations)(keys, theta0s)
+            c1 = self.gains.perturbation_size(1)
             # H(theta0) rides in the same batch as the calibration points: one compiled solve
-            points = jnp.clip(jnp.concatenate([theta0 + c1 * deltas, theta0 - c1 * deltas]), lower, upper)
-            y_all = jax.vmap(cost)(jnp.concatenate([points, theta0[None]]))
-            _check_scalar(y_all[-1])
-            y, y0 = y_all[:-1], y_all[-1]
-            ghat = ((y[:n] - y[n:]) / (2 * c1))[:, None] / deltas
-            finite = jnp.all(jnp.isfinite(ghat), axis=1, keepdims=True)
-            n_finite = jnp.sum(finite)
-            mag = jnp.sum(jnp.where(finite, jnp.abs(ghat), 0.0)) / jnp.maximum(n_finite * theta0.size, 1)
-            a_new = self.target_step * (gains.A + 1) ** gains.alpha / mag
-            ok = (n_finite > 0) & (mag > 0) & jnp.isfinite(a_new)
-            gains = eqx.tree_at(lambda g: g.a, gains, jnp.where(ok, a_new, gains.a))
-            n_eval += 2 * n
+            points = jax.vmap(lambda t, d: jnp.concatenate([_perturbed_points(t, d, c1, lower, upper).reshape(-1, p),
+                                                            t[None]]))(theta0s, deltas)
         else:
-            y0 = _check_scalar(cost(theta0))
-        zero = jnp.array(0, dtype=jnp.result_type(int))
+            points = theta0s[:, None]
+        y_all = _evaluate(cost, points)
+        if self.calibrate:
+            gains = jax.vmap(self._calibrated_gains)(deltas, y_all[:, :-1])
+        else:
+            gains = jax.tree.map(lambda g: jnp.broadcast_to(g, (n,)), self.gains)
+        n_eval = 1 + (2 * self.n_calibration if self.calibrate else 0)
+        zero = jnp.zeros((n,), dtype=jnp.result_type(int))
         return SPSAState(
             k=zero + 1,
-            theta=theta0,
-            cost=jnp.asarray(y0, dtype=theta0.dtype),
-            key=key,
+            theta=theta0s,
+            cost=y_all[:, -1],
+            key=keys,
             n_evaluations=zero + n_eval,
             n_blocked=zero,
             n_nonfinite=zero,
-            average_sum=jnp.zeros_like(theta0),
+            average_sum=jnp.zeros_like(theta0s),
             average_count=zero,
             gains=gains,
-            lower=lower,
-            upper=upper,
+            lower=jnp.broadcast_to(lower, theta0s.shape),
+            upper=jnp.broadcast_to(upper, theta0s.shape),
         )
+
+    def _calibration_perturbations(self, key, theta0):
+        key, sub = jr.split(key)
+        # the (n_calibration, 2, p) perturbed points are built from these as in an iteration
+        return key, self.perturbation.sample(sub, (self.n_calibration,) + theta0.shape, theta0.dtype)
+
+    def _calibrated_gains(self, deltas, y) -> GainSchedule:
+        """Spall's ``a`` from the calibration costs ``y`` (``(n_calibration * 2,)``, the
+        ``+`` and ``-`` point of each perturbation in turn)."""
+        gains = self.gains
+        c1 = gains.perturbation_size(1)
+        y = y.reshape(self.n_calibration, 2)
+        ghat = jax.vmap(lambda yi, d: _gradient(yi, c1, d))(y, deltas)
+        finite = jnp.all(jnp.isfinite(ghat), axis=1, keepdims=True)
+        n_finite = jnp.sum(finite)
+        mag = jnp.sum(jnp.where(finite, jnp.abs(ghat), 0.0)) / jnp.maximum(n_finite * deltas.shape[1], 1)
+        a_new = self.target_step * (gains.A + 1) ** gains.alpha / mag
+        ok = (n_finite > 0) & (mag > 0) & jnp.isfinite(a_new)
+        return eqx.tree_at(lambda g: g.a, gains, jnp.where(ok, a_new, gains.a))
 
     def step(self, cost: Cost, state: SPSAState) -> tuple[SPSAState, SPSAHistory]:
         """One SPSA iteration ``k = state.k``; returns the new state and its history row."""
-        theta = state.theta
-        kf = state.k.astype(theta.dtype)
-        a_k = state.gains.step_size(kf)
-        c_k = state.gains.perturbation_size(kf)
-        key, sub = jr.split(state.key)
-        g, y = self.gradient_estimate(cost, theta, sub, c_k, state.lower, state.upper)
-        candidate = jnp.clip(theta - a_k * g, state.lower, state.upper)
+        return _unbatch(self.step_batch(cost, _batch_of_one(state)))
+
+    def step_batch(self, cost: Cost, states: SPSAState) -> tuple[SPSAState, SPSAHistory]:
+        """:meth:`step` for a batch of states (leading axis on every leaf).
+
+        The per-start arithmetic is ``jax.vmap``-ed over the starts; the cost is evaluated
+        by one ``jax.vmap(cost)`` over the ``2 n`` perturbed points, and (with blocking) one
+        over the ``n`` candidates, so the cost's solver is batched once, not once per level
+        of nesting (which would double its tracing time).
+        """
+        key, sub = jax.vmap(jr.split, out_axes=1)(states.key)
+        kf = states.k.astype(states.theta.dtype)
+        a_k = jax.vmap(lambda g, k: g.step_size(k))(states.gains, kf)
+        c_k = jax.vmap(lambda g, k: g.perturbation_size(k))(states.gains, kf)
+        delta = jax.vmap(lambda kk, t: self.perturbation.sample(kk, t.shape, t.dtype))(sub, states.theta)
+        y = _evaluate(cost, jax.vmap(_perturbed_points)(states.theta, delta, c_k, states.lower, states.upper))
+        candidate, finite = jax.vmap(self._candidate)(states, a_k, c_k, delta, y)
+        y_new = _evaluate(cost, candidate[:, None])[:, 0] if self.blocking else None
+        return jax.vmap(self._advance)(states, key, a_k, c_k, y, candidate, finite, y_new)
+
+    def _candidate(self, state, a_k, c_k, delta, y):
+        """``P(theta_k - a_k g_k)`` and whether it is finite (else the step is zero)."""
+        g = _gradient(y, c_k, delta)
+        candidate = jnp.clip(state.theta - a_k * g, state.lower, state.upper)
         # A non-finite difference (or an overflowing step with infinite bounds) gives a zero step.
         finite = jnp.all(jnp.isfinite(y)) & jnp.all(jnp.isfinite(g)) & jnp.all(jnp.isfinite(candidate))
-        candidate = jnp.where(finite, candidate, theta)
+        return jnp.where(finite, candidate, state.theta), finite
+
+    def _advance(self, state, key, a_k, c_k, y, candidate, finite, y_new):
+        """The state after the iteration: blocking (given ``y_new = H(candidate)``), averaging."""
+        theta = state.theta
         if self.blocking:
-            y_new = cost(candidate)
             # Written as "not worse" so that a NaN H(theta_k) accepts any finite new cost.
             accept = finite & jnp.isfinite(y_new) & ~(y_new > state.cost + self.block_tolerance)
             blocked = finite & ~accept
@@ -429,6 +476,18 @@ class SPSA(eqx.Module):
 
         return jax.lax.scan(body, state, None, length=int(n_iterations))
 
+    def run_chunk_batch(self, cost: Cost, states: SPSAState, n_iterations: int) -> tuple[SPSAState, SPSAHistory]:
+        """:meth:`run_chunk` for a batch of states: one ``lax.scan`` of :meth:`step_batch`.
+
+        Returns the states and a history with leaves ``(n_starts, n_iterations, ...)``.
+        """
+
+        def body(s, _):
+            return self.step_batch(cost, s)
+
+        states, rows = jax.lax.scan(body, states, None, length=int(n_iterations))
+        return states, jax.tree.map(lambda x: jnp.moveaxis(x, 0, 1), rows)
+
     def finalise(self, cost: Cost, state: SPSAState, history: SPSAHistory) -> SPSAResult:
         """Build an :class:`SPSAResult` from the final state and the full history.
 
@@ -476,10 +535,31 @@ class SPSA(eqx.Module):
         )
 
 
-def _check_scalar(y):
-    if jnp.shape(y) != ():
-        raise ValueError(f"cost must return a scalar, got shape {jnp.shape(y)}")
-    return y
+def _perturbed_points(theta, delta, c_k, lower, upper):
+    """``P(theta + c_k Delta)`` and ``P(theta - c_k Delta)``, stacked on the second-to-last axis."""
+    return jnp.clip(jnp.stack([theta + c_k * delta, theta - c_k * delta], axis=-2), lower, upper)
+
+
+def _gradient(y, c_k, delta):
+    """``(y+ - y-) / (2 c_k) / Delta`` (the nominal ``2 c_k``, also where projection shortened it)."""
+    return (y[0] - y[1]) / (2 * c_k) / delta
+
+
+def _evaluate(cost, points):
+    """``cost`` at points ``(n, m, p)`` by one ``jax.vmap`` over all ``n m`` of them -> ``(n, m)``."""
+    n, m, p = points.shape
+    y = jax.vmap(cost)(points.reshape(n * m, p))
+    if y.shape != (n * m,):
+        raise ValueError(f"cost must return a scalar, got shape {y.shape[1:]}")
+    return y.reshape(n, m)
+
+
+def _batch_of_one(tree):
+    return jax.tree.map(lambda x: x[None], tree)
+
+
+def _unbatch(tree):
+    return jax.tree.map(lambda x: x[0], tree)
 
 
 def _bounds(lower, upper, shape, dtype):
@@ -523,12 +603,16 @@ def _finalise(spsa, cost, state, history):
 # core on CPU), so each core runs its share of the starts with its own adaptive step counts.
 @eqx.filter_jit
 def _init_batch(spsa, cost, theta0s, keys, lower, upper):
-    return batch_vmap(lambda t, k: _init_impl(spsa, cost, t, k, lower, upper))(theta0s, keys)
+    def init(t, k):
+        state = spsa.init_batch(cost, t, k, lower, upper)
+        return state, jax.vmap(_initial_row)(state)
+
+    return batch_shard(init)(theta0s, keys)
 
 
 @eqx.filter_jit
 def _chunk_batch(spsa, cost, states, n_iterations):
-    return batch_vmap(lambda s: spsa.run_chunk(cost, s, n_iterations))(states)
+    return batch_shard(lambda s: spsa.run_chunk_batch(cost, s, n_iterations))(states)
 
 
 @eqx.filter_jit
