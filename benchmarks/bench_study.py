@@ -4,11 +4,13 @@ end, including compilation, against the same study done with scipy ``solve_ivp``
 The scipy figure is an honest extrapolation: we time ``--scipy-samples`` simulations of the
 same cost (same vector field, jitted, called through NumPy; RK45 at the same tolerances; the
 same 121 output times) at parameter points drawn like the study's starts, and multiply the
-median time per simulation by the study's evaluation count. The study itself is run twice:
+median time per simulation by the study's evaluation count. The study itself is run three times:
 with the paper's gains (a = 1, c = 0.01; in our normalised units most of its steps overshoot
 to the box corners, where the apparent-mass scales make the ODE stiff) and with Spall's
-calibrated gains (``--calibrate``), which is what we recommend. Each study runs in a fresh
-Python process, so every compile counts, as it does for ``python -m parasim_jax.run``.
+calibrated gains (``--calibrate``), which is what we recommend; and the calibrated study once
+more with XLA's default CPU kernel emitters (``PARASIM_JAX_CPU_FAST_COMPILE=0``), the baseline
+of parasim_jax's compile setting. Each study runs in a fresh Python process, so every compile
+counts, as it does for ``python -m parasim_jax.run``.
 
 Usage: ``python benchmarks/bench_study.py [--quick]`` -> ``results/study.{json,md}``.
 """
