@@ -47,7 +47,7 @@ import jax.numpy as jnp
 import jax.random as jr
 import numpy as np
 from jaxtyping import Array, ArrayLike, Bool, Float, Int, PRNGKeyArray
-from .._parallel import batch_shard, batch_vmap
+from .._parallel import batch_shard
 
 __all__ = [
     "AbstractPerturbation",
@@ -499,18 +499,32 @@ class SPSA(eqx.Module):
             state: final state.
             history: full history, initial point first (``K + 1`` rows).
         """
-        points, n_extra = [], 0
+        return _unbatch(self.finalise_batch(cost, _batch_of_one(state), _batch_of_one(history)))
+
+    def finalise_batch(self, cost: Cost, states: SPSAState, histories: SPSAHistory) -> SPSAResult:
+        """:meth:`finalise` for a batch of starts: the extra evaluations of all starts are one
+        ``jax.vmap(cost)`` call."""
+        points = jax.vmap(self._final_points)(states)
+        y = _evaluate(cost, points) if points is not None else None
+        return jax.vmap(self._result)(states, histories, y)
+
+    def _final_points(self, state):
+        """The points :meth:`finalise` evaluates: ``(m, p)`` or ``None``."""
+        points = []
         if not self.blocking:
             points.append(state.theta)
-        theta_average = None
         if self.averaging == "tail":
-            count = state.average_count.astype(state.theta.dtype)
-            theta_average = jnp.where(count > 0, state.average_sum / jnp.maximum(count, 1.0), state.theta)
-            points.append(theta_average)
-        if points:
-            y = jax.vmap(cost)(jnp.stack(points))
-            n_extra = len(points)
+            points.append(self._average(state))
+        return jnp.stack(points) if points else None
+
+    def _average(self, state):
+        count = state.average_count.astype(state.theta.dtype)
+        return jnp.where(count > 0, state.average_sum / jnp.maximum(count, 1.0), state.theta)
+
+    def _result(self, state, history, y):
+        n_extra = 0 if y is None else y.shape[0]
         final_cost = state.cost if self.blocking else y[0]
+        theta_average = self._average(state) if self.averaging == "tail" else None
         cost_average = y[-1] if self.averaging == "tail" else None
         if not self.blocking:
             history = eqx.tree_at(lambda h: h.cost, history, history.cost.at[-1].set(final_cost))
@@ -599,8 +613,10 @@ def _finalise(spsa, cost, state, history):
     return spsa.finalise(cost, state, history)
 
 
-# Batches of starts are split over all local devices (batch_vmap: one XLA host device per
+# Batches of starts are split over all local devices (batch_shard: one XLA host device per
 # core on CPU), so each core runs its share of the starts with its own adaptive step counts.
+# Inside a share the starts are one batched state, and every cost evaluation is one vmap
+# over all of the share's points (init_batch, step_batch, finalise_batch).
 @eqx.filter_jit
 def _init_batch(spsa, cost, theta0s, keys, lower, upper):
     def init(t, k):
@@ -617,7 +633,7 @@ def _chunk_batch(spsa, cost, states, n_iterations):
 
 @eqx.filter_jit
 def _finalise_batch(spsa, cost, states, histories):
-    return batch_vmap(lambda s, h: spsa.finalise(cost, s, h))(states, histories)
+    return batch_shard(lambda s, h: spsa.finalise_batch(cost, s, h))(states, histories)
 
 
 def _concat(rows: list[SPSAHistory], axis: int) -> SPSAHistory:
