@@ -78,7 +78,7 @@ def test_inlier_costs_approach_the_noise_floor(study):
     res, _, realised, _ = study
     ratio = res.final_cost[res.inliers] / realised
     # the median start is within 10 % of the realised floor, and most starts are; some lag
-    # (benchmarks/study_quality.py, 40 x 1000: median 1.058, 70 % within 10 %)
+    # (benchmarks/study_quality.py, 40 x 1000: median 1.058, 72 % within 10 %)
     assert np.median(ratio) < 1.10
     assert np.mean(ratio < 1.10) >= 0.5
 
