@@ -14,7 +14,9 @@ On a finite record they differ (here by 15 %: the noise realisation is about two
 deviations above its mean), and no estimator can beat the best fit on these data, which we
 measure by Levenberg-Marquardt started at the truth.
 
-A third run repeats the stated budget with the initial yaw rate r0's box narrowed to +-0.05 rad/s.
+A third run repeats the stated budget with the initial yaw rate r0's box narrowed to +-0.05 rad/s,
+and a fourth with a blocking tolerance (``--block-tolerance 0.01``: a step may raise the cost by
+up to 0.01, about 3.6 % of the realised floor, and still be accepted).
 
 Usage: ``python benchmarks/study_quality.py [--quick]`` -> ``results/study_quality.{json,md}``.
 """
@@ -42,6 +44,7 @@ DATA = Path(__file__).resolve().parents[1] / "data" / "synthetic_g12.csv"
 # (a nearly constant step for the first hundred iterations), ten times the paper's iterations.
 BUDGET = dict(n_iterations=1000, calibrate=True, target_step=0.1, A=100.0)
 YAW_RATE_BOUND = 0.05  # rad/s, r0's half-width in the third run (the default is 0.3)
+BLOCK_TOLERANCE = 0.01  # cost units, the fourth run's blocking tolerance (the default is 0)
 
 
 def summarise(res, floor: float, realised: float, theta_true, alpha_typ: float) -> dict:
@@ -56,7 +59,7 @@ def summarise(res, floor: float, realised: float, theta_true, alpha_typ: float) 
     q = lambda x: {k: float(v) for k, v in zip(("min", "q25", "median", "q75", "max"), np.quantile(x, [0, .25, .5, .75, 1]))}
     return {
         "config": {k: getattr(res.config, k) for k in ("n_starts", "n_iterations", "a", "c", "A", "alpha", "gamma",
-                                                        "calibrate", "target_step", "blocking")},
+                                                        "calibrate", "target_step", "blocking", "block_tolerance")},
         "n_inliers": int(inl.sum()), "n_outliers": int((~inl).sum()),
         "cost_over_expected_floor": q(fc / floor),
         "cost_over_realised_floor": q(fc / realised),
@@ -106,6 +109,9 @@ def main(argv=None) -> int:
     # lagging starts are iterates that wandered to a large, conserved spin r0)
     narrow = ps.run_study(data, budget_cfg, space=ps.paper_parameters(data, yaw_rate_bound=YAW_RATE_BOUND),
                           progress=not args.quick)
+    # the same with a blocking tolerance: the iterate may climb out of a shallow local minimum
+    tolerant = ps.run_study(data, ps.StudyConfig(n_starts=n_starts, block_tolerance=BLOCK_TOLERANCE, **budget),
+                            progress=not args.quick)
     res = {
         "machine": machine_info(), "data": DATA.name, "quick": args.quick,
         "expected_floor": floor, "realised_floor": realised, "realised_over_expected": realised / floor,
@@ -117,6 +123,7 @@ def main(argv=None) -> int:
         "stated_budget": summarise(run, floor, realised, theta_true, alpha_typ),
         "stated_budget_narrow_yaw_rate": dict(summarise(narrow, floor, realised, theta_true, alpha_typ),
                                               r0_half_width_rad_s=YAW_RATE_BOUND),
+        "stated_budget_block_tolerance": summarise(tolerant, floor, realised, theta_true, alpha_typ),
     }
 
     def row(name, v):
@@ -149,7 +156,9 @@ def main(argv=None) -> int:
         row("paper's settings", res["paper_settings"]),
         row("stated budget", res["stated_budget"]),
         row(f"stated budget, r0 box +-{YAW_RATE_BOUND:g} rad/s (`--yaw-rate-bound {YAW_RATE_BOUND:g}`)",
-            res["stated_budget_narrow_yaw_rate"]), "",
+            res["stated_budget_narrow_yaw_rate"]),
+        row(f"stated budget, block tolerance {BLOCK_TOLERANCE:g} (`--block-tolerance {BLOCK_TOLERANCE:g}`)",
+            res["stated_budget_block_tolerance"]), "",
         "STD of the estimates over the STD of the initial guesses (inliers), stated budget: " +
         ", ".join(f"{n} {v:.2f}" for n, v in res["stated_budget"]["std_ratio_estimate_over_initial"].items()) + ".",
     ]

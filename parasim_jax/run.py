@@ -170,6 +170,9 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--no-blocking", action="store_true",
                    help="turn off blocking (by default a step that raises the cost is rejected: the paper's "
                    "third cost evaluation per iteration)")
+    g.add_argument("--block-tolerance", type=_number(float, minimum=0), default=0.0, metavar="H",
+                   help="with blocking: accept a step that raises the cost by at most H [cost units] "
+                   "(default 0: reject every increase)")
     g.add_argument("--calibrate", action="store_true",
                    help="calibrate a from the initial gradient magnitude (Spall 1998) so the first step is "
                    "--target-step long (default: off, a as given)")
@@ -197,6 +200,8 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if args.target_step is not None and not args.calibrate:
         parser.error("--target-step only acts with --calibrate (add --calibrate or drop --target-step)")
+    if args.block_tolerance > 0 and args.no_blocking:
+        parser.error("--block-tolerance only acts with blocking (drop --no-blocking or --block-tolerance)")
     data_path = Path(args.data)
     from .estimate._study import StudyConfig, run_study
     from .report._study_report import outlier_threshold, write_study_run
@@ -210,7 +215,8 @@ def main(argv: list[str] | None = None) -> int:
     try:
         config = StudyConfig(
             n_starts=args.starts, n_iterations=args.iterations, seed=args.seed, a=args.a, c=args.c, A=args.A,
-            alpha=args.alpha, gamma=args.gamma, blocking=not args.no_blocking, calibrate=args.calibrate,
+            alpha=args.alpha, gamma=args.gamma, blocking=not args.no_blocking,
+            block_tolerance=args.block_tolerance, calibrate=args.calibrate,
             averaging=None if args.averaging == "none" else args.averaging, channels=tuple(args.channels),
             chunk_size=args.chunk_size, **kw,
         )

@@ -107,15 +107,40 @@ def test_iterates_stay_in_box_and_reach_projected_optimum(blocking):
         np.testing.assert_allclose(res.theta, projected, atol=0.35)
 
 
+def test_block_tolerance_bounds_each_accepted_increase():
+    # gains that overshoot on the quartic (151 of 800 steps blocked without a tolerance): with
+    # one, some steps that raise the cost are accepted, none by more than the tolerance, and
+    # fewer steps are blocked
+    tol = 0.1
+    spsa0 = SPSA(gains=GainSchedule(a=10.0, c=0.1, A=1.0), num_iterations=100)
+    spsa = eqx.tree_at(lambda s: s.block_tolerance, spsa0, jnp.asarray(tol))
+    keys = jr.split(jr.key(4), 8)
+    res = multistart(skewed_quartic, jnp.ones((8, P)), keys, spsa=spsa, progress=False)
+    res0 = multistart(skewed_quartic, jnp.ones((8, P)), keys, spsa=spsa0, progress=False)
+    d = np.diff(np.asarray(res.history.cost), axis=1)
+    assert np.all(d <= tol) and np.any(d > 0)
+    assert int(np.sum(res.n_blocked)) < int(np.sum(res0.n_blocked))
+
+
+def test_study_config_passes_and_checks_the_block_tolerance():
+    from parasim_jax.estimate import StudyConfig
+
+    assert float(StudyConfig(block_tolerance=0.02).spsa().block_tolerance) == 0.02
+    assert float(StudyConfig().spsa().block_tolerance) == 0.0
+    for bad in (-1.0, float("inf"), float("nan")):
+        with pytest.raises(ValueError, match="block_tolerance"):
+            StudyConfig(block_tolerance=bad)
+
+
 def test_blocking_never_increases_cost():
-    # a = 1 with A = 1 overshoots on the quartic, so many steps get blocked.
-    spsa = SPSA(gains=GainSchedule(a=1.0, c=0.1, A=1.0), num_iterations=100)
+    # a = 10 with A = 1 overshoots on the quartic, so many steps get blocked (151 of 800).
+    spsa = SPSA(gains=GainSchedule(a=10.0, c=0.1, A=1.0), num_iterations=100)
     res = multistart(skewed_quartic, jnp.ones((8, P)), jr.split(jr.key(4), 8), spsa=spsa, progress=False)
     c = np.asarray(res.history.cost)
     assert np.all(np.diff(c, axis=1) <= 0.0)
     np.testing.assert_allclose(c, jax.vmap(jax.vmap(skewed_quartic))(res.history.theta), rtol=1e-13, atol=0)
     assert np.all(np.asarray(res.history.blocked).sum(axis=1) == np.asarray(res.n_blocked))
-    assert int(np.sum(res.n_blocked)) > 0
+    assert int(np.sum(res.n_blocked)) > 100
     # A blocked row keeps the previous iterate.
     blocked = np.asarray(res.history.blocked)
     np.testing.assert_array_equal(th := np.asarray(res.history.theta)[:, 1:][blocked[:, 1:]],

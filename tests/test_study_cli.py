@@ -28,7 +28,7 @@ DATA = REPO / "data" / "synthetic_g12.csv"
 TRUTH = REPO / "data" / "synthetic_g12.truth.json"
 OPTIONS = ("--data", "--truth", "--output", "--starts", "--iterations", "--seed", "--a", "--c", "--A", "--alpha",
            "--gamma", "--no-blocking", "--calibrate", "--target-step", "--averaging", "--channels", "--chunk-size",
-           "--yaw-rate-bound", "--quiet")
+           "--yaw-rate-bound", "--block-tolerance", "--quiet")
 TINY = ("--starts", "4", "--iterations", "6", "--chunk-size", "3", "--calibrate", "--yaw-rate-bound", "0.05", "--quiet")
 
 
@@ -188,7 +188,10 @@ def test_cli_help_lists_every_option():
     (("--iterations", "many"), ["--iterations", "integer", "'many'"]),
     (("--a", "nan"), ["--a", "finite"]),
     (("--yaw-rate-bound", "0"), ["--yaw-rate-bound", "> 0", "'0'"]),
-], ids=["missing-data", "unknown-channel", "zero-starts", "bad-int", "nan-gain", "zero-yaw-rate-bound"])
+    (("--block-tolerance", "-0.1"), ["--block-tolerance", ">= 0", "'-0.1'"]),
+    (("--block-tolerance", "0.01", "--no-blocking"), ["--block-tolerance", "only acts with blocking"]),
+], ids=["missing-data", "unknown-channel", "zero-starts", "bad-int", "nan-gain", "zero-yaw-rate-bound",
+        "negative-block-tolerance", "block-tolerance-without-blocking"])
 def test_cli_bad_inputs_exit_2(args, fragments, tmp_path):
     proc = _run_cli(*args, "--quiet", "--output", tmp_path / "out")
     assert proc.returncode == 2, (proc.returncode, proc.stderr)
@@ -220,6 +223,7 @@ def test_cli_run_folder(cli_run):
     cfg = s["config"]
     assert set(cfg) == set(StudyConfig.__dataclass_fields__)
     assert (cfg["n_starts"], cfg["n_iterations"], cfg["chunk_size"], cfg["calibrate"]) == (4, 6, 3, True)
+    assert cfg["block_tolerance"] == 0.0
     assert [p["name"] for p in s["parameter_space"]][:7] == list(PAPER_TABLE1)
     assert all({"name", "unit", "nominal", "lower", "upper"} <= set(p) for p in s["parameter_space"])
     assert len(s["starts"]) == 4

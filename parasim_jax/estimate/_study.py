@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import math
 import time
 
 import jax
@@ -45,6 +46,9 @@ class StudyConfig:
         seed: seeds the initial guesses and every start's PRNG key.
         a, c, A, alpha, gamma: SPSA gains (1, 0.01, 10, 0.602, 0.101), in normalised units.
         blocking: Spall's third evaluation, rejecting steps that worsen the cost.
+        block_tolerance: with blocking, the cost increase a step may make and still be
+            accepted [cost units] (0: every increase is rejected). Spall (1998) allows one
+            so that the iterate can leave shallow local minima.
         calibrate: Spall's gain calibration of ``a`` from the initial gradient magnitude.
         target_step: the calibrated first step size [normalised units].
         averaging: ``None`` or ``"tail"`` iterate averaging.
@@ -62,6 +66,7 @@ class StudyConfig:
     alpha: float = 0.602
     gamma: float = 0.101
     blocking: bool = True
+    block_tolerance: float = 0.0
     calibrate: bool = False
     target_step: float = 0.05
     averaging: str | None = None
@@ -74,12 +79,14 @@ class StudyConfig:
             raise ValueError("n_starts >= 1, n_iterations >= 0 and chunk_size >= 1 are required")
         if not all(v > 0 for v in (self.a, self.c, self.alpha, self.gamma)) or self.A < 0:
             raise ValueError("SPSA gains need a, c, alpha, gamma > 0 and A >= 0")
+        if not (math.isfinite(self.block_tolerance) and self.block_tolerance >= 0):
+            raise ValueError(f"block_tolerance must be finite and >= 0 [cost units], got {self.block_tolerance}")
 
     def spsa(self) -> SPSA:
         return SPSA(
             gains=GainSchedule(a=self.a, c=self.c, A=self.A, alpha=self.alpha, gamma=self.gamma),
-            num_iterations=self.n_iterations, blocking=self.blocking, calibrate=self.calibrate,
-            target_step=self.target_step, averaging=self.averaging,
+            num_iterations=self.n_iterations, blocking=self.blocking, block_tolerance=self.block_tolerance,
+            calibrate=self.calibrate, target_step=self.target_step, averaging=self.averaging,
         )
 
 
