@@ -28,8 +28,8 @@ def _xla_flags(flags: str, environ, cpu_count: int, jaxlib_version: str) -> str:
       only for the jaxlib releases in ``_FAST_COMPILE_JAXLIB``): XLA's classic CPU emitters.
       The study's programs are a few hundred small kernels, each compiled as its own LLVM
       module by the newer emitters; the classic ones compile them in about 0.65x the time
-      and run them as fast (``benchmarks/bench_study.py``, measured A/B in the closing note
-      of issue 3). Results agree with the other emitters to ~1e-9 relative.
+      and run them as fast (``benchmarks/bench_study.py`` runs the study both ways:
+      ``benchmarks/results/study.md``). Results agree with the other emitters to ~1e-9 relative.
 
     A flag the user already put in ``XLA_FLAGS`` is left as it is.
     """

@@ -22,7 +22,8 @@ from jax.sharding import Mesh, PartitionSpec
 def _batch_size(args) -> int:
     sizes = {int(np.shape(leaf)[0]) for leaf in jax.tree_util.tree_leaves(args)}
     if len(sizes) != 1:
-        raise ValueError(f"batch_vmap: every argument leaf needs the same leading batch size, got {sorted(sizes)}")
+        raise ValueError(f"batch_vmap / batch_shard: every argument leaf needs the same leading batch size, "
+                         f"got {sorted(sizes)}")
     return sizes.pop()
 
 

@@ -506,25 +506,23 @@ class SPSA(eqx.Module):
         ``jax.vmap(cost)`` call."""
         points = jax.vmap(self._final_points)(states)
         y = _evaluate(cost, points) if points is not None else None
-        return jax.vmap(self._result)(states, histories, y)
+        return jax.vmap(self._result)(states, histories, points, y)
 
     def _final_points(self, state):
-        """The points :meth:`finalise` evaluates: ``(m, p)`` or ``None``."""
+        """The points :meth:`finalise` evaluates, ``(m, p)`` or ``None``: the final iterate
+        without blocking, then the tail-averaged iterate with averaging."""
         points = []
         if not self.blocking:
             points.append(state.theta)
         if self.averaging == "tail":
-            points.append(self._average(state))
+            count = state.average_count.astype(state.theta.dtype)
+            points.append(jnp.where(count > 0, state.average_sum / jnp.maximum(count, 1.0), state.theta))
         return jnp.stack(points) if points else None
 
-    def _average(self, state):
-        count = state.average_count.astype(state.theta.dtype)
-        return jnp.where(count > 0, state.average_sum / jnp.maximum(count, 1.0), state.theta)
-
-    def _result(self, state, history, y):
+    def _result(self, state, history, points, y):
         n_extra = 0 if y is None else y.shape[0]
         final_cost = state.cost if self.blocking else y[0]
-        theta_average = self._average(state) if self.averaging == "tail" else None
+        theta_average = points[-1] if self.averaging == "tail" else None
         cost_average = y[-1] if self.averaging == "tail" else None
         if not self.blocking:
             history = eqx.tree_at(lambda h: h.cost, history, history.cost.at[-1].set(final_cost))
