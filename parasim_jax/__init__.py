@@ -64,6 +64,7 @@ import jax as _jax  # noqa: E402
 if _os.environ.get("PARASIM_JAX_X64", "1") != "0":
     _jax.config.update("jax_enable_x64", True)
 
+from ._interrupt import Interrupted as Interrupted
 from ._parallel import batch_vmap as batch_vmap
 from ._simulate import (
     OUTPUT_NAMES as OUTPUT_NAMES,

@@ -10,6 +10,9 @@ shows a progress bar, and writes a run folder (default ``runs/<UTC timestamp>-st
 * ``figures/*.png`` -- Figs 9-24 and the convergence of the starts;
 * ``report.md`` -- a human summary that embeds the figures.
 
+Ctrl-C during the iterations stops them at the end of the chunk in flight; the run folder is
+then written from the iterations done (the report says so) and the exit status is 130.
+
 When a truth file ``<stem>.truth.json`` sits next to the data (synthetic data), it is used
 for the noise floor and the truth comparison. The single-drop simulator that used to live
 here is ``python -m parasim_jax.simulate_cli``.
@@ -30,6 +33,7 @@ from pathlib import Path
 DATA_DIR = Path(__file__).resolve().parents[1] / "data"
 DEFAULT_DATA = DATA_DIR / "synthetic_g12.csv"
 CHANNELS = ("X", "Y", "Z", "Xdot", "Ydot", "Zdot")
+EXIT_INTERRUPTED = 130  # the shell's code for a run stopped by Ctrl-C (128 + SIGINT)
 
 
 
@@ -125,7 +129,8 @@ def build_parser() -> argparse.ArgumentParser:
             "iterations) on the bundled synthetic dataset.", width=88),
         epilog="\n".join(textwrap.fill(t, width=88) for t in (
             "Exit status: 0 on success; 1 when no start reached a finite cost (the run folder is still written); "
-            "2 for bad options or a bad data/truth file.",
+            "2 for bad options or a bad data/truth file; 130 when Ctrl-C stopped the iterations (the run folder "
+            "is still written, with the estimates after the iterations done).",
             "Gains are in normalised units: each parameter is mapped to [0, 1] over its bounds.",
         )),
         formatter_class=_HelpFormatter,
@@ -203,6 +208,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.block_tolerance > 0 and args.no_blocking:
         parser.error("--block-tolerance only acts with blocking (drop --no-blocking or --block-tolerance)")
     data_path = Path(args.data)
+    from ._interrupt import Interrupted
     from .estimate._study import StudyConfig, run_study
     from .report._study_report import outlier_threshold, write_study_run
 
@@ -234,6 +240,10 @@ def main(argv: list[str] | None = None) -> int:
         result = run_study(data, config, space=space, progress=not args.quiet)
     except ValueError as e:  # e.g. a nominal prediction that fails on this data
         parser.error(f"the study cannot start on {data_path}: {e}")
+    except Interrupted as stop:  # Ctrl-C: keep the iterations done (a second Ctrl-C aborts the writing)
+        result = stop.result
+        print(f"interrupted after {stop.completed} of {stop.requested} iterations: writing the run folder "
+              "with the estimates so far", file=sys.stderr)
     extra = {"argv": list(sys.argv[1:] if argv is None else argv),
              "truth_path": None if truth_path is None else str(Path(truth_path).resolve())}
     out = write_study_run(result, data, out_dir, truth=truth_path, extra=extra, data_path=data_path,
@@ -252,7 +262,9 @@ def main(argv: list[str] | None = None) -> int:
     elif med is not None:
         cost_line += ", noise floor unknown (no truth file)"
     print(f"wrote {out.resolve()}")
-    print(f"  starts: {n} x {config.n_iterations} iterations, {len(s['parameter_space'])} parameters, "
+    print(f"  starts: {n} x {result.completed_iterations} iterations"
+          + (f" (interrupted; {config.n_iterations} asked)" if result.interrupted else "")
+          + f", {len(s['parameter_space'])} parameters, "
           f"{s['n_evaluations_total']} cost evaluations")
     thr = outlier_threshold([c for c in finite], config.outlier_factor)
     rule = "a non-finite cost" + ("" if thr is None else f" or a final cost above {thr:.4g}")
@@ -261,6 +273,8 @@ def main(argv: list[str] | None = None) -> int:
     print(f"  {_fmt_cd(s['effective_cd'], s['truth'])}")
     print(f"  time: study {s['wall_s']:.1f} s wall (compile about {s['compile_s']:.1f} s, SPSA {s['run_s']:.1f} s), "
           f"with the report {total:.1f} s")
+    if result.interrupted:
+        return EXIT_INTERRUPTED
     return 0 if finite else 1
 
 

@@ -191,6 +191,31 @@ def test_failing_start_is_flagged_and_does_not_poison_the_batch(name):
     assert float(alone.cost) == pytest.approx(float(res.cost[0]), rel=1e-10)
 
 
+
+def test_interrupt_returns_the_fit_so_far(monkeypatch):
+    est, fn = ESTIMATORS["adam"]
+    z0s = jnp.array([[0.5, 0.5, 0.5, 0.5], [0.9, 0.1, 0.8, 0.05]])
+    full = fit_multistart(est, fn, z0s, progress=False, chunk_size=10)
+    assert np.all(np.asarray(full.n_iterations) > 30)  # still running after 30, so the interrupt cuts a run
+    real, calls = G._chunk_batch, []
+
+    def chunk(*args, **kwargs):
+        calls.append(1)
+        if len(calls) == 4:
+            raise KeyboardInterrupt
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(G, "_chunk_batch", chunk)
+    with pytest.raises(ps.Interrupted, match="after 30 of 400 iterations") as stop:
+        fit_multistart(est, fn, z0s, progress=False, chunk_size=10)
+    got = stop.value.result
+    assert np.asarray(got.history.cost).shape == (2, 31)
+    np.testing.assert_array_equal(np.asarray(got.n_iterations), [30, 30])
+    assert set(np.asarray(got.stop).tolist()) == {G.STOP_INTERRUPTED}
+    assert got.messages()[0].startswith("interrupted")
+    np.testing.assert_allclose(np.asarray(got.history.cost), np.asarray(full.history.cost)[:, :31], rtol=0, atol=0)
+    np.testing.assert_allclose(np.asarray(got.z), np.asarray(full.history.z)[:, 30], rtol=0, atol=0)
+
 def test_no_retrace_between_chunks():
     traced = []
 

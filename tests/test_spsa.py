@@ -356,3 +356,49 @@ def test_init_rejects_a_non_scalar_cost_and_counts_the_calibration(calibrate):
     s = SPSA(calibrate=calibrate, n_calibration=4).init(lambda th: jnp.sum(th**2), jnp.ones(3), jr.PRNGKey(0))
     assert float(s.cost) == pytest.approx(3.0, rel=1e-15)
     assert int(s.n_evaluations) == (1 + 2 * 4 if calibrate else 1)
+
+
+# ---- Ctrl-C between chunks ------------------------------------------------------------------
+
+
+def _interrupt_on_call(monkeypatch, module, name, call):
+    """Make ``module.name`` (a chunk function) raise KeyboardInterrupt on its ``call``-th call."""
+    real, calls = getattr(module, name), []
+
+    def chunk(*args, **kwargs):
+        calls.append(1)
+        if len(calls) == call:
+            raise KeyboardInterrupt
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(module, name, chunk)
+
+
+@pytest.mark.parametrize("batched", [False, True])
+def test_interrupt_keeps_the_finished_chunks(monkeypatch, batched):
+    import parasim_jax as ps
+    from parasim_jax.estimate import _spsa
+
+    def spsa_for(n):
+        return SPSA(gains=GainSchedule(a=0.3, c=0.1, A=5.0), num_iterations=n, averaging="tail", n_average=10)
+
+    theta0s, keys = jnp.ones((2, P)), jr.split(jr.key(21), 2)
+
+    def run(s):
+        if batched:
+            return multistart(skewed_quartic, theta0s, keys, -0.5, 1.5, spsa=s, chunk_size=10, progress=False)
+        return minimize(skewed_quartic, theta0s[0], keys[0], -0.5, 1.5, spsa=s, chunk_size=10, progress=False)
+
+    expected = run(spsa_for(30))  # what 30 iterations give
+    _interrupt_on_call(monkeypatch, _spsa, "_chunk_batch" if batched else "_chunk", 4)
+    with pytest.raises(ps.Interrupted, match="after 30 of 50 iterations") as stop:
+        run(spsa_for(50))
+    assert isinstance(stop.value, KeyboardInterrupt)  # a script that does not catch it still stops
+    assert (stop.value.completed, stop.value.requested) == (30, 50)
+    got = stop.value.result
+    assert got.history.theta.shape[-2] == 31  # the initial row + 30 iterations, none of the dropped chunk
+    for name in ("theta", "cost", "best_theta", "best_cost", "history", "n_evaluations", "n_blocked"):
+        for a, b in zip(jax.tree.leaves(getattr(got, name)), jax.tree.leaves(getattr(expected, name))):
+            np.testing.assert_allclose(a, b, rtol=0, atol=1e-13, equal_nan=True, err_msg=name)
+    # stopped before the averaging window (iterations 41..50): the average falls back to the iterate
+    np.testing.assert_array_equal(got.theta_average, got.theta)

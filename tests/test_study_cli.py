@@ -261,3 +261,43 @@ def test_cli_figures_and_report(cli_run):
     for text in ("Table 1", "| C_d offset |", "noise floor", "Effective drag coefficient", "Identifiability",
                  "Outliers"):
         assert text.lower() in report.lower(), text
+
+
+# --- Ctrl-C -------------------------------------------------------------------------------------
+
+
+def test_ctrl_c_writes_the_run_folder_of_the_iterations_done(small, tmp_path, monkeypatch):
+    """An interrupt after the first chunk: the CLI writes its folder from 2 of 4 iterations and
+    exits 130; ``run_study`` raises ``Interrupted`` carrying that study (the shapes of ``small``,
+    so nothing compiles again)."""
+    from parasim_jax import run as cli
+    from parasim_jax.estimate import _study
+
+    _, data, _ = small
+    path, _ = ps.write_flight_data(data, tmp_path / "first30s.csv")
+    real, calls = _study._chunk_batch, []
+
+    def chunk(*args, **kwargs):
+        calls.append(1)
+        if len(calls) % 2 == 0:  # every second chunk: the first finishes, the second is interrupted
+            raise KeyboardInterrupt
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(_study, "_chunk_batch", chunk)
+    with pytest.raises(ps.Interrupted, match="after 2 of 4 iterations") as stop:
+        run_study(data, StudyConfig(n_starts=3, n_iterations=4, chunk_size=2, calibrate=True), progress=False)
+    r = stop.value.result
+    assert r.completed_iterations == 2 and r.interrupted
+    assert r.spsa.history.cost.shape == (3, 3) and np.all(np.asarray(r.spsa.state.k) == 3)
+
+    out = tmp_path / "run"
+    code = cli.main(["--data", str(path), "--starts", "3", "--iterations", "4", "--chunk-size", "2", "--calibrate",
+                     "--quiet", "--output", str(out)])
+    assert code == cli.EXIT_INTERRUPTED == 130
+    s = json.loads((out / "summary.json").read_text())
+    assert tuple(s) == rep.SUMMARY_KEYS
+    assert s["completed_iterations"] == 2 and s["config"]["n_iterations"] == 4
+    assert all(st["n_evaluations"] == 1 + 2 * 10 + 3 * 2 for st in s["starts"])  # init + calibration + 2 its
+    assert "**Interrupted after 2 of 4 iterations**" in (out / "report.md").read_text()
+    for stem in rep.FIGURES:
+        assert (out / "figures" / f"{stem}.png").is_file(), stem

@@ -238,8 +238,10 @@ def _run_spsa(method, config, cost, z0, keys, progress) -> MethodRun:
     states, row0 = _init_batch(spsa, objective, jnp.asarray(z0), keys, lower, upper)
     jax.block_until_ready(states.theta)
     chunk_times = [(0, time.perf_counter() - t0)]
-    states, hist = _drive(spsa, objective, states, row0, _chunk_batch, config.chunk_size, progress,
-                          METHOD_LABELS[method], axis=1, chunk_times=chunk_times)
+    states, hist, completed = _drive(spsa, objective, states, row0, _chunk_batch, config.chunk_size, progress,
+                                     METHOD_LABELS[method], axis=1, chunk_times=chunk_times)
+    if completed < spsa.num_iterations:  # a comparison of methods has no use for a partial run
+        raise KeyboardInterrupt
     res = _finalise_batch(spsa, objective, states, hist)
     jax.block_until_ready(res.theta)
     wall = time.perf_counter() - t_start

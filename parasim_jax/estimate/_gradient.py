@@ -47,6 +47,7 @@ import numpy as np
 import optax
 import optimistix as optx
 
+from .._interrupt import Interrupted
 from .._parallel import batch_vmap
 from .._types import Array, ArrayLike, Bool, Float, Int
 
@@ -56,6 +57,7 @@ STOP_GTOL = 2
 STOP_SOLVER = 3
 STOP_MAX_ITERATIONS = 4
 STOP_FAILED = 5
+STOP_INTERRUPTED = 6
 STOP_MESSAGES = {
     STOP_RUNNING: "still running",
     STOP_FTOL: "converged: relative cost improvement below ftol over `patience` iterations",
@@ -63,6 +65,7 @@ STOP_MESSAGES = {
     STOP_SOLVER: "converged: the least-squares solver's step and residual tolerances (rtol, atol)",
     STOP_MAX_ITERATIONS: "stopped at max_iterations",
     STOP_FAILED: "failed: the cost at the start is not finite (the simulation fails there)",
+    STOP_INTERRUPTED: "interrupted by the user (Ctrl-C) before it stopped",
 }
 
 
@@ -485,6 +488,8 @@ def fit_multistart(
     Raises:
         ValueError: ``z0s`` not 2-D, a box of the wrong shape, an upper bound below its
             lower bound, ``chunk_size < 1``.
+        Interrupted: on Ctrl-C between chunks, carrying the :class:`FitResult` so far
+            (starts still running then have stop code ``STOP_INTERRUPTED``).
     """
     z0s = jnp.asarray(z0s, dtype=float)
     if z0s.ndim != 2:
@@ -510,16 +515,17 @@ def fit_multistart(
         from tqdm.auto import tqdm
 
         bar = tqdm(total=estimator.max_iterations, desc=f"{name} x{z0s.shape[0]}", unit="it")
-    done_its = 0
+    done_its = n_chunks = 0
+    interrupted = False
     try:
         while done_its < estimator.max_iterations and not bool(jnp.all(states.done)):
             n = min(chunk_size, estimator.max_iterations - done_its)
             t0 = time.perf_counter()
-            states, hist = _chunk_batch(estimator, fn, states, lower, upper, n, fn_axes)
-            jax.block_until_ready(states.z)
-            times.append((n, time.perf_counter() - t0))
+            new_states, hist = _chunk_batch(estimator, fn, states, lower, upper, n, fn_axes)
+            jax.block_until_ready(new_states.z)
             rows.append(hist)
-            done_its += n
+            states, done_its, n_chunks = new_states, done_its + n, n_chunks + 1  # one assignment: the commit
+            times.append((n, time.perf_counter() - t0))
             if bar is not None:
                 c = np.asarray(states.best_cost)
                 fin = c[np.isfinite(c)]
@@ -527,15 +533,22 @@ def fit_multistart(
                                  "median": f"{np.median(c):.5g}",
                                  "stopped": f"{int(np.sum(np.asarray(states.done)))}/{c.size}"}, refresh=False)
                 bar.update(n)
+    except KeyboardInterrupt:  # keep the chunks that finished; the caller gets them in Interrupted
+        interrupted = True
+        del rows[1 + n_chunks:], times[1 + n_chunks:]
     finally:
         if bar is not None:
             bar.close()
     history = jax.tree.map(lambda *xs: jnp.concatenate(xs, axis=1), *rows)
-    stop = jnp.where(states.stop == STOP_RUNNING, STOP_MAX_ITERATIONS, states.stop)
-    return FitResult(
+    stop = jnp.where(states.stop == STOP_RUNNING, STOP_INTERRUPTED if interrupted else STOP_MAX_ITERATIONS,
+                     states.stop)
+    result = FitResult(
         z=states.best_z, cost=states.best_cost, n_iterations=states.iteration, n_cost=states.n_cost,
         n_grad=states.n_grad, n_jac=states.n_jac, stop=stop, history=history, chunk_times=tuple(times),
     )
+    if interrupted:
+        raise Interrupted(result, done_its, estimator.max_iterations)
+    return result
 
 
 def fit(estimator: AbstractEstimator, fn: Callable, z0: ArrayLike, lower: ArrayLike = 0.0,

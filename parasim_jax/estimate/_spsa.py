@@ -47,6 +47,7 @@ import jax.numpy as jnp
 import jax.random as jr
 import numpy as np
 from jaxtyping import Array, ArrayLike, Bool, Float, Int, PRNGKeyArray
+from .._interrupt import Interrupted
 from .._parallel import batch_shard
 
 __all__ = [
@@ -643,25 +644,31 @@ def _drive(spsa, cost, state, first_row, chunk_fn, chunk_size, progress, desc, a
 
     ``chunk_times``, if a list, receives ``(n_iterations, seconds)`` per chunk (the first one
     includes compilation), for callers that report compile and run time separately.
+
+    Returns ``(state, history, completed)``: the state after the last chunk that finished,
+    the history up to it, and the iterations done. A ``KeyboardInterrupt`` (Ctrl-C) stops
+    the loop between chunks instead of propagating; the chunk in flight is dropped and
+    ``completed < spsa.num_iterations`` tells the caller (which raises :class:`Interrupted`
+    with its result).
     """
     if chunk_size < 1:
         raise ValueError(f"chunk_size must be >= 1, got {chunk_size}")
     rows = [first_row]
-    remaining = spsa.num_iterations
+    completed = n_chunks = 0
     bar = None
     if progress:
         from tqdm.auto import tqdm
 
         bar = tqdm(total=spsa.num_iterations, desc=desc, unit="it")
     try:
-        while remaining > 0:
-            n = min(chunk_size, remaining)
+        while completed < spsa.num_iterations:
+            n = min(chunk_size, spsa.num_iterations - completed)
             t0 = time.perf_counter()
-            state, rows_n = chunk_fn(spsa, cost, state, n)
+            # wait for each chunk, so that a committed state is a finished one
+            new_state, rows_n = chunk_fn(spsa, cost, state, n)
+            jax.block_until_ready(new_state.theta)
             rows.append(rows_n)
-            remaining -= n
-            if bar is not None or chunk_times is not None:
-                jax.block_until_ready(state.theta)
+            state, completed, n_chunks = new_state, completed + n, n_chunks + 1  # one assignment: the commit
             if chunk_times is not None:
                 chunk_times.append((n, time.perf_counter() - t0))
             if bar is not None:
@@ -672,10 +679,19 @@ def _drive(spsa, cost, state, first_row, chunk_fn, chunk_size, progress, desc, a
                         post["median"] = f"{float(jnp.median(costs)):.5g}"
                     bar.set_postfix(post, refresh=False)
                 bar.update(n)
+    except KeyboardInterrupt:
+        del rows[1 + n_chunks:]  # a chunk appended but not committed when the interrupt came
     finally:
         if bar is not None:
             bar.close()
-    return state, _concat(rows, axis)
+    return state, _concat(rows, axis), completed
+
+
+def _interrupted_if_short(result, completed: int, requested: int):
+    """``result``, or :class:`Interrupted` carrying it when the run stopped early (Ctrl-C)."""
+    if completed < requested:
+        raise Interrupted(result, completed, requested)
+    return result
 
 
 def minimize(
@@ -709,10 +725,11 @@ def minimize(
 
     Raises:
         ValueError: structural mistakes (shapes, ``chunk_size < 1``).
+        Interrupted: on Ctrl-C between chunks, carrying the result after the iterations done.
     """
     state, row0 = _init(spsa, cost, theta0, key, lower, upper)
-    state, history = _drive(spsa, cost, state, row0, _chunk, chunk_size, progress, "SPSA", axis=0)
-    return _finalise(spsa, cost, state, history)
+    state, history, completed = _drive(spsa, cost, state, row0, _chunk, chunk_size, progress, "SPSA", axis=0)
+    return _interrupted_if_short(_finalise(spsa, cost, state, history), completed, spsa.num_iterations)
 
 
 def multistart(
@@ -746,6 +763,7 @@ def multistart(
 
     Raises:
         ValueError: ``theta0s`` is not 2-D or the number of keys differs.
+        Interrupted: on Ctrl-C between chunks, carrying the result after the iterations done.
     """
     theta0s = _as_float(theta0s)
     if theta0s.ndim != 2:
@@ -753,6 +771,6 @@ def multistart(
     if jax.tree.leaves(keys)[0].shape[0] != theta0s.shape[0]:
         raise ValueError(f"need one key per start: {theta0s.shape[0]} starts")
     states, row0 = _init_batch(spsa, cost, theta0s, keys, lower, upper)
-    states, history = _drive(spsa, cost, states, row0, _chunk_batch, chunk_size, progress,
-                             f"SPSA x{theta0s.shape[0]}", axis=1)
-    return _finalise_batch(spsa, cost, states, history)
+    states, history, completed = _drive(spsa, cost, states, row0, _chunk_batch, chunk_size, progress,
+                                        f"SPSA x{theta0s.shape[0]}", axis=1)
+    return _interrupted_if_short(_finalise_batch(spsa, cost, states, history), completed, spsa.num_iterations)

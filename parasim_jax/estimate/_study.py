@@ -13,7 +13,8 @@ import numpy as np
 from ..model._system import ParachuteSystem
 from ._cost import PAPER_CHANNELS, PEMCost, make_pem_cost
 from ._parameters import MODEL_PARAMETER_NAMES, ParameterSpace, paper_parameters
-from ._spsa import SPSA, GainSchedule, SPSAResult, _chunk_batch, _drive, _finalise_batch, _init_batch
+from ._spsa import (SPSA, GainSchedule, SPSAResult, _chunk_batch, _drive, _finalise_batch, _init_batch,
+                    _interrupted_if_short)
 
 TABLE1_LABELS = {
     "cd_offset": "C_d offset",
@@ -109,6 +110,12 @@ class StudyResult:
     wall_s: float
     compile_s: float
     run_s: float
+    completed_iterations: int  # config.n_iterations unless the run was interrupted (Ctrl-C)
+
+    @property
+    def interrupted(self) -> bool:
+        """The run stopped before ``config.n_iterations`` (see :class:`~parasim_jax.Interrupted`)."""
+        return self.completed_iterations < self.config.n_iterations
 
     @property
     def inliers(self) -> np.ndarray:
@@ -211,6 +218,10 @@ def run_study(
         space: the estimated parameters (default :func:`paper_parameters` from the first sample).
         system: the parachute (default ``G12()``).
         progress: show the progress bar.
+
+    Raises:
+        Interrupted: on Ctrl-C between chunks of iterations, carrying the :class:`StudyResult`
+            of the iterations done (``completed_iterations``), outliers and all.
     """
     t_start = time.perf_counter()
     space, cost, z0, keys = study_setup(data, config.channels, config.n_starts, config.seed, space=space, system=system)
@@ -223,8 +234,8 @@ def run_study(
     jax.block_until_ready(states.theta)
     t_init = time.perf_counter() - t0
     chunk_times: list = []
-    states, history = _drive(spsa, objective, states, row0, _chunk_batch, config.chunk_size, progress,
-                             f"SPSA x{config.n_starts}", axis=1, chunk_times=chunk_times)
+    states, history, completed = _drive(spsa, objective, states, row0, _chunk_batch, config.chunk_size, progress,
+                                        f"SPSA x{config.n_starts}", axis=1, chunk_times=chunk_times)
     t0 = time.perf_counter()
     result = _finalise_batch(spsa, objective, states, history)
     jax.block_until_ready(result.theta)
@@ -243,9 +254,10 @@ def run_study(
     final_cost = np.asarray(result.cost if result.cost_average is None else result.cost_average)
     mask, rule = find_outliers(final_cost, config.outlier_factor)
     theta = np.asarray(space.from_normalised(z_final))
-    return StudyResult(
+    study = StudyResult(
         config=config, space=space, cost=cost, z0=z0, theta0=np.asarray(space.from_normalised(z0)), theta=theta,
         initial_cost=np.asarray(result.history.cost[:, 0]), final_cost=final_cost, outlier=mask, outlier_rule=rule,
         spsa=result, n_evaluations=int(np.sum(np.asarray(result.n_evaluations))), wall_s=wall,
-        compile_s=float(compile_s), run_s=float(run_s),
+        compile_s=float(compile_s), run_s=float(run_s), completed_iterations=completed,
     )
+    return _interrupted_if_short(study, completed, config.n_iterations)

@@ -54,6 +54,7 @@ SUMMARY_KEYS = (
     "schema_version", "tool", "created_utc", "parasim_jax_version", "data", "config", "parameter_space",
     "starts", "outlier_rule", "n_outliers", "median_theta", "table1", "paper_table1", "effective_cd",
     "noise_floor", "truth", "n_evaluations_total", "wall_s", "compile_s", "run_s", "files", "extra",
+    "completed_iterations",
 )
 STARTS_CSV_FIXED = ("index", "outlier", "initial_cost", "final_cost", "n_evaluations", "n_blocked",
                     "effective_cd_initial", "effective_cd_final")
@@ -325,7 +326,7 @@ def plot_cost_histogram(result: StudyResult, *, noise_floor: float | None = None
         ax.plot([], [], " ", label=f"{n_bad} start(s) with non-finite cost (not shown)")
     ax.set_xlabel("final cost H (Eqn 21) [-]")
     ax.set_ylabel("number of starts [-]")
-    ax.set_title(f"Fig. 9: cost function distribution ({c.size} starts, {result.config.n_iterations} iterations)")
+    ax.set_title(f"Fig. 9: cost function distribution ({c.size} starts, {result.completed_iterations} iterations)")
     ax.grid(True, alpha=0.3)
     ax.legend(fontsize="small")
     fig.tight_layout()
@@ -662,7 +663,7 @@ def _fmt(x, p=4):
 
 def _gain_diagnosis(s: dict) -> list[str]:
     """Plain words on whether SPSA's gain ``a`` suited this cost (from the blocked-step counts)."""
-    n_it = max(int(s["config"]["n_iterations"]), 1)
+    n_it = max(int(s["completed_iterations"]), 1)
     blocked = np.array([st["n_blocked"] for st in s["starts"]], dtype=float) / n_it
     if not s["config"]["blocking"] or blocked.size == 0:
         return []
@@ -673,6 +674,14 @@ def _gain_diagnosis(s: dict) -> list[str]:
                 "normalised units, so the starts barely move and the estimates mostly repeat the initial guesses. "
                 "Rerun with `--calibrate` (Spall's rule: `a` from the initial gradient magnitude).**"]
     return [line]
+
+
+def _interrupted_lines(s: dict) -> list[str]:
+    done, asked = s["completed_iterations"], s["config"]["n_iterations"]
+    if done >= asked:
+        return []
+    return [f"**Interrupted after {done} of {asked} iterations** (Ctrl-C): everything below describes the "
+            "estimates at that point, not a finished study.", ""]
 
 
 def _write_report(path: Path, s: dict, figures: dict) -> None:
@@ -687,6 +696,7 @@ def _write_report(path: Path, s: dict, figures: dict) -> None:
         "",
         "## What was run",
         "",
+        *_interrupted_lines(s),
         f"- data: `{data['name']}` ({data['n_samples']} samples, t = {data['t0']:g}..{data['t1']:g} s"
         + (f", `{data['path']}`" if data.get("path") else "") + ")",
         f"- cost: PEM (Eqns 20-22) on channels {', '.join(cfg['channels'])}; "
@@ -884,6 +894,7 @@ def write_study_run(
         "files": {"summary": "summary.json", "table1": "table1.csv", "starts": "starts.csv", "report": "report.md",
                   "figures": figures},
         "extra": json.loads(json.dumps(dict(extra or {}), default=str)),
+        "completed_iterations": int(result.completed_iterations),  # < config.n_iterations: interrupted
     }
     assert tuple(summary) == SUMMARY_KEYS
     (out / "summary.json").write_text(json.dumps(summary, indent=2, allow_nan=False) + "\n")
