@@ -18,6 +18,11 @@ A third run repeats the stated budget with the initial yaw rate r0's box narrowe
 and a fourth with a blocking tolerance (``--block-tolerance 0.01``: a step may raise the cost by
 up to 0.01, about 3.6 % of the realised floor, and still be accepted).
 
+The stated budget's starts are then refined by Levenberg-Marquardt (``ps.polish_study``,
+``--polish 100``): this shows whether the starts that lag are in other minima (the polish would
+stay there) or on SPSA's slow directions (it reaches the floor). The Gauss-Newton Hessian of the
+cost at the truth, in the normalised units SPSA works in, gives the conditioning behind it.
+
 Usage: ``python benchmarks/study_quality.py [--quick]`` -> ``results/study_quality.{json,md}``.
 """
 
@@ -45,6 +50,7 @@ DATA = Path(__file__).resolve().parents[1] / "data" / "synthetic_g12.csv"
 BUDGET = dict(n_iterations=1000, calibrate=True, target_step=0.1, A=100.0)
 YAW_RATE_BOUND = 0.05  # rad/s, r0's half-width in the third run (the default is 0.3)
 BLOCK_TOLERANCE = 0.01  # cost units, the fourth run's blocking tolerance (the default is 0)
+POLISH_ITERATIONS = 100  # Levenberg-Marquardt iterations at most, from each start's SPSA estimate
 
 
 def summarise(res, floor: float, realised: float, theta_true, alpha_typ: float) -> dict:
@@ -112,6 +118,10 @@ def main(argv=None) -> int:
     # the same with a blocking tolerance: the iterate may climb out of a shallow local minimum
     tolerant = ps.run_study(data, ps.StudyConfig(n_starts=n_starts, block_tolerance=BLOCK_TOLERANCE, **budget),
                             progress=not args.quick)
+    polished = ps.polish_study(run, 10 if args.quick else POLISH_ITERATIONS, progress=not args.quick)
+    # the conditioning SPSA faces: the Gauss-Newton Hessian 2 J'J at the truth (normalised units)
+    J = np.asarray(jax.jit(jax.jacfwd(cost.normalised_residuals))(space.to_normalised(jnp.asarray(theta_true))))
+    eig = np.linalg.eigvalsh(2.0 * J.T @ J)
     res = {
         "machine": machine_info(), "data": DATA.name, "quick": args.quick,
         "expected_floor": floor, "realised_floor": realised, "realised_over_expected": realised / floor,
@@ -124,13 +134,18 @@ def main(argv=None) -> int:
         "stated_budget_narrow_yaw_rate": dict(summarise(narrow, floor, realised, theta_true, alpha_typ),
                                               r0_half_width_rad_s=YAW_RATE_BOUND),
         "stated_budget_block_tolerance": summarise(tolerant, floor, realised, theta_true, alpha_typ),
+        "stated_budget_polished": dict(
+            summarise(polished, floor, realised, theta_true, alpha_typ), polish_max_iterations=polished.config.polish_iterations,
+            polish_iterations=[int(v) for v in np.asarray(polished.polish.n_iterations)], polish_s=polished.polish_s),
+        "gauss_newton_hessian_at_truth_eigenvalues": eig.tolist(),
     }
 
     def row(name, v):
         e, r = v["cost_over_expected_floor"], v["cost_over_realised_floor"]
         c = v["config"]
         gains = f"a={c['a']:g}" if not c["calibrate"] else f"calibrated, target step {c['target_step']:g}"
-        return (f"| {name} | {c['n_starts']} x {c['n_iterations']}, {gains}, A={c['A']:g} | {v['n_outliers']} | "
+        extra = f" + Levenberg-Marquardt polish (<= {v['polish_max_iterations']} iterations)" if "polish_s" in v else ""
+        return (f"| {name} | {c['n_starts']} x {c['n_iterations']}, {gains}, A={c['A']:g}{extra} | {v['n_outliers']} | "
                 f"{e['median']:.3f} ({e['q25']:.3f}..{e['q75']:.3f}, max {e['max']:.3f}) | "
                 f"{r['median']:.3f} ({r['q25']:.3f}..{r['q75']:.3f}, max {r['max']:.3f}) | "
                 f"{v['fraction_within_10pct_of_expected_floor']:.0%} / {v['fraction_within_10pct_of_realised_floor']:.0%} | "
@@ -158,9 +173,21 @@ def main(argv=None) -> int:
         row(f"stated budget, r0 box +-{YAW_RATE_BOUND:g} rad/s (`--yaw-rate-bound {YAW_RATE_BOUND:g}`)",
             res["stated_budget_narrow_yaw_rate"]),
         row(f"stated budget, block tolerance {BLOCK_TOLERANCE:g} (`--block-tolerance {BLOCK_TOLERANCE:g}`)",
-            res["stated_budget_block_tolerance"]), "",
+            res["stated_budget_block_tolerance"]),
+        row(f"stated budget, then polished (`--polish {polished.config.polish_iterations}`)", res["stated_budget_polished"]),
+        "",
+        f"- Wall time of the polish alone: {polished.polish_s:.0f} s (included above); Levenberg-Marquardt iterations "
+        f"per start: median {np.median(res['stated_budget_polished']['polish_iterations']):.0f}, "
+        f"max {max(res['stated_budget_polished']['polish_iterations'])}.",
+        f"- Gauss-Newton Hessian 2 J'J of the cost at the truth, normalised units: eigenvalues {eig.min():.2g} .. "
+        f"{eig.max():.3g} (condition number {eig.max() / eig.min():.2g}); {int(np.sum(eig > 0.1))} of {eig.size} "
+        "above 0.1. A first-order method with one gain for every direction must keep its steps stable along "
+        "the stiffest one, so it moves slowly along the weak ones that still matter at the 10 % level.", "",
         "STD of the estimates over the STD of the initial guesses (inliers), stated budget: " +
         ", ".join(f"{n} {v:.2f}" for n, v in res["stated_budget"]["std_ratio_estimate_over_initial"].items()) + ".",
+        "",
+        "The same after the polish: " +
+        ", ".join(f"{n} {v:.2f}" for n, v in res["stated_budget_polished"]["std_ratio_estimate_over_initial"].items()) + ".",
     ]
     md = "\n".join(lines) + "\n"
     write_results(args.out, "study_quality", res, md, args.quick)

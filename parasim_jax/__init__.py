@@ -152,6 +152,7 @@ from .estimate import (
     minimize as minimize,
     multistart as multistart,
     paper_parameters as paper_parameters,
+    polish_study as polish_study,
     run_study as run_study,
     ProjectedAdam as ProjectedAdam,
     BoundedLBFGS as BoundedLBFGS,

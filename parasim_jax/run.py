@@ -159,7 +159,12 @@ def build_parser() -> argparse.ArgumentParser:
     st.add_argument("--yaw-rate-bound", type=_number(float, minimum=0, strict=True), default=None,
                     metavar="RAD_S", help="half-width of the initial yaw rate r0's box [rad/s] (default: "
                     "the 0.3 of p0 and q0). The model conserves r, so r0 is a spin for the whole descent, "
-                    "and SPSA iterates that wander to a large spin can stall in a worse local minimum")
+                    "and SPSA iterates that wander to a large spin tend to stall above the floor (SPSA is slow along the "
+                    "directions the spin couples; --polish finishes them)")
+    st.add_argument("--polish", type=_number(int, minimum=0), default=0, metavar="N",
+                    help="after SPSA, refine every start by at most N Levenberg-Marquardt iterations with exact "
+                    "Jacobians (autodiff), to finish the descent along directions where SPSA is slow; 0: SPSA's "
+                    "estimates as they are")
     st.add_argument("--quiet", action="store_true", help="no progress bar")
     g = p.add_argument_group("SPSA gains (a_k = a / (A + k)^alpha, c_k = c / k^gamma)")
     g.add_argument("--a", type=_number(float, minimum=0, strict=True), default=1.0, metavar="A_GAIN",
@@ -224,7 +229,7 @@ def main(argv: list[str] | None = None) -> int:
             alpha=args.alpha, gamma=args.gamma, blocking=not args.no_blocking,
             block_tolerance=args.block_tolerance, calibrate=args.calibrate,
             averaging=None if args.averaging == "none" else args.averaging, channels=tuple(args.channels),
-            chunk_size=args.chunk_size, **kw,
+            chunk_size=args.chunk_size, polish_iterations=args.polish, **kw,
         )
     except ValueError as e:
         parser.error(str(e))
@@ -242,7 +247,8 @@ def main(argv: list[str] | None = None) -> int:
         parser.error(f"the study cannot start on {data_path}: {e}")
     except Interrupted as stop:  # Ctrl-C: keep the iterations done (a second Ctrl-C aborts the writing)
         result = stop.result
-        print(f"interrupted after {stop.completed} of {stop.requested} iterations: writing the run folder "
+        phase = "the Levenberg-Marquardt polish" if result.polish is not None else "SPSA"
+        print(f"interrupted {phase} after {stop.completed} of {stop.requested} iterations: writing the run folder "
               "with the estimates so far", file=sys.stderr)
     extra = {"argv": list(sys.argv[1:] if argv is None else argv),
              "truth_path": None if truth_path is None else str(Path(truth_path).resolve())}
@@ -263,7 +269,7 @@ def main(argv: list[str] | None = None) -> int:
         cost_line += ", noise floor unknown (no truth file)"
     print(f"wrote {out.resolve()}")
     print(f"  starts: {n} x {result.completed_iterations} iterations"
-          + (f" (interrupted; {config.n_iterations} asked)" if result.interrupted else "")
+          + (f" (interrupted; {config.n_iterations} asked)" if result.completed_iterations < config.n_iterations else "")
           + f", {len(s['parameter_space'])} parameters, "
           f"{s['n_evaluations_total']} cost evaluations")
     thr = outlier_threshold([c for c in finite], config.outlier_factor)
@@ -271,8 +277,9 @@ def main(argv: list[str] | None = None) -> int:
     print(f"  outliers: {s['n_outliers']} of {n} removed ({rule}; rule in summary.json)")
     print(f"  {cost_line}")
     print(f"  {_fmt_cd(s['effective_cd'], s['truth'])}")
-    print(f"  time: study {s['wall_s']:.1f} s wall (compile about {s['compile_s']:.1f} s, SPSA {s['run_s']:.1f} s), "
-          f"with the report {total:.1f} s")
+    polish = "" if result.polish is None else f", Levenberg-Marquardt polish {result.polish_s:.1f} s"
+    print(f"  time: study {s['wall_s']:.1f} s wall (compile about {s['compile_s']:.1f} s, SPSA {s['run_s']:.1f} s"
+          f"{polish}), with the report {total:.1f} s")
     if result.interrupted:
         return EXIT_INTERRUPTED
     return 0 if finite else 1

@@ -56,3 +56,13 @@ def test_a_start_gives_the_same_result_alone_or_in_the_batch(short_data):
     assert list(t1) == list(ps.estimate.MODEL_PARAMETER_NAMES)
     assert set(t1["cd_offset"]["initial"]) == {"mean", "median", "std"}
     assert ps.estimate.PAPER_TABLE1["cd_offset"][1] == (0.6249, 0.6743, 0.0893)
+
+
+def test_polish_checks_its_arguments():
+    with pytest.raises(ValueError, match="max_iterations must be an int >= 1"):
+        ps.polish_study(object(), 0)
+    with pytest.raises(ValueError, match="needs a StudyResult"):
+        ps.polish_study(object(), 5)
+    for bad in (-1, 2.5):
+        with pytest.raises(ValueError, match="polish_iterations"):
+            ps.StudyConfig(polish_iterations=bad)

@@ -8,8 +8,12 @@ Two noise floors: the expected one, ``E[H(theta_true)]`` (``ps.noise_floor``), a
 one, ``H(theta_true)`` on this record. This record's noise draw puts the realised floor 15 % above
 the expected one, and the best fit these data allow (Levenberg-Marquardt from the truth) is 1.108 x
 the expected floor; so "within 10 % of the floor" is measured against the realised floor.
+
+SPSA alone leaves a few starts behind (the strict xfail below); the same starts refined by
+Levenberg-Marquardt (``ps.polish_study``, exact Jacobians) all reach the target.
 """
 
+import json
 from pathlib import Path
 
 import jax
@@ -20,6 +24,7 @@ import parasim_jax as ps
 
 DATA = Path(__file__).resolve().parents[1] / "data" / "synthetic_g12.csv"
 N_STARTS, N_ITER = 12, 600
+POLISH_ITER = 100  # Levenberg-Marquardt iterations at most (measured: 18-100, median 43)
 
 
 @pytest.fixture(scope="module")
@@ -83,7 +88,54 @@ def test_inlier_costs_approach_the_noise_floor(study):
     assert np.mean(ratio < 1.10) >= 0.5
 
 
-@pytest.mark.xfail(strict=True, reason="some inlier starts lag (up to 1.8 x the realised floor) at this budget")
+@pytest.mark.xfail(strict=True, reason="SPSA alone leaves some inlier starts lagging (here 1.33 and 2.05 x the "
+                   "realised floor) along the cost's ill-conditioned directions at this budget")
 def test_every_inlier_within_10_percent_of_the_noise_floor(study):
     res, _, realised, _ = study
     assert np.all(res.final_cost[res.inliers] / realised < 1.10)
+
+
+@pytest.fixture(scope="module")
+def polished(study):
+    """The same study's starts, each refined by Levenberg-Marquardt (``ps.polish_study``)."""
+    return ps.polish_study(study[0], POLISH_ITER, progress=False)
+
+
+def test_the_polish_starts_where_spsa_ended_and_only_goes_down(study, polished):
+    res = study[0]
+    np.testing.assert_array_equal(polished.spsa_final_cost, res.final_cost)
+    start = np.asarray(polished.polish.history.cost)[:, 0]
+    # its first point is SPSA's end point, moved at most POLISH_MARGIN inside the box
+    np.testing.assert_allclose(start, res.final_cost, rtol=1e-3)
+    assert np.all(polished.final_cost <= start)
+    assert polished.config.polish_iterations == POLISH_ITER and polished.polish_s > 0
+    assert polished.wall_s == pytest.approx(res.wall_s + polished.polish_s)
+
+
+def test_after_the_polish_every_inlier_is_within_10_percent_and_its_drag_within_2_percent(study, polished):
+    """The lagging starts were not in other minima: Levenberg-Marquardt from SPSA's end points
+    brings every inlier within 10 % of the realised floor (measured: max 1.057 of 12)."""
+    _, truth, realised, cd_star = study
+    inl = polished.inliers
+    assert inl.sum() >= N_STARTS - 1
+    assert np.all(polished.final_cost[inl] / realised < 1.10)
+    true_cd = truth["params"]["cd_offset"] + truth["params"]["cd_scale"] * cd_star
+    est = _cd_eff(polished.theta[inl], polished.space, cd_star)
+    assert np.all(np.abs(est - true_cd) / true_cd < 0.02)
+    assert np.std(est) <= 0.25 * np.std(_cd_eff(polished.theta0[inl], polished.space, cd_star))
+
+
+def test_the_run_folder_reports_the_polish(study, polished, tmp_path):
+    from parasim_jax.report._study_report import write_study_run
+
+    data = ps.read_flight_data(DATA)
+    out = write_study_run(polished, data, tmp_path / "run", truth=DATA.with_suffix(".truth.json"))
+    s = json.loads((out / "summary.json").read_text())
+    pol = s["polish"]
+    assert pol["max_iterations"] == POLISH_ITER and len(pol["iterations"]) == N_STARTS
+    assert max(pol["iterations"]) <= POLISH_ITER and pol["n_jacobians"] > 0
+    spsa_r = pol["spsa_final_cost_ratio"]["realised"]
+    assert spsa_r["max"] == pytest.approx(float(np.max(study[0].final_cost[polished.inliers]) / study[2]), rel=1e-12)
+    assert [st["spsa_final_cost"] for st in s["starts"]] == pytest.approx(list(study[0].final_cost), rel=1e-15)
+    assert s["noise_floor"]["realised"]["final_cost_ratio"]["fraction_within_10_percent"] == 1.0
+    assert "- polish: after SPSA, every start refined by Levenberg-Marquardt" in (out / "report.md").read_text()

@@ -29,6 +29,7 @@ from ._study import (
     StudyResult as StudyResult,
     find_outliers as find_outliers,
     initial_guesses as initial_guesses,
+    polish_study as polish_study,
     run_study as run_study,
     table1 as table1,
 )

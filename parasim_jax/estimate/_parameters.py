@@ -291,8 +291,10 @@ def paper_parameters(
       moment and ``Ixx = Iyy``, so ``r`` is conserved: ``r0`` is a spin that lasts the whole
       descent. Positions and velocities constrain it only through the gyroscopic coupling,
       and SPSA iterates that wander to a large spin (every start begins at ``r0 = 0``) tend to
-      stall in a worse local minimum (``benchmarks/results/yaw_rate_box.md``); narrow it when
-      the canopy's spin is known to be small.
+      stall above the noise floor (``benchmarks/results/yaw_rate_box.md``). They are not in
+      another minimum (Levenberg-Marquardt from their end points reaches the floor at the same
+      spin, :func:`~parasim_jax.polish_study`): SPSA is slow along the directions the spin
+      couples. Narrow the box when the canopy's spin is known to be small.
 
     Args:
         first_sample: ``{"X": ..., "Y": ..., "Z": ..., "Xdot": ..., "Ydot": ..., "Zdot": ...}``

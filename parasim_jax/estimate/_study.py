@@ -13,6 +13,8 @@ import numpy as np
 from ..model._system import ParachuteSystem
 from ._cost import PAPER_CHANNELS, PEMCost, make_pem_cost
 from ._parameters import MODEL_PARAMETER_NAMES, ParameterSpace, paper_parameters
+from .._interrupt import Interrupted
+from ._gradient import STOP_INTERRUPTED, FitResult, LeastSquaresFit, fit_multistart
 from ._spsa import (SPSA, GainSchedule, SPSAResult, _chunk_batch, _drive, _finalise_batch, _init_batch,
                     _interrupted_if_short)
 
@@ -56,6 +58,8 @@ class StudyConfig:
         channels: measured channels in the cost.
         chunk_size: iterations per compiled chunk (the progress bar's granularity).
         outlier_factor: see :func:`find_outliers`.
+        polish_iterations: after SPSA, refine every start by Levenberg-Marquardt for at most
+            this many iterations (:func:`polish_study`); 0 (default) keeps SPSA's estimates.
     """
 
     n_starts: int = 40
@@ -74,6 +78,7 @@ class StudyConfig:
     channels: tuple = PAPER_CHANNELS
     chunk_size: int = 10
     outlier_factor: float = 3.0
+    polish_iterations: int = 0
 
     def __post_init__(self):
         if self.n_starts < 1 or self.n_iterations < 0 or self.chunk_size < 1:
@@ -82,6 +87,8 @@ class StudyConfig:
             raise ValueError("SPSA gains need a, c, alpha, gamma > 0 and A >= 0")
         if not (math.isfinite(self.block_tolerance) and self.block_tolerance >= 0):
             raise ValueError(f"block_tolerance must be finite and >= 0 [cost units], got {self.block_tolerance}")
+        if not (isinstance(self.polish_iterations, (int, np.integer)) and self.polish_iterations >= 0):
+            raise ValueError(f"polish_iterations must be an int >= 0, got {self.polish_iterations!r}")
 
     def spsa(self) -> SPSA:
         return SPSA(
@@ -111,11 +118,16 @@ class StudyResult:
     compile_s: float
     run_s: float
     completed_iterations: int  # config.n_iterations unless the run was interrupted (Ctrl-C)
+    spsa_final_cost: np.ndarray  # (n_starts,) SPSA's own final cost (final_cost unless polished)
+    polish: FitResult | None = None  # the Levenberg-Marquardt refinement (polish_study), if any
+    polish_s: float = 0.0  # its wall time [s] (included in wall_s)
 
     @property
     def interrupted(self) -> bool:
-        """The run stopped before ``config.n_iterations`` (see :class:`~parasim_jax.Interrupted`)."""
-        return self.completed_iterations < self.config.n_iterations
+        """SPSA stopped before ``config.n_iterations``, or the polish before it finished (see
+        :class:`~parasim_jax.Interrupted`)."""
+        polish_cut = self.polish is not None and bool(np.any(np.asarray(self.polish.stop) == STOP_INTERRUPTED))
+        return self.completed_iterations < self.config.n_iterations or polish_cut
 
     @property
     def inliers(self) -> np.ndarray:
@@ -259,5 +271,69 @@ def run_study(
         initial_cost=np.asarray(result.history.cost[:, 0]), final_cost=final_cost, outlier=mask, outlier_rule=rule,
         spsa=result, n_evaluations=int(np.sum(np.asarray(result.n_evaluations))), wall_s=wall,
         compile_s=float(compile_s), run_s=float(run_s), completed_iterations=completed,
+        spsa_final_cost=final_cost,
     )
-    return _interrupted_if_short(study, completed, config.n_iterations)
+    study = _interrupted_if_short(study, completed, config.n_iterations)
+    return polish_study(study, config.polish_iterations, progress=progress) if config.polish_iterations else study
+
+
+#: Polishing starts this far inside the box [normalised units]: Levenberg-Marquardt works on
+#: MINUIT's sine transform of the box, whose derivative vanishes exactly on a bound (where SPSA's
+#: projection often leaves a parameter), so a start exactly there could not move off it.
+POLISH_MARGIN = 1e-3
+
+
+def polish_study(result: StudyResult, max_iterations: int = 100, *, progress: bool = True) -> StudyResult:
+    """Refine every start's estimate by Levenberg-Marquardt with exact Jacobians (autodiff).
+
+    SPSA descends slowly along the cost's ill-conditioned directions (the Gauss-Newton
+    Hessian at the truth of the bundled flight has eigenvalues from 1e-5 to 230 in normalised
+    units), so after a fixed budget some starts still lag the best fit
+    (``benchmarks/results/study_quality.md``). A few Levenberg-Marquardt iterations from each
+    end point (:class:`~parasim_jax.LeastSquaresFit`, forward-mode Jacobians through the
+    solver, all starts in one batch) finish the descent. SPSA remains the global search: the
+    polish only goes downhill from where each start ended.
+
+    Args:
+        result: a :class:`StudyResult` (from :func:`run_study`).
+        max_iterations: Levenberg-Marquardt iterations per start at most (it stops earlier on
+            its tolerances).
+        progress: show a progress bar.
+
+    Returns:
+        A copy of ``result`` with the polished ``theta`` and ``final_cost``, the outliers
+        recomputed from them, ``spsa_final_cost`` kept, ``polish`` (the
+        :class:`~parasim_jax.FitResult`) and ``polish_s`` set, ``config.polish_iterations =
+        max_iterations``, and ``wall_s`` including the polish.
+        A start's polished cost is the best point Levenberg-Marquardt evaluated, never above
+        its cost at the start of the polish (SPSA's point, moved at most ``POLISH_MARGIN``
+        inside the box).
+
+    Raises:
+        ValueError: ``max_iterations < 1``, or ``result`` is not a StudyResult.
+        Interrupted: on Ctrl-C between chunks, carrying the study polished so far.
+    """
+    if not (isinstance(max_iterations, (int, np.integer)) and max_iterations >= 1):
+        raise ValueError(f"max_iterations must be an int >= 1, got {max_iterations!r}")
+    if not isinstance(result, StudyResult):
+        raise ValueError(f"polish_study needs a StudyResult (from run_study), got {type(result).__name__}")
+    cost, space = result.cost, result.space
+    z0 = jnp.clip(space.to_normalised(jnp.asarray(result.theta)), POLISH_MARGIN, 1.0 - POLISH_MARGIN)
+    t0 = time.perf_counter()
+    stop = None
+    try:
+        fit = fit_multistart(LeastSquaresFit(max_iterations=int(max_iterations)), cost.normalised_residuals, z0,
+                             chunk_size=10, progress=progress, desc="LM polish")
+    except Interrupted as e:
+        fit, stop = e.result, e
+    polish_s = time.perf_counter() - t0
+    final_cost = np.asarray(fit.cost, dtype=float)
+    mask, rule = find_outliers(final_cost, result.config.outlier_factor)
+    polished = dataclasses.replace(
+        result, config=dataclasses.replace(result.config, polish_iterations=int(max_iterations)),
+        theta=np.asarray(space.from_normalised(fit.z)), final_cost=final_cost, outlier=mask, outlier_rule=rule,
+        polish=fit, polish_s=float(polish_s), wall_s=result.wall_s + polish_s,
+    )
+    if stop is not None:
+        raise Interrupted(polished, stop.completed, stop.requested)
+    return polished

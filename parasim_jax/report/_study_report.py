@@ -54,7 +54,7 @@ SUMMARY_KEYS = (
     "schema_version", "tool", "created_utc", "parasim_jax_version", "data", "config", "parameter_space",
     "starts", "outlier_rule", "n_outliers", "median_theta", "table1", "paper_table1", "effective_cd",
     "noise_floor", "truth", "n_evaluations_total", "wall_s", "compile_s", "run_s", "files", "extra",
-    "completed_iterations",
+    "completed_iterations", "polish",
 )
 STARTS_CSV_FIXED = ("index", "outlier", "initial_cost", "final_cost", "n_evaluations", "n_blocked",
                     "effective_cd_initial", "effective_cd_final")
@@ -639,6 +639,7 @@ def study_summary(result: StudyResult, data, traj: Trajectory | None = None, tru
             "initial_cost": _num(result.initial_cost[i]), "final_cost": _num(result.final_cost[i]),
             "outlier": bool(result.outlier[i]), "n_evaluations": int(nev[i]), "n_blocked": int(nbl[i]),
             "effective_cd_initial": _num(cd0[i]), "effective_cd_final": _num(cd1[i]),
+            "spsa_final_cost": _num(result.spsa_final_cost[i]),
         })
     return {"starts": starts, "effective_cd": eff, "noise_floor": nf, "truth": tr,
             "median_theta": sp.as_dict(theta_med)}
@@ -676,12 +677,60 @@ def _gain_diagnosis(s: dict) -> list[str]:
     return [line]
 
 
+def _polish_dict(result: StudyResult, nums: dict) -> dict | None:
+    """``summary["polish"]``: the Levenberg-Marquardt refinement of every start (None if not run)."""
+    fit = result.polish
+    if fit is None:
+        return None
+    out = {
+        "method": "Levenberg-Marquardt (parasim_jax.LeastSquaresFit, optimistix) from each start's SPSA estimate, "
+                  "forward-mode Jacobians through the solver",
+        "max_iterations": int(result.config.polish_iterations),
+        "iterations": [int(v) for v in np.asarray(fit.n_iterations)],
+        "stop": list(fit.messages()) if np.ndim(fit.stop) else [fit.messages()],
+        "wall_s": float(result.polish_s),
+        "n_cost_evaluations": int(np.sum(np.asarray(fit.n_cost))), "n_jacobians": int(np.sum(np.asarray(fit.n_jac))),
+        "spsa_final_cost_ratio": None,
+    }
+    nf = nums["noise_floor"]
+    if nf is not None:  # SPSA's own inlier costs over the floors, to set beside the polished ones
+        inl = result.inliers
+        r = np.asarray(result.spsa_final_cost)[inl]
+        out["spsa_final_cost_ratio"] = {"expected": _ratio_stats(r[np.isfinite(r)] / nf["value"])}
+        if "realised" in nf:
+            rr = r[np.isfinite(r)] / nf["realised"]["value"]
+            stats = _ratio_stats(rr)
+            if stats is not None:
+                stats["fraction_within_10_percent"] = float(np.mean(rr < 1.10))
+            out["spsa_final_cost_ratio"]["realised"] = stats
+    return out
+
+
 def _interrupted_lines(s: dict) -> list[str]:
     done, asked = s["completed_iterations"], s["config"]["n_iterations"]
-    if done >= asked:
+    if done < asked:
+        return [f"**Interrupted after {done} of {asked} iterations** (Ctrl-C): everything below describes the "
+                "estimates at that point, not a finished study.", ""]
+    pol = s["polish"]
+    if pol is not None and any(m.startswith("interrupted") for m in pol["stop"]):
+        return ["**The polish was interrupted** (Ctrl-C): the estimates below are Levenberg-Marquardt's best "
+                "points when it stopped.", ""]
+    return []
+
+
+def _polish_lines(s: dict) -> list[str]:
+    pol = s["polish"]
+    if pol is None:
         return []
-    return [f"**Interrupted after {done} of {asked} iterations** (Ctrl-C): everything below describes the "
-            "estimates at that point, not a finished study.", ""]
+    its = np.asarray(pol["iterations"])
+    line = (f"- polish: after SPSA, every start refined by Levenberg-Marquardt (at most {pol['max_iterations']} "
+            f"iterations, exact Jacobians by forward-mode autodiff): median {np.median(its):.0f} iterations "
+            f"(max {its.max()}), {pol['wall_s']:.1f} s. The estimates, costs and outliers below are the polished ones")
+    r = (pol["spsa_final_cost_ratio"] or {}).get("realised")
+    if r is not None:
+        line += (f"; SPSA's own final cost / realised floor over the same inliers: median {r['median']:.3g} "
+                 f"(max {r['max']:.3g}), {r['fraction_within_10_percent']:.0%} within 10 %")
+    return [line + "."]
 
 
 def _write_report(path: Path, s: dict, figures: dict) -> None:
@@ -709,6 +758,7 @@ def _write_report(path: Path, s: dict, figures: dict) -> None:
         f"- {s['n_evaluations_total']} cost evaluations (simulations) in all",
         f"- time: {s['wall_s']:.1f} s wall, of which about {s['compile_s']:.1f} s compiling and "
         f"{s['run_s']:.1f} s running SPSA",
+        *_polish_lines(s),
         *_gain_diagnosis(s),
         "",
         "## Outliers",
@@ -895,6 +945,7 @@ def write_study_run(
                   "figures": figures},
         "extra": json.loads(json.dumps(dict(extra or {}), default=str)),
         "completed_iterations": int(result.completed_iterations),  # < config.n_iterations: interrupted
+        "polish": _polish_dict(result, nums),
     }
     assert tuple(summary) == SUMMARY_KEYS
     (out / "summary.json").write_text(json.dumps(summary, indent=2, allow_nan=False) + "\n")
