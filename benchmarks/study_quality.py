@@ -19,7 +19,7 @@ and a fourth with a blocking tolerance (``--block-tolerance 0.01``: a step may r
 up to 0.01, about 3.6 % of the realised floor, and still be accepted).
 
 The stated budget's starts are then refined by Levenberg-Marquardt (``ps.polish_study``,
-``--polish 100``): this shows whether the starts that lag are in other minima (the polish would
+``--polish 200``): this shows whether the starts that lag are in other minima (the polish would
 stay there) or on SPSA's slow directions (it reaches the floor). The Gauss-Newton Hessian of the
 cost at the truth, in the normalised units SPSA works in, gives the conditioning behind it.
 
@@ -50,7 +50,7 @@ DATA = Path(__file__).resolve().parents[1] / "data" / "synthetic_g12.csv"
 BUDGET = dict(n_iterations=1000, calibrate=True, target_step=0.1, A=100.0)
 YAW_RATE_BOUND = 0.05  # rad/s, r0's half-width in the third run (the default is 0.3)
 BLOCK_TOLERANCE = 0.01  # cost units, the fourth run's blocking tolerance (the default is 0)
-POLISH_ITERATIONS = 100  # Levenberg-Marquardt iterations at most, from each start's SPSA estimate
+POLISH_ITERATIONS = 200  # Levenberg-Marquardt iterations at most, from each start's SPSA estimate
 
 
 def summarise(res, floor: float, realised: float, theta_true, alpha_typ: float) -> dict:

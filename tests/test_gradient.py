@@ -18,6 +18,7 @@ import pytest
 import parasim_jax as ps
 
 from ._fd import central_fd
+from ._interrupt import interrupt_on_calls
 from parasim_jax.estimate import _gradient as G
 from parasim_jax.estimate._gradient import (
     STOP_FAILED, STOP_FTOL, STOP_GTOL, STOP_MAX_ITERATIONS, STOP_SOLVER, BoundedLBFGS, LeastSquaresFit,
@@ -197,15 +198,7 @@ def test_interrupt_returns_the_fit_so_far(monkeypatch):
     z0s = jnp.array([[0.5, 0.5, 0.5, 0.5], [0.9, 0.1, 0.8, 0.05]])
     full = fit_multistart(est, fn, z0s, progress=False, chunk_size=10)
     assert np.all(np.asarray(full.n_iterations) > 30)  # still running after 30, so the interrupt cuts a run
-    real, calls = G._chunk_batch, []
-
-    def chunk(*args, **kwargs):
-        calls.append(1)
-        if len(calls) == 4:
-            raise KeyboardInterrupt
-        return real(*args, **kwargs)
-
-    monkeypatch.setattr(G, "_chunk_batch", chunk)
+    interrupt_on_calls(monkeypatch, G, "_chunk_batch", {4})
     with pytest.raises(ps.Interrupted, match="after 30 of 400 iterations") as stop:
         fit_multistart(est, fn, z0s, progress=False, chunk_size=10)
     got = stop.value.result

@@ -17,6 +17,8 @@ import jax.random as jr
 
 from parasim_jax.estimate import SPSA, GainSchedule, minimize, multistart
 
+from ._interrupt import interrupt_on_calls
+
 P = 10
 B_NP = np.triu(np.ones((P, P))) / P
 B = jnp.asarray(B_NP)
@@ -361,19 +363,6 @@ def test_init_rejects_a_non_scalar_cost_and_counts_the_calibration(calibrate):
 # ---- Ctrl-C between chunks ------------------------------------------------------------------
 
 
-def _interrupt_on_call(monkeypatch, module, name, call):
-    """Make ``module.name`` (a chunk function) raise KeyboardInterrupt on its ``call``-th call."""
-    real, calls = getattr(module, name), []
-
-    def chunk(*args, **kwargs):
-        calls.append(1)
-        if len(calls) == call:
-            raise KeyboardInterrupt
-        return real(*args, **kwargs)
-
-    monkeypatch.setattr(module, name, chunk)
-
-
 @pytest.mark.parametrize("batched", [False, True])
 def test_interrupt_keeps_the_finished_chunks(monkeypatch, batched):
     import parasim_jax as ps
@@ -390,7 +379,7 @@ def test_interrupt_keeps_the_finished_chunks(monkeypatch, batched):
         return minimize(skewed_quartic, theta0s[0], keys[0], -0.5, 1.5, spsa=s, chunk_size=10, progress=False)
 
     expected = run(spsa_for(30))  # what 30 iterations give
-    _interrupt_on_call(monkeypatch, _spsa, "_chunk_batch" if batched else "_chunk", 4)
+    interrupt_on_calls(monkeypatch, _spsa, "_chunk_batch" if batched else "_chunk", {4})
     with pytest.raises(ps.Interrupted, match="after 30 of 50 iterations") as stop:
         run(spsa_for(50))
     assert isinstance(stop.value, KeyboardInterrupt)  # a script that does not catch it still stops

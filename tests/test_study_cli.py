@@ -23,6 +23,8 @@ from parasim_jax.data import noise_floor, read_flight_data, read_truth
 from parasim_jax.estimate._study import PAPER_TABLE1, StudyConfig, run_study
 from parasim_jax.report import _study_report as rep
 
+from ._interrupt import interrupt_on_calls
+
 REPO = Path(__file__).resolve().parents[1]
 DATA = REPO / "data" / "synthetic_g12.csv"
 TRUTH = REPO / "data" / "synthetic_g12.truth.json"
@@ -276,15 +278,8 @@ def test_ctrl_c_writes_the_run_folder_of_the_iterations_done(small, tmp_path, mo
 
     _, data, _ = small
     path, _ = ps.write_flight_data(data, tmp_path / "first30s.csv")
-    real, calls = _study._chunk_batch, []
-
-    def chunk(*args, **kwargs):
-        calls.append(1)
-        if len(calls) % 2 == 0:  # every second chunk: the first finishes, the second is interrupted
-            raise KeyboardInterrupt
-        return real(*args, **kwargs)
-
-    monkeypatch.setattr(_study, "_chunk_batch", chunk)
+    # two studies of two chunks each: in both the first chunk finishes and the second is interrupted
+    interrupt_on_calls(monkeypatch, _study, "_chunk_batch", {2, 4})
     with pytest.raises(ps.Interrupted, match="after 2 of 4 iterations") as stop:
         run_study(data, StudyConfig(n_starts=3, n_iterations=4, chunk_size=2, calibrate=True), progress=False)
     r = stop.value.result

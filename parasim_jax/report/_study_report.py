@@ -687,7 +687,7 @@ def _polish_dict(result: StudyResult, nums: dict) -> dict | None:
                   "forward-mode Jacobians through the solver",
         "max_iterations": int(result.config.polish_iterations),
         "iterations": [int(v) for v in np.asarray(fit.n_iterations)],
-        "stop": list(fit.messages()) if np.ndim(fit.stop) else [fit.messages()],
+        "stop": list(fit.messages()),
         "wall_s": float(result.polish_s),
         "n_cost_evaluations": int(np.sum(np.asarray(fit.n_cost))), "n_jacobians": int(np.sum(np.asarray(fit.n_jac))),
         "spsa_final_cost_ratio": None,
