@@ -297,3 +297,22 @@ def test_ctrl_c_writes_the_run_folder_of_the_iterations_done(small, tmp_path, mo
     assert "**Interrupted after 2 of 4 iterations**" in (out / "report.md").read_text()
     for stem in rep.FIGURES:
         assert (out / "figures" / f"{stem}.png").is_file(), stem
+
+
+def test_ctrl_c_during_the_polish_keeps_the_study(small, tmp_path, monkeypatch):
+    """An interrupt before the polish's first chunk: ``Interrupted`` carries the study, with the
+    polish's starting points (SPSA's, at most POLISH_MARGIN inside the box) as its estimates."""
+    from parasim_jax.estimate import _gradient
+
+    res, data, _ = small
+    interrupt_on_calls(monkeypatch, _gradient, "_chunk_batch", {1})
+    with pytest.raises(ps.Interrupted, match="after 0 of 30 iterations") as stop:
+        ps.polish_study(res, 30, progress=False)
+    r = stop.value.result
+    assert r.interrupted and r.completed_iterations == res.config.n_iterations
+    assert set(np.asarray(r.polish.stop).tolist()) == {_gradient.STOP_INTERRUPTED}
+    np.testing.assert_allclose(r.final_cost, res.final_cost, rtol=1e-3)
+    np.testing.assert_array_equal(r.spsa_final_cost, res.final_cost)
+    out = rep.write_study_run(r, data, tmp_path / "run", truth=TRUTH)
+    assert "**The polish was interrupted**" in (out / "report.md").read_text()
+    assert json.loads((out / "summary.json").read_text())["polish"]["stop"][0].startswith("interrupted")
