@@ -31,6 +31,7 @@ from matplotlib.ticker import MaxNLocator
 
 from .._simulate import OUTPUT_UNITS, Trajectory
 from ..data._synthetic import noise_floor as _noise_floor, read_truth
+from ..estimate._gradient import STOP_INTERRUPTED, STOP_MESSAGES
 from ..estimate._study import PAPER_TABLE1, TABLE1_LABELS, StudyResult
 from ..model._dynamics import flight_conditions
 from ._plots import side_view_3d
@@ -213,6 +214,15 @@ def _ratio_stats(r: np.ndarray) -> dict | None:
         return None
     return {"median": float(np.median(r)), "q25": float(np.percentile(r, 25)),
             "q75": float(np.percentile(r, 75)), "min": float(r.min()), "max": float(r.max())}
+
+
+def _realised_ratio_stats(r: np.ndarray) -> dict | None:
+    """:func:`_ratio_stats` of the finite ratios to the realised floor, with the fraction within 10 %."""
+    r = r[np.isfinite(r)]
+    stats = _ratio_stats(r)
+    if stats is not None:
+        stats["fraction_within_10_percent"] = float(np.mean(r < 1.10))
+    return stats
 
 
 def effective_cd(result: StudyResult, theta, alpha_t: float) -> np.ndarray:
@@ -613,15 +623,10 @@ def study_summary(result: StudyResult, data, traj: Trajectory | None = None, tru
         if nf is not None and cost_true is not None and cost_true > 0:
             # the realised floor: the true model's cost given this record's noise (the expected
             # floor's finite-sample draw); no fit of these data can do much better than it
-            r = np.asarray(result.final_cost)[inl] / cost_true
-            r = r[np.isfinite(r)]
-            stats = _ratio_stats(r)
-            if stats is not None:
-                stats["fraction_within_10_percent"] = float(np.mean(r < 1.10))
             nf["realised"] = {
                 "value": cost_true, "over_expected": cost_true / nf["value"],
                 "definition": "H(theta_true) on these data (the cost of the true model given this noise realisation)",
-                "final_cost_ratio": stats,
+                "final_cost_ratio": _realised_ratio_stats(np.asarray(result.final_cost)[inl] / cost_true),
             }
         tr = {
             "params": dict(truth.get("params", {})), "y0": dict(truth.get("y0", {})),
@@ -698,11 +703,7 @@ def _polish_dict(result: StudyResult, nums: dict) -> dict | None:
         r = np.asarray(result.spsa_final_cost)[inl]
         out["spsa_final_cost_ratio"] = {"expected": _ratio_stats(r[np.isfinite(r)] / nf["value"])}
         if "realised" in nf:
-            rr = r[np.isfinite(r)] / nf["realised"]["value"]
-            stats = _ratio_stats(rr)
-            if stats is not None:
-                stats["fraction_within_10_percent"] = float(np.mean(rr < 1.10))
-            out["spsa_final_cost_ratio"]["realised"] = stats
+            out["spsa_final_cost_ratio"]["realised"] = _realised_ratio_stats(r / nf["realised"]["value"])
     return out
 
 
@@ -712,7 +713,7 @@ def _interrupted_lines(s: dict) -> list[str]:
         return [f"**Interrupted after {done} of {asked} iterations** (Ctrl-C): everything below describes the "
                 "estimates at that point, not a finished study.", ""]
     pol = s["polish"]
-    if pol is not None and any(m.startswith("interrupted") for m in pol["stop"]):
+    if pol is not None and STOP_MESSAGES[STOP_INTERRUPTED] in pol["stop"]:
         return ["**The polish was interrupted** (Ctrl-C): the estimates below are Levenberg-Marquardt's best "
                 "points when it stopped.", ""]
     return []
