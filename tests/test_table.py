@@ -60,3 +60,22 @@ def test_bad_tables_raise(x, y, match):
 def test_odd_table_must_vanish_at_zero():
     with pytest.raises(ValueError, match="odd"):
         ps.Table1D.from_points([0.0, 1.0], [0.1, 0.2], symmetry="odd")
+
+
+def test_equally_spaced_breakpoints_find_the_same_interval_as_counting():
+    """A wind table sampled at a fixed rate computes its interval; the values are unchanged."""
+    x = 3.0 + 0.1 * np.arange(121)  # 0.1 is not a binary fraction: quotients land on both sides
+    rng = np.random.default_rng(0)
+    y = rng.normal(size=(121, 3))
+    fast = ps.Table1D.from_points(x, y)
+    assert fast.inverse_spacing == pytest.approx(10.0)
+    counting = ps.Table1D(x=fast.x, y=fast.y, m=fast.m)  # no spacing: compares every breakpoint
+    assert counting.inverse_spacing is None
+    assert ps.Table1D.from_points([0.0, 1.0, 3.0, 4.0], [0.0, 1.0, 0.0, 1.0]).inverse_spacing is None
+    q = np.concatenate([np.asarray(fast.x), np.asarray(fast.x) + 1e-12, np.asarray(fast.x) - 1e-12,
+                        rng.uniform(2.0, 16.0, 500), [-np.inf, np.inf]])
+    q = jnp.asarray(q)
+    for f in ("__call__", "derivative"):
+        a = jax.jit(jax.vmap(getattr(fast, f)))(q)
+        b = jax.jit(jax.vmap(getattr(counting, f)))(q)
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))

@@ -59,6 +59,10 @@ class Table1D(eqx.Module):
         x: strictly increasing breakpoints, shape ``(n,)``, n >= 2.
         y: values, shape ``(n,)`` or ``(n, k)`` for vector tables (e.g. 3 wind components).
         m: spline second derivatives at the breakpoints (computed at construction).
+        inverse_spacing: ``1 / (x[1] - x[0])`` when :meth:`from_points` found the breakpoints
+            equally spaced (to 1e-9 of the spacing), else ``None`` (static). It lets a lookup
+            compute its interval instead of comparing the query with every breakpoint (a
+            flight's wind table has one breakpoint per sample); the interval found is the same.
 
     Build with :meth:`from_points`, which also validates the breakpoints.
     """
@@ -66,6 +70,7 @@ class Table1D(eqx.Module):
     x: Float[Array, " n"]
     y: Float[Array, " n *k"]
     m: Float[Array, " n *k"]
+    inverse_spacing: float | None = eqx.field(static=True, default=None)
 
     @classmethod
     def from_points(
@@ -112,14 +117,32 @@ class Table1D(eqx.Module):
             x = xp.concatenate([-x[:0:-1], x])
             y = xp.concatenate([y_m, y])
         m = _clamped_spline_second_derivatives(x, y)
-        return cls(x=jnp.asarray(x), y=jnp.asarray(y), m=jnp.asarray(m))
+        inverse_spacing = None
+        if is_concrete(x) and x.shape[0] > 3:
+            h = np.diff(np.asarray(x))
+            if np.all(np.abs(h - h[0]) <= 1e-9 * h[0]):
+                inverse_spacing = float(1.0 / h[0])
+        return cls(x=jnp.asarray(x), y=jnp.asarray(y), m=jnp.asarray(m), inverse_spacing=inverse_spacing)
+
+    def _interval(self, xc: Array) -> Array:
+        """Index ``i`` of the interval ``[x_i, x_{i+1}]`` of a clipped query: the number of
+        interior breakpoints ``<= xc``."""
+        x = self.x
+        n = x.shape[0]
+        if self.inverse_spacing is None:
+            # counting the interior breakpoints passed: cheaper than searchsorted on CPU
+            return jnp.sum(xc >= x[1:-1]).astype(jnp.int32)
+        # equal spacing: the quotient is within one interval of the answer; one comparison
+        # either side makes it exact (the same interval as counting)
+        i = jnp.clip(jnp.floor((xc - x[0]) * self.inverse_spacing).astype(jnp.int32), 0, n - 2)
+        i = jnp.where((i < n - 2) & (xc >= x[jnp.minimum(i + 1, n - 1)]), i + 1, i)
+        return jnp.where((i > 0) & (xc < x[i]), i - 1, i)
 
     def __call__(self, xq: ArrayLike) -> Array:
         """Evaluate at a scalar ``xq`` (vmap for arrays). Returns ``()`` or ``(k,)``."""
         x, y, m = self.x, self.y, self.m
         xq = jnp.clip(xq, x[0], x[-1])
-        # interval index by counting interior breakpoints passed: cheaper than searchsorted on CPU
-        i = jnp.sum(xq >= x[1:-1]).astype(jnp.int32)
+        i = self._interval(xq)
         x0, x1 = x[i], x[i + 1]
         h = x1 - x0
         t = (xq - x0) / h
@@ -131,7 +154,7 @@ class Table1D(eqx.Module):
         x, y, m = self.x, self.y, self.m
         inside = (xq >= x[0]) & (xq <= x[-1])
         xc = jnp.clip(xq, x[0], x[-1])
-        i = jnp.sum(xc >= x[1:-1]).astype(jnp.int32)
+        i = self._interval(xc)
         h = x[i + 1] - x[i]
         t = (xc - x[i]) / h
         s = 1.0 - t
