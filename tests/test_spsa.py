@@ -391,3 +391,37 @@ def test_interrupt_keeps_the_finished_chunks(monkeypatch, batched):
             np.testing.assert_allclose(a, b, rtol=0, atol=1e-13, equal_nan=True, err_msg=name)
     # stopped before the averaging window (iterations 41..50): the average falls back to the iterate
     np.testing.assert_array_equal(got.theta_average, got.theta)
+
+
+class _BatchedQuartic(eqx.Module):
+    """The skewed quartic with an ``evaluate_batch`` that, like the parachute cost's work pool,
+    may return any value above the threshold for a point whose cost exceeds it."""
+
+    def __call__(self, theta):
+        return skewed_quartic(theta)
+
+    def evaluate_batch(self, points, threshold=None):
+        y = jax.vmap(skewed_quartic)(points)
+        if threshold is None:
+            return y
+        # a threshold comes only with the blocking evaluation: one per start, and H(theta_k) + tol
+        return jnp.where(y > threshold, threshold + 1e6, y)
+
+
+@pytest.mark.parametrize("batched", [False, True])
+def test_evaluate_batch_is_used_with_the_blocking_threshold(batched):
+    spsa = SPSA(gains=GainSchedule(a=10.0, c=0.1, A=2.0), num_iterations=30, block_tolerance=0.01)
+    rng = np.random.default_rng(5)
+    theta0s = jnp.asarray(rng.uniform(-0.5, 1.5, size=(4, P)))
+    keys = jr.split(jr.key(5), 4)
+    runs = []
+    for cost in (_BatchedQuartic(), skewed_quartic):
+        if batched:
+            runs.append(multistart(cost, theta0s, keys, -0.5, 1.5, spsa=spsa, chunk_size=10, progress=False))
+        else:
+            runs.append(minimize(cost, theta0s[0], keys[0], -0.5, 1.5, spsa=spsa, chunk_size=10, progress=False))
+    withb, plain = runs
+    assert 0 < int(np.sum(np.asarray(plain.n_blocked))) < 30 * (4 if batched else 1)  # both outcomes occur
+    for a, b in zip(jax.tree.leaves(eqx.filter(withb, eqx.is_inexact_array)),
+                    jax.tree.leaves(eqx.filter(plain, eqx.is_inexact_array))):
+        np.testing.assert_allclose(a, b, rtol=0, atol=1e-12, equal_nan=True)

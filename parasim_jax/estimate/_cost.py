@@ -16,6 +16,7 @@ from ..model._system import G12, ParachuteSystem
 from ..model._wind import AbstractWind
 from ..data._flightdata import PAPER_CHANNELS
 from ._parameters import ParameterSpace
+from ._pool import can_pool, pooled_costs
 
 
 
@@ -33,6 +34,9 @@ class PEMCost(eqx.Module):
         y: measured outputs, ``(n, k)`` in ``channels`` order.
         weights: the diagonal of P, ``(k,)`` (Eqn 22 times the channel weights).
         space: the estimated parameters; ``fixed``: nominal values of the others.
+        pool_slots: how :meth:`NormalisedCost.evaluate_batch` integrates a batch: ``None``
+            (default) a work pool with :func:`~parasim_jax.estimate._pool.default_slots`
+            lanes per device, an int ``> 0`` that many lanes, ``0`` plain ``jax.vmap``.
     """
 
     system: ParachuteSystem
@@ -51,6 +55,7 @@ class PEMCost(eqx.Module):
     solver: diffrax.AbstractSolver = diffrax.Tsit5()
     stepsize_controller: diffrax.AbstractStepSizeController | None = None
     dt0: float | None = eqx.field(static=True, default=None)
+    pool_slots: int | None = eqx.field(static=True, default=None)
 
     def predict(self, theta, adjoint: diffrax.AbstractAdjoint | None = None) -> Trajectory:
         """Simulate the model at physical parameters ``theta`` on the data's time grid.
@@ -84,9 +89,11 @@ class PEMCost(eqx.Module):
     def __call__(self, theta) -> jnp.ndarray:
         return self.value_and_status(theta)[0]
 
-    def normalised(self, z) -> jnp.ndarray:
-        """The cost at normalised parameters ``z`` (box ``[0, 1]^p``)."""
-        return self(self.space.from_normalised(z))
+    @property
+    def normalised(self) -> "NormalisedCost":
+        """The cost as a function of normalised parameters ``z`` (box ``[0, 1]^p``):
+        ``cost.normalised(z)``; its ``evaluate_batch`` is what SPSA calls for a batch."""
+        return NormalisedCost(self)
 
     # -- derivatives ---------------------------------------------------------------------
     def weighted_residuals(self, theta, adjoint: diffrax.AbstractAdjoint | None = None):
@@ -124,6 +131,41 @@ class PEMCost(eqx.Module):
         return r, J
 
 
+
+class NormalisedCost(eqx.Module):
+    """``z -> H(space.from_normalised(z))``: a :class:`PEMCost` in the optimiser's units.
+
+    Call it like a function (``jax.vmap``, ``jax.grad`` and ``jax.jit`` work on it). A batch
+    of points is best evaluated by :meth:`evaluate_batch`, which SPSA uses.
+    """
+
+    cost: PEMCost
+
+    def __call__(self, z) -> jnp.ndarray:
+        return self.cost(self.cost.space.from_normalised(z))
+
+    def evaluate_batch(self, z, threshold=None) -> jnp.ndarray:
+        """Costs at normalised points ``z`` ``(m, p)``.
+
+        By a work pool of solver lanes (:func:`~parasim_jax.estimate._pool.pooled_costs`:
+        the same steps as ``jax.vmap(self)``, the costs equal to rounding, without the
+        batch waiting for its slowest simulation), unless ``cost.pool_slots == 0`` or the
+        cost cannot be pooled (an effect that modifies the outputs, a controller with jump
+        or step times), when it is ``jax.vmap(self)(z)``.
+
+        Args:
+            z: ``(m, p)`` normalised points.
+            threshold: optional ``(m,)``. Where the cost exceeds ``threshold_i`` the pool
+                may stop early and return any value above ``threshold_i``; NaN or ``inf``
+                asks for the exact cost. ``jax.vmap`` always returns the exact cost.
+        """
+        z = jnp.asarray(z)
+        if self.cost.pool_slots == 0 or not can_pool(self.cost):
+            return jax.vmap(self)(z)
+        theta = jax.vmap(self.cost.space.from_normalised)(z)
+        return pooled_costs(self.cost, theta, threshold, slots=self.cost.pool_slots)
+
+
 def make_pem_cost(
     data,
     space: ParameterSpace,
@@ -141,6 +183,7 @@ def make_pem_cost(
     solver: diffrax.AbstractSolver | None = None,
     stepsize_controller: diffrax.AbstractStepSizeController | None = None,
     dt0: float | None = None,
+    pool_slots: int | None = None,
 ) -> PEMCost:
     """The PEM cost of a flight-test dataset, with P from the nominal prediction (Eqn 22).
 
@@ -160,6 +203,8 @@ def make_pem_cost(
         solver, stepsize_controller, dt0: as :func:`simulate` (default adaptive Tsit5);
             e.g. ``diffrax.ConstantStepSize()`` with ``dt0`` gives a cost that is a smooth
             function of the parameters, for finite-difference checks of the derivatives.
+        pool_slots: lanes of the work pool that evaluates SPSA's batches (``None``: chosen
+            from the batch size; ``0``: plain ``jax.vmap``), see :class:`PEMCost`.
 
     Raises:
         ValueError: a channel missing from the data or unknown, a bad weight, or a nominal
@@ -172,6 +217,9 @@ def make_pem_cost(
     missing = [c for c in channels if c not in data.channels]
     if missing:
         raise ValueError(f"the data has no channel(s) {missing}; it has {sorted(data.channels)}")
+    if pool_slots is not None and (isinstance(pool_slots, bool) or not isinstance(pool_slots, (int, np.integer))
+                                   or pool_slots < 0):
+        raise ValueError(f"pool_slots must be None or an int >= 0 (0: plain vmap), got {pool_slots!r}")
     channel_weights = dict(channel_weights or {})
     bad = {k: v for k, v in channel_weights.items() if k not in channels or not (np.isfinite(v) and v >= 0)}
     if bad:
@@ -186,6 +234,7 @@ def make_pem_cost(
         weights=jnp.ones(len(channels)),
         space=space, fixed=fixed, channels=channels, rtol=rtol, atol=atol, max_steps=max_steps,
         solver=solver if solver is not None else diffrax.Tsit5(), stepsize_controller=stepsize_controller, dt0=dt0,
+        pool_slots=pool_slots,
     )
     tr = cost.predict(jnp.asarray(space.nominal))
     if int(tr.status) != 0:

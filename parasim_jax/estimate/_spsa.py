@@ -22,6 +22,12 @@ Approximation"; Spall 1998), iteration ``k = 1, 2, ...``:
    ``H(theta_{k+1})`` and reject the step (keep ``theta_k``) if
    ``H(theta_{k+1}) > H(theta_k) + block_tolerance`` or if it is not finite.
 
+Evaluating a batch: a cost with a method ``evaluate_batch(points (m, p), threshold)`` is
+evaluated through it instead of ``jax.vmap(cost)`` (a :class:`~parasim_jax.estimate.PEMCost`'s
+``normalised`` has one: a work pool of solver lanes). For the blocking evaluation
+``threshold = H(theta_k) + block_tolerance`` per start, and a cost above the threshold may be
+returned as any value above it, since the step is then rejected and the value not kept.
+
 Non-finite values never enter ``theta``: if ``y+`` or ``y-`` (or the resulting gradient or
 step) is NaN/inf, the iteration takes a zero step and is recorded as ``nonfinite``.
 
@@ -405,7 +411,10 @@ class SPSA(eqx.Module):
         delta = jax.vmap(lambda kk, t: self.perturbation.sample(kk, t.shape, t.dtype))(sub, states.theta)
         y = _evaluate(cost, jax.vmap(_perturbed_points)(states.theta, delta, c_k, states.lower, states.upper))
         candidate, finite = jax.vmap(self._candidate)(states, a_k, c_k, delta, y)
-        y_new = _evaluate(cost, candidate[:, None])[:, 0] if self.blocking else None
+        # only "worse than H(theta_k) + tolerance" matters for a candidate, so a cost that can
+        # stop a simulation early (evaluate_batch's threshold) may do so once it is known
+        y_new = (_evaluate(cost, candidate[:, None], states.cost + self.block_tolerance)[:, 0]
+                 if self.blocking else None)
         return jax.vmap(self._advance)(states, key, a_k, c_k, y, candidate, finite, y_new)
 
     def _candidate(self, state, a_k, c_k, delta, y):
@@ -558,10 +567,16 @@ def _gradient(y, c_k, delta):
     return (y[0] - y[1]) / (2 * c_k) / delta
 
 
-def _evaluate(cost, points):
-    """``cost`` at points ``(n, m, p)`` by one ``jax.vmap`` over all ``n m`` of them -> ``(n, m)``."""
+def _evaluate(cost, points, threshold=None):
+    """``cost`` at points ``(n, m, p)`` -> ``(n, m)``, all ``n m`` of them in one batch: the
+    cost's ``evaluate_batch(points, threshold)`` if it has one, else ``jax.vmap(cost)``.
+
+    ``threshold`` (``(n,)``, only with ``m = 1``) allows a value above it to be any value
+    above it (the blocking test needs no more)."""
     n, m, p = points.shape
-    y = jax.vmap(cost)(points.reshape(n * m, p))
+    flat = points.reshape(n * m, p)
+    batch = getattr(cost, "evaluate_batch", None)
+    y = jax.vmap(cost)(flat) if batch is None else batch(flat, threshold)
     if y.shape != (n * m,):
         raise ValueError(f"cost must return a scalar, got shape {y.shape[1:]}")
     return y.reshape(n, m)
