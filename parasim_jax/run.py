@@ -165,6 +165,10 @@ def build_parser() -> argparse.ArgumentParser:
                     help="after SPSA, refine every start by at most N Levenberg-Marquardt iterations with exact "
                     "Jacobians (autodiff), to finish the descent along directions where SPSA is slow; 0: SPSA's "
                     "estimates as they are")
+    st.add_argument("--pool-slots", type=_number(int, minimum=0), default=None, metavar="N",
+                    help="solver lanes per device that integrate SPSA's batches, each taking a new simulation "
+                    "as soon as its own ends (default: a fifth of the batch, 2 to 8); 0: plain vmap, where a "
+                    "batch waits for its slowest simulation. The estimates are the same")
     st.add_argument("--quiet", action="store_true", help="no progress bar")
     g = p.add_argument_group("SPSA gains (a_k = a / (A + k)^alpha, c_k = c / k^gamma)")
     g.add_argument("--a", type=_number(float, minimum=0, strict=True), default=1.0, metavar="A_GAIN",
@@ -229,7 +233,7 @@ def main(argv: list[str] | None = None) -> int:
             alpha=args.alpha, gamma=args.gamma, blocking=not args.no_blocking,
             block_tolerance=args.block_tolerance, calibrate=args.calibrate,
             averaging=None if args.averaging == "none" else args.averaging, channels=tuple(args.channels),
-            chunk_size=args.chunk_size, polish_iterations=args.polish, **kw,
+            chunk_size=args.chunk_size, polish_iterations=args.polish, pool_slots=args.pool_slots, **kw,
         )
     except ValueError as e:
         parser.error(str(e))

@@ -66,3 +66,6 @@ def test_polish_checks_its_arguments():
     for bad in (-1, 2.5):
         with pytest.raises(ValueError, match="polish_iterations"):
             ps.StudyConfig(polish_iterations=bad)
+    for bad in (-1, 2.5, True):
+        with pytest.raises(ValueError, match="pool_slots"):
+            ps.StudyConfig(pool_slots=bad)

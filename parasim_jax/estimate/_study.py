@@ -60,6 +60,11 @@ class StudyConfig:
         outlier_factor: see :func:`find_outliers`.
         polish_iterations: after SPSA, refine every start by Levenberg-Marquardt for at most
             this many iterations (:func:`polish_study`); 0 (default) keeps SPSA's estimates.
+        pool_slots: how SPSA's batches of simulations are integrated (the cost's
+            ``pool_slots``): ``None`` (default) a work pool whose lanes take a new simulation as
+            soon as theirs ends, sized from the batch; ``N > 0`` that many lanes per device;
+            0 plain ``jax.vmap`` (every simulation of a batch waits for the slowest). The
+            estimates are the same either way.
     """
 
     n_starts: int = 40
@@ -79,6 +84,7 @@ class StudyConfig:
     chunk_size: int = 10
     outlier_factor: float = 3.0
     polish_iterations: int = 0
+    pool_slots: int | None = None
 
     def __post_init__(self):
         if self.n_starts < 1 or self.n_iterations < 0 or self.chunk_size < 1:
@@ -89,6 +95,9 @@ class StudyConfig:
             raise ValueError(f"block_tolerance must be finite and >= 0 [cost units], got {self.block_tolerance}")
         if not (isinstance(self.polish_iterations, (int, np.integer)) and self.polish_iterations >= 0):
             raise ValueError(f"polish_iterations must be an int >= 0, got {self.polish_iterations!r}")
+        if self.pool_slots is not None and (isinstance(self.pool_slots, bool)
+                                            or not isinstance(self.pool_slots, (int, np.integer)) or self.pool_slots < 0):
+            raise ValueError(f"pool_slots must be None or an int >= 0 (0: plain vmap), got {self.pool_slots!r}")
 
     def spsa(self) -> SPSA:
         return SPSA(
@@ -194,17 +203,18 @@ def initial_guesses(space: ParameterSpace, n_starts: int, key) -> np.ndarray:
     return z
 
 
-def study_setup(data, channels, n_starts: int, seed: int, *, space=None, system=None):
+def study_setup(data, channels, n_starts: int, seed: int, *, space=None, system=None, pool_slots=None):
     """What every multistart run on ``data`` starts from: the parameter space (default
-    :func:`paper_parameters` of the first sample), the PEM cost, the normalised starts and
-    one PRNG key per start, all drawn from ``seed`` as in the paper's study.
+    :func:`paper_parameters` of the first sample), the PEM cost (with ``pool_slots``, see
+    :class:`StudyConfig`), the normalised starts and one PRNG key per start, all drawn from
+    ``seed`` as in the paper's study.
 
     Returns:
         ``(space, cost, z0 (n_starts, p), keys (n_starts,))``.
     """
     if space is None:
         space = paper_parameters(data)
-    cost = make_pem_cost(data, space, system=system, channels=channels)
+    cost = make_pem_cost(data, space, system=system, channels=channels, pool_slots=pool_slots)
     key_init, key_runs = jax.random.split(jax.random.PRNGKey(seed))
     z0 = initial_guesses(space, n_starts, key_init)
     keys = jax.random.split(key_runs, n_starts)
@@ -236,7 +246,8 @@ def run_study(
             of the iterations done (``completed_iterations``), outliers and all.
     """
     t_start = time.perf_counter()
-    space, cost, z0, keys = study_setup(data, config.channels, config.n_starts, config.seed, space=space, system=system)
+    space, cost, z0, keys = study_setup(data, config.channels, config.n_starts, config.seed, space=space, system=system,
+                                        pool_slots=config.pool_slots)
     spsa = config.spsa()
     lower, upper = jnp.zeros(len(space)), jnp.ones(len(space))
     objective = cost.normalised
