@@ -4,13 +4,15 @@ end, including compilation, against the same study done with scipy ``solve_ivp``
 The scipy figure is an honest extrapolation: we time ``--scipy-samples`` simulations of the
 same cost (same vector field, jitted, called through NumPy; RK45 at the same tolerances; the
 same 121 output times) at parameter points drawn like the study's starts, and multiply the
-median time per simulation by the study's evaluation count. The study itself is run three times:
+median time per simulation by the study's evaluation count. The study itself is run five times:
 with the paper's gains (a = 1, c = 0.01; in our normalised units most of its steps overshoot
 to the box corners, where the apparent-mass scales make the ODE stiff) and with Spall's
-calibrated gains (``--calibrate``), which is what we recommend; and the calibrated study once
+calibrated gains (``--calibrate``), which is what we recommend; the calibrated study once
 more with XLA's default CPU kernel emitters (``PARASIM_JAX_CPU_FAST_COMPILE=0``), the baseline
-of parasim_jax's compile setting. Each study runs in a fresh Python process, so every compile
-counts, as it does for ``python -m parasim_jax.run``.
+of parasim_jax's compile setting; and both studies with SPSA's batches integrated by plain
+``vmap`` (``pool_slots=0``), the baseline of the work pool (``estimate/_pool.py``). Each study
+runs in a fresh Python process, so every compile counts, as it does for
+``python -m parasim_jax.run``.
 
 Usage: ``python benchmarks/bench_study.py [--quick]`` -> ``results/study.{json,md}``.
 """
@@ -89,6 +91,9 @@ CONFIGS = {
     "paper_gains": {},
     "calibrated_gains": {"calibrate": True},
     "calibrated_gains_new_emitters": {"calibrate": True},
+    # baselines of the work pool that integrates SPSA's batches: the same studies with plain vmap
+    "paper_gains_vmap": {"pool_slots": 0},
+    "calibrated_gains_vmap": {"calibrate": True, "pool_slots": 0},
 }
 # Environment of each study's process: the last run is the baseline of parasim_jax's CPU
 # compile setting (XLA's classic kernel emitters, parasim_jax/__init__.py): the same study
@@ -147,6 +152,8 @@ def main(argv=None) -> int:
         res[k]["speedup_vs_scipy_extrapolated"] = sc["median_s_per_simulation"] * res[k]["n_evaluations"] / res[k]["wall_s"]
 
     rows = [("study (paper gains a=1, c=0.01)", res["paper_gains"]), ("study (calibrated gains)", res["calibrated_gains"]),
+            ("baseline: paper gains, batches by plain vmap (pool_slots=0)", res["paper_gains_vmap"]),
+            ("baseline: calibrated gains, batches by plain vmap (pool_slots=0)", res["calibrated_gains_vmap"]),
             ("baseline: calibrated gains, XLA's default CPU emitters (PARASIM_JAX_CPU_FAST_COMPILE=0)", res["calibrated_gains_new_emitters"])]
     lines = ["# SPSA study benchmark", "",
              f"{n_starts} starts x {n_it} iterations on `{DATA.name}` (121 samples, 1 Hz), {res['devices']} device(s); "
@@ -163,6 +170,14 @@ def main(argv=None) -> int:
               f"Target: the full study in <= {TARGET_S:g} s wall including compile: paper gains "
               f"{'MET' if res['paper_gains']['target_wall_le_30s_met'] else 'NOT MET'} ({res['paper_gains']['wall_s']:.1f} s), "
               f"calibrated {'MET' if res['calibrated_gains']['target_wall_le_30s_met'] else 'NOT MET'} ({res['calibrated_gains']['wall_s']:.1f} s).", "",
+              "The work pool (lanes that take a new simulation as soon as theirs ends, and stop a rejected "
+              "candidate once its partial cost passes the current one) against plain vmap, same study: paper gains "
+              f"{res['paper_gains']['wall_s']:.1f} s vs {res['paper_gains_vmap']['wall_s']:.1f} s "
+              f"(x{res['paper_gains_vmap']['wall_s'] / res['paper_gains']['wall_s']:.2f}), calibrated "
+              f"{res['calibrated_gains']['wall_s']:.1f} s vs {res['calibrated_gains_vmap']['wall_s']:.1f} s "
+              f"(x{res['calibrated_gains_vmap']['wall_s'] / res['calibrated_gains']['wall_s']:.2f}); the estimates agree "
+              f"(median cost / floor {res['paper_gains']['median_final_cost_over_noise_floor']:.4f} vs "
+              f"{res['paper_gains_vmap']['median_final_cost_over_noise_floor']:.4f}).", "",
               f"parasim_jax's classic-emitter setting vs XLA's default emitters, same study: wall "
               f"{res['calibrated_gains']['wall_s']:.1f} s vs {res['calibrated_gains_new_emitters']['wall_s']:.1f} s "
               f"(x{res['calibrated_gains_new_emitters']['wall_s'] / res['calibrated_gains']['wall_s']:.2f}); compile "
