@@ -98,7 +98,8 @@ def test_evaluate_batch_pools_or_falls_back_to_vmap(setup):
     lagged = ps.make_pem_cost(s["data"], s["space"], effects={"lag": ps.MeasurementLag()})
     clipped = ps.make_pem_cost(s["data"], s["space"], stepsize_controller=diffrax.PIDController(
         rtol=1e-6, atol=1e-6, step_ts=jnp.asarray(s["data"].t)))
-    assert not can_pool(lagged) and not can_pool(clipped)
+    implicit = dataclasses.replace(s["cost"], solver=diffrax.Kvaerno3())  # (not run: only can_pool)
+    assert not can_pool(lagged) and not can_pool(clipped) and not can_pool(implicit)
     for c in (plain, lagged):
         np.testing.assert_allclose(np.asarray(c.normalised.evaluate_batch(z)), np.asarray(jax.vmap(c.normalised)(z)),
                                    rtol=1e-12)

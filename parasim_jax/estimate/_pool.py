@@ -13,7 +13,9 @@ steps the same diffrax solver with the same diffrax step-size controller as
 first step, the same clipping to the last sample and the same dense-output interpolation at
 the sample times), so each simulation takes exactly the steps of ``diffeqsolve`` and the
 costs agree with ``jax.vmap(cost)`` to rounding (the squared residuals are summed in another
-order). The cost is accumulated sample by sample, so nothing of size ``(samples, 12)`` is
+order). As between two compilations of ``diffeqsolve`` itself, rounding can tip one step's
+acceptance at a sensitive point, and that simulation then agrees to the solver's tolerance
+(seen at a few of the 12,000 points of the paper-gain study, at about 1e-7). The cost is accumulated sample by sample, so nothing of size ``(samples, 12)`` is
 stored per simulation.
 
 With a ``threshold`` per point the pool stops a simulation as soon as its partial cost (a
@@ -22,8 +24,9 @@ whether a candidate is worse than the current iterate, and most rejected candida
 known to be worse long before the end of the flight.
 
 Only costs whose effects leave the predicted outputs alone (``modify_outputs`` not
-overridden: a sample's residual depends on that sample's state alone) and solvers whose
-steps make no jumps can be pooled; :func:`can_pool` tells, and callers fall back to
+overridden: a sample's residual depends on that sample's state alone), with an explicit
+solver (diffeqsolve sets an implicit one's root-finder tolerances, the pool does not) and a
+plain PID controller (no jump or step times) can be pooled; :func:`can_pool` tells, and callers fall back to
 ``jax.vmap``.
 """
 
@@ -32,7 +35,6 @@ from __future__ import annotations
 import diffrax
 import jax
 import jax.numpy as jnp
-import numpy as np
 
 from .._simulate import output_channels
 from ..model._dynamics import mass_matrix_margin, vector_field
@@ -50,6 +52,8 @@ def can_pool(cost) -> bool:
     """Whether :func:`pooled_costs` can evaluate ``cost`` (a :class:`PEMCost`)."""
     if any(type(eff).modify_outputs is not AbstractEffect.modify_outputs for eff in cost.effects.values()):
         return False  # an output model may need the whole trajectory (e.g. a sensor lag)
+    if isinstance(cost.solver, diffrax.AbstractImplicitSolver):
+        return False
     # a plain PID controller never jumps (diffrax wraps one given step_ts / jump_ts in a
     # ClipStepSizeController, which is not pooled)
     return type(_controller(cost)) is diffrax.PIDController
