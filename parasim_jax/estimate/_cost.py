@@ -131,12 +131,13 @@ class PEMCost(eqx.Module):
         return r, J
 
 
-
 class NormalisedCost(eqx.Module):
     """``z -> H(space.from_normalised(z))``: a :class:`PEMCost` in the optimiser's units.
 
-    Call it like a function (``jax.vmap``, ``jax.grad`` and ``jax.jit`` work on it). A batch
-    of points is best evaluated by :meth:`evaluate_batch`, which SPSA uses.
+    Call it like a function: ``jax.vmap`` and ``jax.grad`` work on it, and ``jax.jit`` of
+    either (jit it directly through ``eqx.filter_jit`` or a lambda: as a pytree holding arrays
+    it is not hashable). A batch of points is best evaluated by :meth:`evaluate_batch`, which
+    SPSA uses.
     """
 
     cost: PEMCost
@@ -150,8 +151,8 @@ class NormalisedCost(eqx.Module):
         By a work pool of solver lanes (:func:`~parasim_jax.estimate._pool.pooled_costs`:
         the same steps as ``jax.vmap(self)``, the costs equal to rounding, without the
         batch waiting for its slowest simulation), unless ``cost.pool_slots == 0`` or the
-        cost cannot be pooled (an effect that modifies the outputs, a controller with jump
-        or step times), when it is ``jax.vmap(self)(z)``.
+        cost cannot be pooled (an effect that modifies the outputs, an implicit solver, a
+        controller with jump or step times), when it is ``jax.vmap(self)(z)``.
 
         Args:
             z: ``(m, p)`` normalised points.
