@@ -136,6 +136,16 @@ def _solve(system, y0, ts, t0, params, wind, atmosphere, effects, solver, contro
     return Trajectory(ts=ts, states=states, outputs=outputs, status=status, num_steps=num_steps)
 
 
+def step_size_controller(solver, stepsize_controller, rtol, atol):
+    """The controller :func:`simulate` uses: the one given, else ``PIDController(rtol, atol)``
+    for an adaptive solver and constant steps for the others."""
+    if stepsize_controller is not None:
+        return stepsize_controller
+    if isinstance(solver, diffrax.AbstractAdaptiveSolver):
+        return diffrax.PIDController(rtol=rtol, atol=atol)
+    return diffrax.ConstantStepSize()
+
+
 def _check_inputs(y0, ts, t0, atmosphere):
     if jnp.shape(y0) != (12,):
         raise ValueError(f"y0 must have shape (12,) = [u, v, w, p, q, r, phi, theta, psi, X, Y, Z], got {jnp.shape(y0)}")
@@ -224,12 +234,7 @@ def simulate(
             raise ValueError(f"every effect must be an AbstractEffect, got {type(eff).__name__}")
     y0, ts = _check_inputs(y0, ts, t0, atmosphere)
     t0 = ts[0] if t0 is None else jnp.asarray(t0, dtype=ts.dtype)
-    if stepsize_controller is not None:
-        controller = stepsize_controller
-    elif isinstance(solver, diffrax.AbstractAdaptiveSolver):
-        controller = diffrax.PIDController(rtol=rtol, atol=atol)
-    else:
-        controller = diffrax.ConstantStepSize()
+    controller = step_size_controller(solver, stepsize_controller, rtol, atol)
     if isinstance(controller, diffrax.ConstantStepSize) and dt0 is None:
         raise ValueError(f"constant steps (solver {type(solver).__name__}) need a step: give dt0 [s]")
     return _solve(system, y0, ts, t0, params, wind, atmosphere, tuple(effects), solver, controller, adjoint, max_steps, dt0)

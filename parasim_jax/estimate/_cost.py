@@ -16,7 +16,7 @@ from ..model._system import G12, ParachuteSystem
 from ..model._wind import AbstractWind
 from ..data._flightdata import PAPER_CHANNELS
 from ._parameters import ParameterSpace
-from ._pool import can_pool, pooled_costs
+from ._pool import can_pool, check_pool_slots, pooled_costs
 
 
 
@@ -218,9 +218,7 @@ def make_pem_cost(
     missing = [c for c in channels if c not in data.channels]
     if missing:
         raise ValueError(f"the data has no channel(s) {missing}; it has {sorted(data.channels)}")
-    if pool_slots is not None and (isinstance(pool_slots, bool) or not isinstance(pool_slots, (int, np.integer))
-                                   or pool_slots < 0):
-        raise ValueError(f"pool_slots must be None or an int >= 0 (0: plain vmap), got {pool_slots!r}")
+    check_pool_slots(pool_slots)
     channel_weights = dict(channel_weights or {})
     bad = {k: v for k, v in channel_weights.items() if k not in channels or not (np.isfinite(v) and v >= 0)}
     if bad:

@@ -35,8 +35,9 @@ from __future__ import annotations
 import diffrax
 import jax
 import jax.numpy as jnp
+import numpy as np
 
-from .._simulate import output_channels
+from .._simulate import output_channels, step_size_controller
 from ..model._dynamics import mass_matrix_margin, vector_field
 from ..model._effects import AbstractEffect
 
@@ -45,7 +46,7 @@ try:  # diffrax's own wrapper (private): with it the pool's steps are diffeqsolv
 except ImportError:  # pragma: no cover - another diffrax: the costs then agree to the tolerance
     _WrapTerm = None
 
-__all__ = ["can_pool", "default_slots", "pooled_costs"]
+__all__ = ["can_pool", "check_pool_slots", "default_slots", "pooled_costs"]
 
 
 def can_pool(cost) -> bool:
@@ -77,9 +78,14 @@ def default_slots(n: int, backend: str | None = None) -> int:
 
 
 def _controller(cost):
-    if cost.stepsize_controller is not None:
-        return cost.stepsize_controller
-    return diffrax.PIDController(rtol=cost.rtol, atol=cost.atol)
+    return step_size_controller(cost.solver, cost.stepsize_controller, cost.rtol, cost.atol)
+
+
+def check_pool_slots(pool_slots) -> None:
+    """Raise ``ValueError`` unless ``pool_slots`` is ``None`` or an int ``>= 0``."""
+    if pool_slots is not None and (isinstance(pool_slots, bool) or not isinstance(pool_slots, (int, np.integer))
+                                   or pool_slots < 0):
+        raise ValueError(f"pool_slots must be None or an int >= 0 (0: plain vmap), got {pool_slots!r}")
 
 
 def pooled_costs(cost, theta, threshold=None, *, slots: int | None = None, return_steps: bool = False):

@@ -13,6 +13,7 @@ import numpy as np
 from ..model._system import ParachuteSystem
 from ._cost import PAPER_CHANNELS, PEMCost, make_pem_cost
 from ._parameters import MODEL_PARAMETER_NAMES, ParameterSpace, paper_parameters
+from ._pool import check_pool_slots
 from .._interrupt import Interrupted
 from ._gradient import STOP_INTERRUPTED, FitResult, LeastSquaresFit, fit_multistart
 from ._spsa import (SPSA, GainSchedule, SPSAResult, _chunk_batch, _drive, _finalise_batch, _init_batch,
@@ -95,9 +96,7 @@ class StudyConfig:
             raise ValueError(f"block_tolerance must be finite and >= 0 [cost units], got {self.block_tolerance}")
         if not (isinstance(self.polish_iterations, (int, np.integer)) and self.polish_iterations >= 0):
             raise ValueError(f"polish_iterations must be an int >= 0, got {self.polish_iterations!r}")
-        if self.pool_slots is not None and (isinstance(self.pool_slots, bool)
-                                            or not isinstance(self.pool_slots, (int, np.integer)) or self.pool_slots < 0):
-            raise ValueError(f"pool_slots must be None or an int >= 0 (0: plain vmap), got {self.pool_slots!r}")
+        check_pool_slots(self.pool_slots)
 
     def spsa(self) -> SPSA:
         return SPSA(
