@@ -194,6 +194,10 @@ def build_parser() -> argparse.ArgumentParser:
                    metavar="STEP", help="with --calibrate: the first step size [normalised units] (default 0.05)")
     g.add_argument("--averaging", choices=("none", "tail"), default="none",
                    help="iterate averaging: none, or the average of the last iterates")
+    g.add_argument("--gradient-averages", type=_number(int, minimum=1), default=1, metavar="Q",
+                   help="average Q simultaneous-perturbation gradient estimates per iteration, each with "
+                   "its own perturbation (Spall 1998): 2 Q simulations per iteration and start instead of 2 "
+                   "(default 1, the paper's)")
     return p
 
 
@@ -233,7 +237,8 @@ def main(argv: list[str] | None = None) -> int:
             alpha=args.alpha, gamma=args.gamma, blocking=not args.no_blocking,
             block_tolerance=args.block_tolerance, calibrate=args.calibrate,
             averaging=None if args.averaging == "none" else args.averaging, channels=tuple(args.channels),
-            chunk_size=args.chunk_size, polish_iterations=args.polish, pool_slots=args.pool_slots, **kw,
+            chunk_size=args.chunk_size, polish_iterations=args.polish, pool_slots=args.pool_slots,
+            gradient_averages=args.gradient_averages, **kw,
         )
     except ValueError as e:
         parser.error(str(e))

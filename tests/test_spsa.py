@@ -89,6 +89,54 @@ def test_gradient_estimate_unbiased_on_quadratic():
     assert np.all(np.abs(err) < 4.5 * sigma), (err, sigma)
 
 
+@pytest.mark.parametrize("q", [1, 3])
+def test_gradient_averaging_steps_along_the_mean_of_q_estimates(q):
+    # One unbounded iteration without blocking: theta_1 = theta_0 - a_1 mean_j g_j, where g_j is
+    # the two-sided estimate of Delta_j; q = 1 draws Delta from the iteration's key itself (the
+    # paper's algorithm), q > 1 one Delta per key split from it.
+    gains = GainSchedule(a=0.2, c=0.05, A=3.0)
+    spsa = SPSA(gains=gains, blocking=False, gradient_averages=q)
+    theta0 = jnp.linspace(-0.4, 0.7, P)
+    state = spsa.init(skewed_quartic, theta0, jr.key(31))
+    new, row = jax.jit(lambda s: spsa.step(skewed_quartic, s))(state)
+    _, sub = jr.split(state.key)
+    deltas = [jr.rademacher(sub, (P,), dtype=theta0.dtype)] if q == 1 else \
+        [jr.rademacher(k, (P,), dtype=theta0.dtype) for k in jr.split(sub, q)]
+    assert len({tuple(np.asarray(d)) for d in deltas}) == q  # each estimate has its own Delta
+    c1, a1 = gains.perturbation_size(1), gains.step_size(1)
+    ghat = [(skewed_quartic_np(theta0 + c1 * d) - skewed_quartic_np(theta0 - c1 * d)) / (2 * c1) / np.asarray(d)
+            for d in deltas]
+    np.testing.assert_allclose(new.theta, np.asarray(theta0) - a1 * np.mean(ghat, axis=0), rtol=0, atol=1e-12)
+    assert int(new.n_evaluations) == 1 + 2 * q
+    # the history's y+ / y- are those of the first Delta
+    np.testing.assert_allclose(row.cost_plus, skewed_quartic_np(theta0 + c1 * deltas[0]), rtol=1e-13)
+    np.testing.assert_allclose(row.cost_minus, skewed_quartic_np(theta0 - c1 * deltas[0]), rtol=1e-13)
+
+
+def test_gradient_averaging_divides_the_estimate_variance_by_q():
+    # On a quadratic every estimate is g_i + sum_{j != i} g_j Delta_j / Delta_i exactly, so the
+    # mean of q independent ones is unbiased with variance sum_{j != i} g_j^2 / q. Recovered from
+    # one step, g_hat = (theta_0 - theta_1) / a_1, over many keys.
+    rng = np.random.default_rng(5)
+    m = rng.normal(size=(6, 6))
+    Q = jnp.asarray(m @ m.T + 6 * np.eye(6))
+    b = jnp.asarray(rng.normal(size=6))
+    theta0 = jnp.asarray(rng.normal(size=6))
+    true = np.asarray(Q @ theta0 + b)
+    var1 = np.sum(true**2) - true**2
+    gains = GainSchedule(a=0.01, c=0.05, A=0.0)
+    a1 = float(gains.step_size(1))
+    n = 8000
+    for q in (1, 4):
+        spsa = SPSA(gains=gains, blocking=False, gradient_averages=q)
+        step = jax.jit(jax.vmap(lambda k: spsa.step(lambda t: 0.5 * t @ Q @ t + b @ t, spsa.init(
+            lambda t: 0.5 * t @ Q @ t + b @ t, theta0, k))[0].theta))
+        g = (np.asarray(theta0) - np.asarray(step(jr.split(jr.key(40 + q), n)))) / a1
+        np.testing.assert_array_less(np.abs(g.mean(axis=0) - true), 4.5 * np.sqrt(var1 / q / n))
+        # sample variance of n draws: relative standard error about sqrt(2 / n) = 1.6 % (kurtosis aside)
+        np.testing.assert_allclose(g.var(axis=0), var1 / q, rtol=0.08)
+
+
 @pytest.mark.parametrize("blocking", [True, False])
 def test_iterates_stay_in_box_and_reach_projected_optimum(blocking):
     spsa = SPSA(gains=GainSchedule(a=0.5, c=0.1, A=10.0), num_iterations=400, blocking=blocking)
@@ -192,6 +240,8 @@ def _counting(cost):
         (dict(blocking=False), 1 + 2 * 20 + 1),  # + the final evaluation
         (dict(blocking=True, calibrate=True, n_calibration=4), 1 + 8 + 3 * 20),
         (dict(blocking=True, averaging="tail", n_average=5), 1 + 3 * 20 + 1),  # + H(theta_average)
+        (dict(blocking=True, gradient_averages=3), 1 + 7 * 20),  # 2 q perturbed points + the candidate
+        (dict(blocking=False, gradient_averages=2), 1 + 4 * 20 + 1),
     ],
 )
 def test_evaluation_count(kwargs, expected):
@@ -283,6 +333,9 @@ def test_calibration_sets_first_step():
 def test_structural_errors():
     with pytest.raises(ValueError):
         SPSA(averaging="polyak")
+    for bad in (0, -1, 1.5, True):
+        with pytest.raises(ValueError, match="gradient_averages"):
+            SPSA(gradient_averages=bad)
     with pytest.raises(ValueError):
         SPSA().init(skewed_quartic, jnp.ones((2, P)), jr.key(0))
     with pytest.raises(ValueError):
@@ -291,9 +344,10 @@ def test_structural_errors():
         minimize(skewed_quartic, jnp.ones(P), jr.key(0), chunk_size=0, progress=False)
 
 
-def test_alone_equals_batch():
+@pytest.mark.parametrize("q", [1, 2])
+def test_alone_equals_batch(q):
     spsa = SPSA(gains=GainSchedule(a=0.5, c=0.1, A=2.0), num_iterations=60, calibrate=True,
-                averaging="tail", n_average=8, target_step=0.1)
+                averaging="tail", n_average=8, target_step=0.1, gradient_averages=q)
     rng = np.random.default_rng(12)
     theta0s = jnp.asarray(rng.uniform(-0.5, 1.5, size=(5, P)))
     keys = jr.split(jr.key(12), 5)

@@ -69,3 +69,8 @@ def test_polish_checks_its_arguments():
     for bad in (-1, 2.5, True):
         with pytest.raises(ValueError, match="pool_slots"):
             ps.StudyConfig(pool_slots=bad)
+    for bad in (0, 1.5, True):
+        with pytest.raises(ValueError, match="gradient_averages"):
+            ps.StudyConfig(gradient_averages=bad)
+    assert ps.StudyConfig().spsa().gradient_averages == 1  # the paper's algorithm
+    assert ps.StudyConfig(gradient_averages=3).spsa().gradient_averages == 3

@@ -30,7 +30,7 @@ DATA = REPO / "data" / "synthetic_g12.csv"
 TRUTH = REPO / "data" / "synthetic_g12.truth.json"
 OPTIONS = ("--data", "--truth", "--output", "--starts", "--iterations", "--seed", "--a", "--c", "--A", "--alpha",
            "--gamma", "--no-blocking", "--calibrate", "--target-step", "--averaging", "--channels", "--chunk-size",
-           "--yaw-rate-bound", "--block-tolerance", "--polish", "--pool-slots", "--quiet")
+           "--yaw-rate-bound", "--block-tolerance", "--polish", "--pool-slots", "--gradient-averages", "--quiet")
 TINY = ("--starts", "4", "--iterations", "6", "--chunk-size", "3", "--calibrate", "--yaw-rate-bound", "0.05", "--quiet")
 
 
@@ -194,8 +194,10 @@ def test_cli_help_lists_every_option():
     (("--block-tolerance", "0.01", "--no-blocking"), ["--block-tolerance", "only acts with blocking"]),
     (("--polish", "-3"), ["--polish", ">= 0", "'-3'"]),
     (("--pool-slots", "-1"), ["--pool-slots", ">= 0", "'-1'"]),
+    (("--gradient-averages", "0"), ["--gradient-averages", ">= 1", "'0'"]),
 ], ids=["missing-data", "unknown-channel", "zero-starts", "bad-int", "nan-gain", "zero-yaw-rate-bound",
-        "negative-block-tolerance", "block-tolerance-without-blocking", "negative-polish", "negative-pool-slots"])
+        "negative-block-tolerance", "block-tolerance-without-blocking", "negative-polish", "negative-pool-slots",
+        "zero-gradient-averages"])
 def test_cli_bad_inputs_exit_2(args, fragments, tmp_path):
     proc = _run_cli(*args, "--quiet", "--output", tmp_path / "out")
     assert proc.returncode == 2, (proc.returncode, proc.stderr)

@@ -16,7 +16,9 @@ Approximation"; Spall 1998), iteration ``k = 1, 2, ...``:
    the box ``[lower, upper]`` (componentwise clipping): following Sadegh (1997) the cost is
    only evaluated at feasible points.
 4. ``g_k = (y+ - y-) / (2 c_k) * Delta_k**-1`` (the nominal ``2 c_k``, also where the
-   projection shortened a perturbation).
+   projection shortened a perturbation). With ``gradient_averages = q > 1`` (Spall 1998,
+   Sec. III, gradient averaging) ``g_k`` is the mean of ``q`` such estimates, each from its
+   own ``Delta``, and step 3 evaluates all ``2 q`` points in the one batch.
 5. ``theta_{k+1} = P(theta_k - a_k g_k)`` (Sadegh's projected SPSA).
 6. Optional blocking (Spall 1998, Sec. III; the paper's third evaluation): evaluate
    ``H(theta_{k+1})`` and reject the step (keep ``theta_k``) if
@@ -172,7 +174,8 @@ class SPSAHistory(eqx.Module):
         blocked: the step was rejected by blocking.
         nonfinite: ``y+``/``y-`` or the step was non-finite, so the step was zero.
         a_k, c_k: the gains used in the iteration.
-        cost_plus, cost_minus: ``y+`` and ``y-``, the costs at the projected perturbed points.
+        cost_plus, cost_minus: ``y+`` and ``y-``, the costs at the projected perturbed points
+            (of the first ``Delta`` when ``gradient_averages > 1``).
     """
 
     theta: Float[Array, "n p"]
@@ -245,6 +248,12 @@ class SPSA(eqx.Module):
             ``2 * n_calibration`` evaluations (counted).
         n_calibration: perturbations used by the calibration (static).
         target_step: desired magnitude of the first steps' components [normalised units].
+        gradient_averages: ``q``, the simultaneous-perturbation gradient estimates averaged in
+            every iteration (static; Spall 1998, Sec. III). Each has its own ``Delta``; an
+            iteration then costs ``2 q`` evaluations (+1 with blocking), all in one batch.
+            Averaging lowers the estimate's error from the other components' cross-talk
+            (``g_j Delta_j / Delta_i``) by ``sqrt(q)``. 1 (default) is the paper's algorithm;
+            the calibration is unchanged by it.
     """
 
     gains: GainSchedule = GainSchedule()
@@ -257,6 +266,7 @@ class SPSA(eqx.Module):
     calibrate: bool = eqx.field(default=False, static=True)
     n_calibration: int = eqx.field(default=10, static=True)
     target_step: Float[Array, ""] = eqx.field(default=0.05, converter=_as_float)
+    gradient_averages: int = eqx.field(default=1, static=True)
 
     def __check_init__(self):
         if self.averaging not in (None, "tail"):
@@ -267,6 +277,9 @@ class SPSA(eqx.Module):
             raise ValueError(f"n_average must be >= 1, got {self.n_average}")
         if self.n_calibration < 1:
             raise ValueError(f"n_calibration must be >= 1, got {self.n_calibration}")
+        q = self.gradient_averages
+        if isinstance(q, bool) or not isinstance(q, (int, np.integer)) or q < 1:
+            raise ValueError(f"gradient_averages must be an int >= 1, got {q!r}")
 
     # -- building blocks -------------------------------------------------------------------
 
@@ -400,7 +413,7 @@ class SPSA(eqx.Module):
         """:meth:`step` for a batch of states (leading axis on every leaf).
 
         The per-start arithmetic is ``jax.vmap``-ed over the starts; the cost is evaluated
-        by one ``jax.vmap(cost)`` over the ``2 n`` perturbed points, and (with blocking) one
+        by one ``jax.vmap(cost)`` over the ``2 q n`` perturbed points, and (with blocking) one
         over the ``n`` candidates, so the cost's solver is batched once, not once per level
         of nesting (which would double its tracing time).
         """
@@ -408,8 +421,11 @@ class SPSA(eqx.Module):
         kf = states.k.astype(states.theta.dtype)
         a_k = jax.vmap(lambda g, k: g.step_size(k))(states.gains, kf)
         c_k = jax.vmap(lambda g, k: g.perturbation_size(k))(states.gains, kf)
-        delta = jax.vmap(lambda kk, t: self.perturbation.sample(kk, t.shape, t.dtype))(sub, states.theta)
-        y = _evaluate(cost, jax.vmap(_perturbed_points)(states.theta, delta, c_k, states.lower, states.upper))
+        delta = jax.vmap(self._iteration_perturbations)(sub, states.theta)  # (n, q, p)
+        points = jax.vmap(lambda t, d, c, lo, hi: jax.vmap(lambda di: _perturbed_points(t, di, c, lo, hi))(d))(
+            states.theta, delta, c_k, states.lower, states.upper)  # (n, q, 2, p)
+        n, q, _, p = points.shape
+        y = _evaluate(cost, points.reshape(n, 2 * q, p)).reshape(n, q, 2)
         candidate, finite = jax.vmap(self._candidate)(states, a_k, c_k, delta, y)
         # only "worse than H(theta_k) + tolerance" matters for a candidate, so a cost that can
         # stop a simulation early (evaluate_batch's threshold) may do so once it is known
@@ -417,9 +433,18 @@ class SPSA(eqx.Module):
                  if self.blocking else None)
         return jax.vmap(self._advance)(states, key, a_k, c_k, y, candidate, finite, y_new)
 
+    def _iteration_perturbations(self, key, theta):
+        """The iteration's ``Delta``s, ``(q, p)``: with ``q = 1`` drawn from ``key`` itself (the
+        paper's algorithm, unchanged), else from ``q`` keys split from it."""
+        if self.gradient_averages == 1:
+            return self.perturbation.sample(key, theta.shape, theta.dtype)[None]
+        keys = jr.split(key, self.gradient_averages)
+        return jax.vmap(lambda kk: self.perturbation.sample(kk, theta.shape, theta.dtype))(keys)
+
     def _candidate(self, state, a_k, c_k, delta, y):
-        """``P(theta_k - a_k g_k)`` and whether it is finite (else the step is zero)."""
-        g = _gradient(y, c_k, delta)
+        """``P(theta_k - a_k g_k)`` and whether it is finite (else the step is zero); ``g_k`` is
+        the mean of the gradient estimates of ``delta`` ``(q, p)`` and ``y`` ``(q, 2)``."""
+        g = jnp.mean(jax.vmap(_gradient, in_axes=(0, None, 0))(y, c_k, delta), axis=0)
         candidate = jnp.clip(state.theta - a_k * g, state.lower, state.upper)
         # A non-finite difference (or an overflowing step with infinite bounds) gives a zero step.
         finite = jnp.all(jnp.isfinite(y)) & jnp.all(jnp.isfinite(g)) & jnp.all(jnp.isfinite(candidate))
@@ -434,12 +459,12 @@ class SPSA(eqx.Module):
             blocked = finite & ~accept
             theta_next = jnp.where(accept, candidate, theta)
             cost_next = jnp.where(accept, y_new, state.cost)
-            n_eval = 3
+            n_eval = 2 * self.gradient_averages + 1
         else:
             blocked = jnp.array(False)
             theta_next = candidate
             cost_next = jnp.full_like(state.cost, jnp.nan)
-            n_eval = 2
+            n_eval = 2 * self.gradient_averages
         if self.averaging == "tail":
             inside = state.k > self.num_iterations - self.n_average
             average_sum = state.average_sum + jnp.where(inside, theta_next, 0.0)
@@ -462,7 +487,7 @@ class SPSA(eqx.Module):
         )
         row = SPSAHistory(
             theta=theta_next, cost=cost_next, blocked=blocked, nonfinite=~finite,
-            a_k=a_k, c_k=c_k, cost_plus=y[0], cost_minus=y[1],
+            a_k=a_k, c_k=c_k, cost_plus=y[0, 0], cost_minus=y[0, 1],
         )
         return new_state, row
 
@@ -736,7 +761,7 @@ def minimize(
 
     Returns:
         :class:`SPSAResult`. ``n_evaluations = 1 + 2 n_calibration (if calibrating)
-        + (3 if blocking else 2) K + (1 if not blocking) + (1 if averaging)``.
+        + (2 q + 1 if blocking else 2 q) K (q = ``gradient_averages``) + (1 if not blocking) + (1 if averaging)``.
 
     Raises:
         ValueError: structural mistakes (shapes, ``chunk_size < 1``).

@@ -56,6 +56,9 @@ class StudyConfig:
         calibrate: Spall's gain calibration of ``a`` from the initial gradient magnitude.
         target_step: the calibrated first step size [normalised units].
         averaging: ``None`` or ``"tail"`` iterate averaging.
+        gradient_averages: simultaneous-perturbation gradient estimates averaged per iteration
+            (Spall 1998; 1, the paper's, by default). Each costs two more simulations per
+            iteration and start.
         channels: measured channels in the cost.
         chunk_size: iterations per compiled chunk (the progress bar's granularity).
         outlier_factor: see :func:`find_outliers`.
@@ -86,6 +89,7 @@ class StudyConfig:
     outlier_factor: float = 3.0
     polish_iterations: int = 0
     pool_slots: int | None = None
+    gradient_averages: int = 1
 
     def __post_init__(self):
         if self.n_starts < 1 or self.n_iterations < 0 or self.chunk_size < 1:
@@ -97,12 +101,16 @@ class StudyConfig:
         if not (isinstance(self.polish_iterations, (int, np.integer)) and self.polish_iterations >= 0):
             raise ValueError(f"polish_iterations must be an int >= 0, got {self.polish_iterations!r}")
         check_pool_slots(self.pool_slots)
+        q = self.gradient_averages
+        if isinstance(q, bool) or not (isinstance(q, (int, np.integer)) and q >= 1):
+            raise ValueError(f"gradient_averages must be an int >= 1, got {q!r}")
 
     def spsa(self) -> SPSA:
         return SPSA(
             gains=GainSchedule(a=self.a, c=self.c, A=self.A, alpha=self.alpha, gamma=self.gamma),
             num_iterations=self.n_iterations, blocking=self.blocking, block_tolerance=self.block_tolerance,
             calibrate=self.calibrate, target_step=self.target_step, averaging=self.averaging,
+            gradient_averages=int(self.gradient_averages),
         )
 
 

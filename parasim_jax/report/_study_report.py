@@ -755,7 +755,9 @@ def _write_report(path: Path, s: dict, figures: dict) -> None:
         f"c = {cfg['c']:g}, A = {cfg['A']:g}, alpha = {cfg['alpha']:g}, gamma = {cfg['gamma']:g}; "
         f"blocking {'on' if cfg['blocking'] else 'off'}; calibration "
         + (f"on (target step {cfg['target_step']:g})" if cfg["calibrate"] else "off")
-        + f"; averaging {cfg['averaging'] or 'none'}",
+        + f"; averaging {cfg['averaging'] or 'none'}"
+        + (f"; {cfg['gradient_averages']} gradient estimates averaged per iteration"
+           if cfg.get("gradient_averages", 1) > 1 else ""),
         f"- {s['n_evaluations_total']} cost evaluations (simulations) in all",
         f"- time: {s['wall_s']:.1f} s wall, of which about {s['compile_s']:.1f} s compiling and "
         f"{s['run_s']:.1f} s running SPSA",
