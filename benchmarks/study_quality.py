@@ -11,16 +11,21 @@ Two references for "the noise floor" are reported side by side:
 * the *realised* floor ``H(theta_true)``: the cost of the true model given this dataset's noise.
 
 On a finite record they differ (here by 15 %: the noise realisation is about two standard
-deviations above its mean), and no estimator can beat the best fit on these data, which we
-measure by Levenberg-Marquardt started at the truth.
+deviations above its mean). Measured against the expected floor, the true parameters themselves
+would miss a 10 % target; a fit gets below them only by absorbing part of the noise. So the
+10 % target is measured against the realised floor. The lowest cost found is reported too
+(Levenberg-Marquardt from the truth, and the polished starts).
 
 A third run repeats the stated budget with the initial yaw rate r0's box narrowed to +-0.05 rad/s,
-and a fourth with a blocking tolerance (``--block-tolerance 0.01``: a step may raise the cost by
-up to 0.01, about 3.6 % of the realised floor, and still be accepted).
+a fourth with a blocking tolerance (``--block-tolerance 0.01``: a step may raise the cost by
+up to 0.01, about 3.6 % of the realised floor, and still be accepted), and a fifth adds Spall's
+gradient averaging to that tolerance (``--gradient-averages 4``: four simultaneous-perturbation
+estimates per iteration, 9 simulations per iteration and start instead of 3).
 
 The stated budget's starts are then refined by Levenberg-Marquardt (``ps.polish_study``,
 ``--polish 200``): this shows whether the starts that lag are in other minima (the polish would
-stay there) or on SPSA's slow directions (it reaches the floor). The Gauss-Newton Hessian of the
+stay there) or on SPSA's slow directions (it reaches the floor). The stated budget and its polish
+are repeated with seed 1 (other initial guesses and PRNG keys). The Gauss-Newton Hessian of the
 cost at the truth, in the normalised units SPSA works in, gives the conditioning behind it.
 
 Usage: ``python benchmarks/study_quality.py [--quick]`` -> ``results/study_quality.{json,md}``.
@@ -50,6 +55,7 @@ DATA = Path(__file__).resolve().parents[1] / "data" / "synthetic_g12.csv"
 BUDGET = dict(n_iterations=1000, calibrate=True, target_step=0.1, A=100.0)
 YAW_RATE_BOUND = 0.05  # rad/s, r0's half-width in the third run (the default is 0.3)
 BLOCK_TOLERANCE = 0.01  # cost units, the fourth run's blocking tolerance (the default is 0)
+GRADIENT_AVERAGES = 4  # the fifth run's simultaneous-perturbation estimates per iteration (the default is 1)
 POLISH_ITERATIONS = 200  # Levenberg-Marquardt iterations at most, from each start's SPSA estimate
 
 
@@ -65,7 +71,8 @@ def summarise(res, floor: float, realised: float, theta_true, alpha_typ: float) 
     q = lambda x: {k: float(v) for k, v in zip(("min", "q25", "median", "q75", "max"), np.quantile(x, [0, .25, .5, .75, 1]))}
     return {
         "config": {k: getattr(res.config, k) for k in ("n_starts", "n_iterations", "a", "c", "A", "alpha", "gamma",
-                                                        "calibrate", "target_step", "blocking", "block_tolerance")},
+                                                        "calibrate", "target_step", "blocking", "block_tolerance",
+                                                        "seed", "gradient_averages")},
         "n_inliers": int(inl.sum()), "n_outliers": int((~inl).sum()),
         "cost_over_expected_floor": q(fc / floor),
         "cost_over_realised_floor": q(fc / realised),
@@ -118,25 +125,39 @@ def main(argv=None) -> int:
     # the same with a blocking tolerance: the iterate may climb out of a shallow local minimum
     tolerant = ps.run_study(data, ps.StudyConfig(n_starts=n_starts, block_tolerance=BLOCK_TOLERANCE, **budget),
                             progress=not args.quick)
+    averaged = ps.run_study(data, ps.StudyConfig(n_starts=n_starts, block_tolerance=BLOCK_TOLERANCE,
+                                                 gradient_averages=GRADIENT_AVERAGES, **budget),
+                            progress=not args.quick)
     polished = ps.polish_study(run, 10 if args.quick else POLISH_ITERATIONS, progress=not args.quick)
+    # the stated budget and its polish from other starts and keys
+    run_s1 = ps.run_study(data, ps.StudyConfig(n_starts=n_starts, seed=1, **budget), progress=not args.quick)
+    polished_s1 = ps.polish_study(run_s1, 10 if args.quick else POLISH_ITERATIONS, progress=not args.quick)
+    lowest = min(best, float(np.min(polished.final_cost)), float(np.min(polished_s1.final_cost)))
     # the conditioning SPSA faces: the Gauss-Newton Hessian 2 J'J at the truth (normalised units)
     J = np.asarray(jax.jit(jax.jacfwd(cost.normalised_residuals))(space.to_normalised(jnp.asarray(theta_true))))
     eig = np.linalg.eigvalsh(2.0 * J.T @ J)
     res = {
         "machine": machine_info(), "data": DATA.name, "quick": args.quick,
         "expected_floor": floor, "realised_floor": realised, "realised_over_expected": realised / floor,
-        "best_fit_over_expected_floor": best / floor, "best_fit_over_realised_floor": best / realised,
-        "best_fit": {"method": "LeastSquaresFit (Levenberg-Marquardt) from the truth", "iterations": int(lm.n_iterations),
-                     "wall_s": lm_s},
+        "lm_from_truth_over_expected_floor": best / floor, "lm_from_truth_over_realised_floor": best / realised,
+        "lm_from_truth": {"method": "LeastSquaresFit (Levenberg-Marquardt) from the truth",
+                          "iterations": int(lm.n_iterations), "wall_s": lm_s},
+        "lowest_cost_found_over_expected_floor": lowest / floor, "lowest_cost_found_over_realised_floor": lowest / realised,
         "alpha_T_typical_deg": float(np.degrees(alpha_typ)), "cd_star": cd_star,
         "paper_settings": summarise(paper, floor, realised, theta_true, alpha_typ),
         "stated_budget": summarise(run, floor, realised, theta_true, alpha_typ),
         "stated_budget_narrow_yaw_rate": dict(summarise(narrow, floor, realised, theta_true, alpha_typ),
                                               r0_half_width_rad_s=YAW_RATE_BOUND),
         "stated_budget_block_tolerance": summarise(tolerant, floor, realised, theta_true, alpha_typ),
+        "stated_budget_gradient_averages": summarise(averaged, floor, realised, theta_true, alpha_typ),
         "stated_budget_polished": dict(
             summarise(polished, floor, realised, theta_true, alpha_typ), polish_max_iterations=polished.config.polish_iterations,
             polish_iterations=[int(v) for v in np.asarray(polished.polish.n_iterations)], polish_s=polished.polish_s),
+        "stated_budget_seed1": summarise(run_s1, floor, realised, theta_true, alpha_typ),
+        "stated_budget_seed1_polished": dict(
+            summarise(polished_s1, floor, realised, theta_true, alpha_typ),
+            polish_max_iterations=polished_s1.config.polish_iterations,
+            polish_iterations=[int(v) for v in np.asarray(polished_s1.polish.n_iterations)], polish_s=polished_s1.polish_s),
         "gauss_newton_hessian_at_truth_eigenvalues": eig.tolist(),
     }
 
@@ -144,6 +165,9 @@ def main(argv=None) -> int:
         e, r = v["cost_over_expected_floor"], v["cost_over_realised_floor"]
         c = v["config"]
         gains = f"a={c['a']:g}" if not c["calibrate"] else f"calibrated, target step {c['target_step']:g}"
+        gains += f", seed {c['seed']}" if c["seed"] else ""
+        gains += f", q={c['gradient_averages']} gradient estimates" if c["gradient_averages"] > 1 else ""
+        gains += f", block tolerance {c['block_tolerance']:g}" if c["block_tolerance"] else ""
         extra = f" + Levenberg-Marquardt polish (<= {v['polish_max_iterations']} iterations)" if "polish_s" in v else ""
         return (f"| {name} | {c['n_starts']} x {c['n_iterations']}, {gains}, A={c['A']:g}{extra} | {v['n_outliers']} | "
                 f"{e['median']:.3f} ({e['q25']:.3f}..{e['q75']:.3f}, max {e['max']:.3f}) | "
@@ -158,10 +182,13 @@ def main(argv=None) -> int:
         f"{res['machine']['date']}{' (QUICK)' if args.quick else ''}.", "",
         f"- Expected noise floor E[H(theta_true)] = {floor:.4f}; realised floor H(theta_true) on these data = "
         f"{realised:.4f} = **{realised / floor:.3f} x** the expected floor.",
-        f"- Best attainable fit (Levenberg-Marquardt from the truth, {int(lm.n_iterations)} iterations): "
-        f"{best:.4f} = **{best / floor:.3f} x** the expected floor = {best / realised:.3f} x the realised floor. "
-        "So on this dataset no estimator gets within 10 % of the *expected* floor; the 10 % target is "
-        "measured against the realised floor.",
+        f"- Levenberg-Marquardt from the truth ({int(lm.n_iterations)} iterations) stops at {best:.4f} = "
+        f"{best / floor:.3f} x the expected floor = {best / realised:.3f} x the realised floor; the lowest cost found "
+        f"(that and every polished start) is {lowest:.4f} = **{lowest / floor:.3f} x** the expected floor = "
+        f"{lowest / realised:.3f} x the realised floor. Fits below the truth's cost absorb part of the noise.",
+        "- Measured against the expected floor the true parameters themselves would be "
+        f"{realised / floor - 1:.1%} above it and miss a 10 % target, so the target is measured against the "
+        "realised floor H(theta_true).",
         f"- Effective C_d evaluated at the flight's typical alpha_T (median along the true trajectory) = {np.degrees(alpha_typ):.2f} deg "
         f"(C_d* = {cd_star:.4f}).", "",
         "| run | budget | outliers | inlier cost / expected floor: median (quartiles, max) | "
@@ -174,11 +201,19 @@ def main(argv=None) -> int:
             res["stated_budget_narrow_yaw_rate"]),
         row(f"stated budget, block tolerance {BLOCK_TOLERANCE:g} (`--block-tolerance {BLOCK_TOLERANCE:g}`)",
             res["stated_budget_block_tolerance"]),
+        row(f"stated budget, block tolerance {BLOCK_TOLERANCE:g} and {GRADIENT_AVERAGES} gradient estimates per "
+            f"iteration (`--block-tolerance {BLOCK_TOLERANCE:g} --gradient-averages {GRADIENT_AVERAGES}`)",
+            res["stated_budget_gradient_averages"]),
         row(f"stated budget, then polished (`--polish {polished.config.polish_iterations}`)", res["stated_budget_polished"]),
+        row("stated budget, seed 1 (`--seed 1`)", res["stated_budget_seed1"]),
+        row(f"the same, then polished (`--seed 1 --polish {polished_s1.config.polish_iterations}`)",
+            res["stated_budget_seed1_polished"]),
         "",
         f"- Wall time of the polish alone: {polished.polish_s:.0f} s (included above); Levenberg-Marquardt iterations "
         f"per start: median {np.median(res['stated_budget_polished']['polish_iterations']):.0f}, "
-        f"max {max(res['stated_budget_polished']['polish_iterations'])}.",
+        f"max {max(res['stated_budget_polished']['polish_iterations'])}; seed 1: {polished_s1.polish_s:.0f} s, "
+        f"median {np.median(res['stated_budget_seed1_polished']['polish_iterations']):.0f}, "
+        f"max {max(res['stated_budget_seed1_polished']['polish_iterations'])}.",
         f"- Gauss-Newton Hessian 2 J'J of the cost at the truth, normalised units: eigenvalues {eig.min():.2g} .. "
         f"{eig.max():.3g} (condition number {eig.max() / eig.min():.2g}); {int(np.sum(eig > 0.1))} of {eig.size} "
         "above 0.1. A first-order method with one gain for every direction must keep its steps stable along "
