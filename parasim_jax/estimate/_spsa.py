@@ -277,9 +277,7 @@ class SPSA(eqx.Module):
             raise ValueError(f"n_average must be >= 1, got {self.n_average}")
         if self.n_calibration < 1:
             raise ValueError(f"n_calibration must be >= 1, got {self.n_calibration}")
-        q = self.gradient_averages
-        if isinstance(q, bool) or not isinstance(q, (int, np.integer)) or q < 1:
-            raise ValueError(f"gradient_averages must be an int >= 1, got {q!r}")
+        check_gradient_averages(self.gradient_averages)
 
     # -- building blocks -------------------------------------------------------------------
 
@@ -582,6 +580,12 @@ class SPSA(eqx.Module):
         )
 
 
+def check_gradient_averages(q) -> None:
+    """Raise ``ValueError`` unless ``q`` (``gradient_averages``) is an int >= 1."""
+    if isinstance(q, bool) or not isinstance(q, (int, np.integer)) or q < 1:
+        raise ValueError(f"gradient_averages must be an int >= 1, got {q!r}")
+
+
 def _perturbed_points(theta, delta, c_k, lower, upper):
     """``P(theta + c_k Delta)`` and ``P(theta - c_k Delta)``, stacked on the second-to-last axis."""
     return jnp.clip(jnp.stack([theta + c_k * delta, theta - c_k * delta], axis=-2), lower, upper)
@@ -761,7 +765,8 @@ def minimize(
 
     Returns:
         :class:`SPSAResult`. ``n_evaluations = 1 + 2 n_calibration (if calibrating)
-        + (2 q + 1 if blocking else 2 q) K (q = ``gradient_averages``) + (1 if not blocking) + (1 if averaging)``.
+        + (2 q + 1 if blocking else 2 q) K + (1 if not blocking) + (1 if averaging)``, with
+        ``q = spsa.gradient_averages``.
 
     Raises:
         ValueError: structural mistakes (shapes, ``chunk_size < 1``).

@@ -17,7 +17,7 @@ from ._pool import check_pool_slots
 from .._interrupt import Interrupted
 from ._gradient import STOP_INTERRUPTED, FitResult, LeastSquaresFit, fit_multistart
 from ._spsa import (SPSA, GainSchedule, SPSAResult, _chunk_batch, _drive, _finalise_batch, _init_batch,
-                    _interrupted_if_short)
+                    _interrupted_if_short, check_gradient_averages)
 
 TABLE1_LABELS = {
     "cd_offset": "C_d offset",
@@ -101,9 +101,7 @@ class StudyConfig:
         if not (isinstance(self.polish_iterations, (int, np.integer)) and self.polish_iterations >= 0):
             raise ValueError(f"polish_iterations must be an int >= 0, got {self.polish_iterations!r}")
         check_pool_slots(self.pool_slots)
-        q = self.gradient_averages
-        if isinstance(q, bool) or not (isinstance(q, (int, np.integer)) and q >= 1):
-            raise ValueError(f"gradient_averages must be an int >= 1, got {q!r}")
+        check_gradient_averages(self.gradient_averages)
 
     def spsa(self) -> SPSA:
         return SPSA(
