@@ -6,8 +6,9 @@ c 0.01), blocking. ``benchmarks/study_quality.py`` measures the same with 40 sta
 
 Two noise floors: the expected one, ``E[H(theta_true)]`` (``ps.noise_floor``), and the realised
 one, ``H(theta_true)`` on this record. This record's noise draw puts the realised floor 15 % above
-the expected one, and the best fit these data allow (Levenberg-Marquardt from the truth) is 1.108 x
-the expected floor; so "within 10 % of the floor" is measured against the realised floor.
+the expected one, so against the expected floor the true parameters themselves would miss the
+target (fits get below them only by absorbing noise); "within 10 % of the floor" is therefore
+measured against the realised floor.
 
 SPSA alone leaves a few starts behind (the strict xfail below); the same starts refined by
 Levenberg-Marquardt (``ps.polish_study``, exact Jacobians) all reach the target.
