@@ -67,19 +67,21 @@ def test_gain_sequences_match_formulas():
     assert np.isnan(res.history.a_k[0]) and np.isnan(res.history.c_k[0])
 
 
+def _random_quadratic(seed, p):
+    """``h(t) = t'Qt / 2 + b't`` with a random positive definite ``Q``, a random point and the
+    exact gradient there: ``(h, theta, grad)``."""
+    rng = np.random.default_rng(seed)
+    m = rng.normal(size=(p, p))
+    Q = jnp.asarray(m @ m.T + p * np.eye(p))
+    b = jnp.asarray(rng.normal(size=p))
+    theta = jnp.asarray(rng.normal(size=p))
+    return (lambda t: 0.5 * t @ Q @ t + b @ t), theta, np.asarray(Q @ theta + b)
+
+
 def test_gradient_estimate_unbiased_on_quadratic():
     # For a quadratic the two-sided SP estimate is g_i = (g . Delta) / Delta_i exactly, so
     # E[g_hat] = g and Var(g_hat_i) = sum_{j != i} g_j^2 (Bernoulli +-1).
-    rng = np.random.default_rng(1)
-    m = rng.normal(size=(5, 5))
-    Q = jnp.asarray(m @ m.T + 5 * np.eye(5))
-    b = jnp.asarray(rng.normal(size=5))
-    theta = jnp.asarray(rng.normal(size=5))
-
-    def h(t):
-        return 0.5 * t @ Q @ t + b @ t
-
-    true = np.asarray(Q @ theta + b)
+    h, theta, true = _random_quadratic(1, 5)
     n = 20000
     spsa = SPSA()
     inf = jnp.full(5, jnp.inf)
@@ -117,20 +119,14 @@ def test_gradient_averaging_divides_the_estimate_variance_by_q():
     # On a quadratic every estimate is g_i + sum_{j != i} g_j Delta_j / Delta_i exactly, so the
     # mean of q independent ones is unbiased with variance sum_{j != i} g_j^2 / q. Recovered from
     # one step, g_hat = (theta_0 - theta_1) / a_1, over many keys.
-    rng = np.random.default_rng(5)
-    m = rng.normal(size=(6, 6))
-    Q = jnp.asarray(m @ m.T + 6 * np.eye(6))
-    b = jnp.asarray(rng.normal(size=6))
-    theta0 = jnp.asarray(rng.normal(size=6))
-    true = np.asarray(Q @ theta0 + b)
+    h, theta0, true = _random_quadratic(5, 6)
     var1 = np.sum(true**2) - true**2
     gains = GainSchedule(a=0.01, c=0.05, A=0.0)
     a1 = float(gains.step_size(1))
     n = 8000
     for q in (1, 4):
         spsa = SPSA(gains=gains, blocking=False, gradient_averages=q)
-        step = jax.jit(jax.vmap(lambda k: spsa.step(lambda t: 0.5 * t @ Q @ t + b @ t, spsa.init(
-            lambda t: 0.5 * t @ Q @ t + b @ t, theta0, k))[0].theta))
+        step = jax.jit(jax.vmap(lambda k: spsa.step(h, spsa.init(h, theta0, k))[0].theta))
         g = (np.asarray(theta0) - np.asarray(step(jr.split(jr.key(40 + q), n)))) / a1
         np.testing.assert_array_less(np.abs(g.mean(axis=0) - true), 4.5 * np.sqrt(var1 / q / n))
         # sample variance of n draws: relative standard error about sqrt(2 / n) = 1.6 % (kurtosis aside)
