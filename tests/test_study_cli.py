@@ -31,7 +31,8 @@ TRUTH = REPO / "data" / "synthetic_g12.truth.json"
 OPTIONS = ("--data", "--truth", "--output", "--starts", "--iterations", "--seed", "--a", "--c", "--A", "--alpha",
            "--gamma", "--no-blocking", "--calibrate", "--target-step", "--averaging", "--channels", "--chunk-size",
            "--yaw-rate-bound", "--block-tolerance", "--polish", "--pool-slots", "--gradient-averages", "--quiet")
-TINY = ("--starts", "4", "--iterations", "6", "--chunk-size", "3", "--calibrate", "--yaw-rate-bound", "0.05", "--quiet")
+TINY = ("--starts", "4", "--iterations", "6", "--chunk-size", "3", "--calibrate", "--yaw-rate-bound", "0.05",
+        "--gradient-averages", "2", "--quiet")
 
 
 def _cmd(*args):
@@ -229,7 +230,7 @@ def test_cli_run_folder(cli_run):
     cfg = s["config"]
     assert set(cfg) == set(StudyConfig.__dataclass_fields__)
     assert (cfg["n_starts"], cfg["n_iterations"], cfg["chunk_size"], cfg["calibrate"]) == (4, 6, 3, True)
-    assert cfg["block_tolerance"] == 0.0
+    assert cfg["block_tolerance"] == 0.0 and cfg["gradient_averages"] == 2
     assert [p["name"] for p in s["parameter_space"]][:7] == list(PAPER_TABLE1)
     assert all({"name", "unit", "nominal", "lower", "upper"} <= set(p) for p in s["parameter_space"])
     assert len(s["starts"]) == 4
@@ -247,6 +248,8 @@ def test_cli_run_folder(cli_run):
     assert s["truth"]["effective_cd"]["error_percent"] is not None
     assert s["truth"]["file"] == str(TRUTH.resolve())  # found next to the data
     assert s["n_evaluations_total"] == sum(st["n_evaluations"] for st in s["starts"])
+    # H(theta_0), 10 calibration pairs, then 2 x 2 perturbed points + the candidate per iteration
+    assert all(st["n_evaluations"] == 1 + 2 * 10 + (2 * 2 + 1) * 6 for st in s["starts"])
     assert s["wall_s"] > 0 and s["compile_s"] >= 0 and s["run_s"] >= 0
     with open(out / "table1.csv", newline="") as f:
         rows = list(csv.reader(f))
@@ -265,7 +268,7 @@ def test_cli_figures_and_report(cli_run):
         assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
         assert f"(figures/{stem}.png)" in report
     for text in ("Table 1", "| C_d offset |", "noise floor", "Effective drag coefficient", "Identifiability",
-                 "Outliers"):
+                 "Outliers", "2 gradient estimates averaged per iteration"):
         assert text.lower() in report.lower(), text
 
 
