@@ -420,8 +420,9 @@ class SPSA(eqx.Module):
         a_k = jax.vmap(lambda g, k: g.step_size(k))(states.gains, kf)
         c_k = jax.vmap(lambda g, k: g.perturbation_size(k))(states.gains, kf)
         delta = jax.vmap(self._iteration_perturbations)(sub, states.theta)  # (n, q, p)
-        points = jax.vmap(lambda t, d, c, lo, hi: jax.vmap(lambda di: _perturbed_points(t, di, c, lo, hi))(d))(
-            states.theta, delta, c_k, states.lower, states.upper)  # (n, q, 2, p)
+        # (n, q, 2, p): every start's theta, c_k and box broadcast over its q perturbations
+        points = _perturbed_points(states.theta[:, None], delta, c_k[:, None, None], states.lower[:, None, None],
+                                   states.upper[:, None, None])
         n, q, _, p = points.shape
         y = _evaluate(cost, points.reshape(n, 2 * q, p)).reshape(n, q, 2)
         candidate, finite = jax.vmap(self._candidate)(states, a_k, c_k, delta, y)
