@@ -16,6 +16,7 @@ import jax.numpy as jnp
 import jax.random as jr
 
 from parasim_jax.estimate import SPSA, GainSchedule, minimize, multistart
+from parasim_jax.estimate._spsa import _coordinate_curvature, _water_filled_scale
 
 from ._interrupt import interrupt_on_calls
 
@@ -238,6 +239,8 @@ def _counting(cost):
         (dict(blocking=True, averaging="tail", n_average=5), 1 + 3 * 20 + 1),  # + H(theta_average)
         (dict(blocking=True, gradient_averages=3), 1 + 7 * 20),  # 2 q perturbed points + the candidate
         (dict(blocking=False, gradient_averages=2), 1 + 4 * 20 + 1),
+        # + 2 p curvature points before iterations 1, 9 and 17 (and only then: the branch is a cond)
+        (dict(blocking=True, rescale_every=8), 1 + 3 * 20 + 3 * 2 * P),
     ],
 )
 def test_evaluation_count(kwargs, expected):
@@ -332,6 +335,15 @@ def test_structural_errors():
     for bad in (0, -1, 1.5, True):
         with pytest.raises(ValueError, match="gradient_averages"):
             SPSA(gradient_averages=bad)
+    for bad in (0, -2, 2.5, True):
+        with pytest.raises(ValueError, match="rescale_every"):
+            SPSA(rescale_every=bad)
+    for name in ("rescale_rho", "rescale_max", "rescale_step"):
+        for bad in (0.0, -1.0, np.inf, np.nan, True):
+            with pytest.raises(ValueError, match=name):
+                SPSA(rescale_every=5, **{name: bad})
+    with pytest.raises(ValueError, match="needs blocking"):
+        SPSA(rescale_every=5, blocking=False)
     with pytest.raises(ValueError):
         SPSA().init(skewed_quartic, jnp.ones((2, P)), jr.key(0))
     with pytest.raises(ValueError):
@@ -340,10 +352,10 @@ def test_structural_errors():
         minimize(skewed_quartic, jnp.ones(P), jr.key(0), chunk_size=0, progress=False)
 
 
-@pytest.mark.parametrize("q", [1, 2])
-def test_alone_equals_batch(q):
+@pytest.mark.parametrize("kwargs", [dict(gradient_averages=1), dict(gradient_averages=2), dict(rescale_every=7)])
+def test_alone_equals_batch(kwargs):
     spsa = SPSA(gains=GainSchedule(a=0.5, c=0.1, A=2.0), num_iterations=60, calibrate=True,
-                averaging="tail", n_average=8, target_step=0.1, gradient_averages=q)
+                averaging="tail", n_average=8, target_step=0.1, **kwargs)
     rng = np.random.default_rng(12)
     theta0s = jnp.asarray(rng.uniform(-0.5, 1.5, size=(5, P)))
     keys = jr.split(jr.key(12), 5)
@@ -475,3 +487,91 @@ def test_evaluate_batch_is_used_with_the_blocking_threshold(batched):
     for a, b in zip(jax.tree.leaves(eqx.filter(withb, eqx.is_inexact_array)),
                     jax.tree.leaves(eqx.filter(plain, eqx.is_inexact_array))):
         np.testing.assert_allclose(a, b, rtol=0, atol=1e-12, equal_nan=True)
+
+
+# ---- diagonal curvature scaling (rescale_every) ----------------------------------------------
+
+def test_water_filled_scale_shrinks_only_the_stiffest_coordinates_to_one_level():
+    rng = np.random.default_rng(3)
+    for _ in range(50):
+        d = rng.lognormal(0.0, 3.0, size=12)
+        budget = float(rng.uniform(0.05, 1.2) * d.sum())
+        s = np.asarray(_water_filled_scale(jnp.asarray(d), budget))
+        if d.sum() <= budget:
+            np.testing.assert_array_equal(s, 1.0)
+            continue
+        np.testing.assert_allclose(np.sum(s**2 * d), budget, rtol=1e-12)
+        shrunk = s < 1
+        level = s[shrunk] ** 2 * d[shrunk]
+        np.testing.assert_allclose(level, level[0], rtol=1e-12)  # one level tau ...
+        assert np.all(d[~shrunk] <= level[0] * (1 + 1e-12))  # ... above every untouched curvature
+        assert d[shrunk].min() >= d[~shrunk].max(initial=0.0)
+    np.testing.assert_array_equal(_water_filled_scale(jnp.zeros(4), 1.0), 1.0)
+
+
+def _capped_levels_by_bisection(d, budget, s_max):
+    """``s_i**2 d_i = min(tau, s_max**2 d_i)`` with their sum = budget, tau by bisection (numpy)."""
+    u = s_max**2 * d
+    if u.sum() <= budget:
+        return np.full_like(d, s_max)
+    lo, hi = 0.0, u.max()
+    for _ in range(200):
+        tau = 0.5 * (lo + hi)
+        lo, hi = (tau, hi) if np.minimum(tau, u).sum() < budget else (lo, tau)
+    return np.sqrt(np.minimum(0.5 * (lo + hi), u) / d)
+
+
+def test_capped_water_filling_equalises_the_scaled_curvatures_up_to_the_cap():
+    rng = np.random.default_rng(4)
+    for _ in range(50):
+        d = rng.lognormal(0.0, 3.0, size=12)
+        s_max = float(rng.uniform(1.0, 20.0))
+        budget = float(rng.uniform(0.02, 1.5) * s_max**2 * d.sum())
+        s = np.asarray(_water_filled_scale(jnp.asarray(d), budget, s_max))
+        np.testing.assert_allclose(s, _capped_levels_by_bisection(d, budget, s_max), rtol=1e-9)
+        assert np.all(s <= s_max * (1 + 1e-12))
+    d = np.array([4.0, 0.0, 1.0])  # a coordinate without a measured curvature keeps scale 1
+    np.testing.assert_allclose(_water_filled_scale(jnp.asarray(d), 1e6, 3.0), [3.0, 1.0, 3.0])
+
+
+def test_coordinate_curvature_is_the_hessian_diagonal_of_a_quadratic_and_zero_at_a_bound():
+    m = np.random.default_rng(5).normal(size=(6, 6))
+    a = jnp.asarray(m @ m.T)  # the Hessian
+
+    def cost(t):
+        return 0.5 * t @ a @ t + 0.3 * t[0]
+
+    theta = jnp.array([0.2, 0.5, 0.5, 0.5, 0.5, 1.0])  # the last coordinate on the upper bound
+    h = 0.01 * jnp.eye(6)
+    points = jnp.clip(jnp.concatenate([theta + h, theta - h]), 0.0, 1.0)
+    d = np.asarray(_coordinate_curvature(theta, points, jax.vmap(cost)(points), cost(theta)))
+    np.testing.assert_allclose(d[:5], np.diag(np.asarray(a))[:5], rtol=1e-9)
+    assert d[5] == 0.0
+
+
+def _stiff_quadratic(theta):
+    """Separable quadratic in [0, 1]^6 with one coordinate 10^4 times stiffer than the rest."""
+    w = jnp.array([1e4, 1.0, 2.0, 0.5, 1.0, 3.0])
+    return 0.5 * jnp.sum(w * (theta - 0.3) ** 2)
+
+
+def test_rescaling_frees_a_start_that_one_stiff_coordinate_blocks():
+    """With a gain suited to the soft coordinates every plain SPSA step overshoots along the
+    stiff one and is blocked; the curvature scaling shrinks that coordinate to the budget
+    rho / a_k and the start converges."""
+    gains = GainSchedule(a=0.5, c=0.01, A=10.0)
+    theta0 = jnp.full(6, 0.9)
+    plain = minimize(_stiff_quadratic, theta0, jr.key(1), 0.0, 1.0,
+                     spsa=SPSA(gains=gains, num_iterations=200), chunk_size=100, progress=False)
+    scaled = minimize(_stiff_quadratic, theta0, jr.key(1), 0.0, 1.0,
+                      spsa=SPSA(gains=gains, num_iterations=200, rescale_every=50), chunk_size=100, progress=False)
+    assert int(plain.n_blocked) >= 190
+    assert int(scaled.n_blocked) <= 20 and float(scaled.cost) < 1e-3 * float(plain.cost)
+    # the last refresh (before iteration 151): the stiff coordinate shrinks, the soft ones grow
+    # (default cap 10), all to the levels that put sum s^2 D at rho / a_k
+    s = np.asarray(scaled.state.scale)
+    w = np.array([1e4, 1.0, 2.0, 0.5, 1.0, 3.0])
+    budget = 1.0 / float(gains.step_size(151.0))
+    assert s[0] < 1 and np.all(s[1:] > 1)
+    np.testing.assert_allclose(np.sum(s**2 * w), budget, rtol=1e-6)
+    np.testing.assert_allclose(s, _capped_levels_by_bisection(w, budget, 10.0), rtol=1e-6)

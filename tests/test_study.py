@@ -74,3 +74,11 @@ def test_polish_checks_its_arguments():
             ps.StudyConfig(gradient_averages=bad)
     assert ps.StudyConfig().spsa().gradient_averages == 1  # the paper's algorithm
     assert ps.StudyConfig(gradient_averages=3).spsa().gradient_averages == 3
+    for bad in (dict(rescale_every=0), dict(rescale_every=2.5), dict(rescale_every=5, rescale_rho=0.0)):
+        with pytest.raises(ValueError, match="rescale"):
+            ps.StudyConfig(**bad)
+    with pytest.raises(ValueError, match="needs blocking"):
+        ps.StudyConfig(rescale_every=5, blocking=False)
+    assert ps.StudyConfig().spsa().rescale_every is None  # the paper's algorithm
+    spsa = ps.StudyConfig(rescale_every=25, rescale_rho=0.5).spsa()
+    assert (spsa.rescale_every, spsa.rescale_rho) == (25, 0.5)

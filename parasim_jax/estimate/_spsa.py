@@ -24,6 +24,12 @@ Approximation"; Spall 1998), iteration ``k = 1, 2, ...``:
    ``H(theta_{k+1})`` and reject the step (keep ``theta_k``) if
    ``H(theta_{k+1}) > H(theta_k) + block_tolerance`` or if it is not finite.
 
+Optional diagonal curvature scaling (``rescale_every``; this library's, not the paper's):
+every ``N`` iterations each start measures its cost's second differences along the coordinates
+and perturbs and steps in coordinates scaled by ``s`` (steps 3-5 with ``c_k s Delta_k`` and
+``a_k s g_k``), shrinking only the coordinates so stiff that ``a_k`` times the curvature along a
+perturbation would exceed ``rescale_rho`` (see :class:`SPSA`).
+
 Evaluating a batch: a cost with a method ``evaluate_batch(points (m, p), threshold)`` is
 evaluated through it instead of ``jax.vmap(cost)`` (a :class:`~parasim_jax.estimate.PEMCost`'s
 ``normalised`` has one: a work pool of solver lanes). For the blocking evaluation
@@ -45,6 +51,7 @@ References:
 from __future__ import annotations
 
 import abc
+import math
 import time
 from collections.abc import Callable
 from typing import Literal
@@ -143,6 +150,8 @@ class SPSAState(eqx.Module):
             not finite.
         average_sum: sum of the iterates inside the averaging window (zeros if unused).
         average_count: number of iterates in ``average_sum``.
+        scale: per-coordinate scale ``s`` of the perturbations and steps (ones unless
+            ``rescale_every`` is set).
         gains: the gain schedule in use (with the calibrated ``a`` if calibration was on).
         lower, upper: the box [normalised units]; ``-inf``/``inf`` where unbounded.
     """
@@ -156,6 +165,7 @@ class SPSAState(eqx.Module):
     n_nonfinite: Int[Array, ""]
     average_sum: Float[Array, " p"]
     average_count: Int[Array, ""]
+    scale: Float[Array, " p"]
     gains: GainSchedule
     lower: Float[Array, " p"]
     upper: Float[Array, " p"]
@@ -254,6 +264,27 @@ class SPSA(eqx.Module):
             Averaging lowers the estimate's error from the other components' cross-talk
             (``g_j Delta_j / Delta_i``) by ``sqrt(q)``. 1 (default) is the paper's algorithm;
             the calibration is unchanged by it.
+        rescale_every: ``None`` (default, the paper's algorithm) or ``N``: diagonal
+            curvature scaling, a heuristic of this library (static). Before iterations
+            1, N + 1, 2N + 1, ... every start measures its cost's curvature along each coordinate,
+            ``D_i = H''`` by central second differences with step ``rescale_step`` (``2 p``
+            evaluations, counted; 0 where the box cuts a difference short), and sets the scales
+            ``s_i`` of its perturbations and steps (``theta +- c_k s Delta``,
+            ``theta - a_k s g_k``, ``g_k`` the SP gradient in the scaled coordinates) so that
+            ``a_k sum_i s_i**2 D_i = rescale_rho``, making the scaled curvatures
+            ``s_i**2 D_i = min(tau, s_max**2 D_i)`` as equal as the cap ``s_max = rescale_max``
+            allows (a capped Jacobi preconditioner): stiff coordinates shrink, soft ones grow
+            up to ``s_max``, and all are ``s_max`` when even that fits under the bound
+            (``s_i = 1`` where ``D_i = 0``). ``sum_i s_i**2 D_i`` is the expected curvature along
+            a random ``Delta``, and an SP step is stable along ``Delta`` only while ``a_k`` times
+            it stays below 2. So one coordinate far stiffer than the others (such as a large
+            initial spin) no longer blocks every step of its start, and the soft coordinates
+            take steps the stiff ones would otherwise forbid. ``rescale_max = 1`` only
+            shrinks. Needs blocking (it uses ``H(theta_k)``). Every start of a batch must be at
+            the same iteration ``k`` (as from :meth:`init_batch`).
+        rescale_rho: the bound ``rho`` above (``> 0``).
+        rescale_max: the cap ``s_max`` (``>= 1``).
+        rescale_step: the second differences' step [normalised units] (``> 0``).
     """
 
     gains: GainSchedule = GainSchedule()
@@ -267,6 +298,10 @@ class SPSA(eqx.Module):
     n_calibration: int = eqx.field(default=10, static=True)
     target_step: Float[Array, ""] = eqx.field(default=0.05, converter=_as_float)
     gradient_averages: int = eqx.field(default=1, static=True)
+    rescale_every: int | None = eqx.field(default=None, static=True)
+    rescale_rho: float = eqx.field(default=1.0, static=True)
+    rescale_max: float = eqx.field(default=10.0, static=True)
+    rescale_step: float = eqx.field(default=0.01, static=True)
 
     def __check_init__(self):
         if self.averaging not in (None, "tail"):
@@ -278,6 +313,9 @@ class SPSA(eqx.Module):
         if self.n_calibration < 1:
             raise ValueError(f"n_calibration must be >= 1, got {self.n_calibration}")
         check_gradient_averages(self.gradient_averages)
+        check_rescale(self.rescale_every, self.rescale_rho, self.rescale_max, self.rescale_step)
+        if self.rescale_every is not None and not self.blocking:
+            raise ValueError("rescale_every needs blocking (the curvatures use H(theta_k))")
 
     # -- building blocks -------------------------------------------------------------------
 
@@ -379,6 +417,7 @@ class SPSA(eqx.Module):
             n_nonfinite=zero,
             average_sum=jnp.zeros_like(theta0s),
             average_count=zero,
+            scale=jnp.ones_like(theta0s),
             gains=gains,
             lower=jnp.broadcast_to(lower, theta0s.shape),
             upper=jnp.broadcast_to(upper, theta0s.shape),
@@ -415,13 +454,18 @@ class SPSA(eqx.Module):
         over the ``n`` candidates, so the cost's solver is batched once, not once per level
         of nesting (which would double its tracing time).
         """
+        if self.rescale_every is not None:
+            # one predicate for the batch: its starts are all at the same iteration
+            states = jax.lax.cond((states.k[0] - 1) % self.rescale_every == 0, lambda s: self.rescale_batch(cost, s),
+                                  lambda s: s, states)
         key, sub = jax.vmap(jr.split, out_axes=1)(states.key)
         kf = states.k.astype(states.theta.dtype)
         a_k = jax.vmap(lambda g, k: g.step_size(k))(states.gains, kf)
         c_k = jax.vmap(lambda g, k: g.perturbation_size(k))(states.gains, kf)
         delta = jax.vmap(self._iteration_perturbations)(sub, states.theta)  # (n, q, p)
+        scaled = delta if self.rescale_every is None else delta * states.scale[:, None]
         # (n, q, 2, p): every start's theta, c_k and box broadcast over its q perturbations
-        points = _perturbed_points(states.theta[:, None], delta, c_k[:, None, None], states.lower[:, None, None],
+        points = _perturbed_points(states.theta[:, None], scaled, c_k[:, None, None], states.lower[:, None, None],
                                    states.upper[:, None, None])
         n, q, _, p = points.shape
         y = _evaluate(cost, points.reshape(n, 2 * q, p)).reshape(n, q, 2)
@@ -431,6 +475,26 @@ class SPSA(eqx.Module):
         y_new = (_evaluate(cost, candidate[:, None], states.cost + self.block_tolerance)[:, 0]
                  if self.blocking else None)
         return jax.vmap(self._advance)(states, key, a_k, c_k, y, candidate, finite, y_new)
+
+    def rescale_batch(self, cost: Cost, states: SPSAState) -> SPSAState:
+        """Measure every start's coordinate curvatures and set its scales (``rescale_every``).
+
+        The ``2 p n`` points ``theta_k +- rescale_step e_i`` (projected into the box) are one
+        batch of evaluations, added to ``n_evaluations``. See :class:`SPSA` for the rule.
+        """
+        theta = states.theta
+        n, p = theta.shape
+        h = self.rescale_step * jnp.eye(p, dtype=theta.dtype)
+        points = jnp.clip(jnp.concatenate([theta[:, None] + h, theta[:, None] - h], axis=1),
+                          states.lower[:, None], states.upper[:, None])  # (n, 2p, p)
+        y = _evaluate(cost, points)
+        curvature = jax.vmap(_coordinate_curvature)(theta, points, y, states.cost)
+        kf = states.k.astype(theta.dtype)
+        a_k = jax.vmap(lambda g, k: g.step_size(k))(states.gains, kf)
+        scale = jax.vmap(_water_filled_scale, in_axes=(0, 0, None))(curvature, self.rescale_rho / a_k,
+                                                                    self.rescale_max)
+        return eqx.tree_at(lambda s: (s.scale, s.n_evaluations), states,
+                           (scale, states.n_evaluations + 2 * p))
 
     def _iteration_perturbations(self, key, theta):
         """The iteration's ``Delta``s, ``(q, p)``: with ``q = 1`` drawn from ``key`` itself (the
@@ -444,6 +508,8 @@ class SPSA(eqx.Module):
         """``P(theta_k - a_k g_k)`` and whether it is finite (else the step is zero); ``g_k`` is
         the mean of the gradient estimates of ``delta`` ``(q, p)`` and ``y`` ``(q, 2)``."""
         g = jnp.mean(jax.vmap(_gradient, in_axes=(0, None, 0))(y, c_k, delta), axis=0)
+        if self.rescale_every is not None:
+            g = state.scale * g  # the step -a_k s g_k of the scaled coordinates, in theta
         candidate = jnp.clip(state.theta - a_k * g, state.lower, state.upper)
         # A non-finite difference (or an overflowing step with infinite bounds) gives a zero step.
         finite = jnp.all(jnp.isfinite(y)) & jnp.all(jnp.isfinite(g)) & jnp.all(jnp.isfinite(candidate))
@@ -480,6 +546,7 @@ class SPSA(eqx.Module):
             n_nonfinite=state.n_nonfinite + (~finite).astype(state.n_nonfinite.dtype),
             average_sum=average_sum,
             average_count=average_count,
+            scale=state.scale,
             gains=state.gains,
             lower=state.lower,
             upper=state.upper,
@@ -579,6 +646,55 @@ class SPSA(eqx.Module):
             gains=state.gains,
             state=state,
         )
+
+
+def check_rescale(every, rho, s_max=10.0, step=1.0) -> None:
+    """Raise ``ValueError`` unless ``every`` is ``None`` or an int >= 1, ``rho`` and ``step`` are
+    finite numbers > 0 and ``s_max`` one >= 1 (the ``rescale_*`` settings of :class:`SPSA`)."""
+    if every is not None and (isinstance(every, bool) or not isinstance(every, (int, np.integer)) or every < 1):
+        raise ValueError(f"rescale_every must be None or an int >= 1, got {every!r}")
+    for name, v, low in (("rescale_rho", rho, 0.0), ("rescale_max", s_max, 1.0), ("rescale_step", step, 0.0)):
+        if isinstance(v, bool) or not isinstance(v, (int, float, np.integer, np.floating)) or not (
+                math.isfinite(v) and (v >= low if low else v > 0)):
+            raise ValueError(f"{name} must be a finite number {'>= 1' if low else '> 0'}, got {v!r}")
+
+
+def _coordinate_curvature(theta, points, y, y0):
+    """Central second differences ``(p,)`` of the cost along each coordinate, from the values
+    ``y`` (``(2p,)``) at ``points`` (``theta + h e_i`` then ``theta - h e_i``, projected) and
+    ``y0 = H(theta)``; the projected spacings are used, and a coordinate whose difference the
+    box cut to nothing on one side, or whose curvature is negative or not finite, gets 0."""
+    p = theta.shape[0]
+    h_plus = jnp.diagonal(points[:p]) - theta
+    h_minus = theta - jnp.diagonal(points[p:])
+    ok = (h_plus > 0) & (h_minus > 0)
+    hp, hm = jnp.where(ok, h_plus, 1.0), jnp.where(ok, h_minus, 1.0)
+    d = 2.0 * ((y[:p] - y0) / hp + (y[p:] - y0) / hm) / (hp + hm)
+    return jnp.where(ok & jnp.isfinite(d) & (d > 0), d, 0.0)
+
+
+def _water_filled_scale(curvature, budget, s_max=1.0):
+    """Scales ``s`` with ``s_i**2 D_i = min(tau, s_max**2 D_i)`` and ``sum_i s_i**2 D_i = budget``;
+    all ``s_max`` if that sum stays below the budget, and 1 where ``D_i = 0``. With
+    ``s_max = 1`` only the largest ``D_i`` shrink, each to the same ``tau``."""
+    u = s_max**2 * curvature  # the largest scaled curvatures allowed
+    s = s_max * _water_filled_shrink(u, budget)
+    return jnp.where(curvature > 0, s, 1.0)
+
+
+def _water_filled_shrink(curvature, budget):
+    """Scales ``s <= 1`` with ``sum_i s_i**2 D_i = budget``, shrinking only the largest ``D_i`` and
+    each of those to the same ``s_i**2 D_i = tau``; all ones if ``sum(D) <= budget``."""
+    p = curvature.shape[0]
+    d = jnp.sort(curvature)
+    below = jnp.concatenate([jnp.zeros(1, d.dtype), jnp.cumsum(d)[:-1]])  # sum of the j smallest
+    # tau between the j-th and (j+1)-th smallest: sum = below_j + (p - j) tau
+    tau_j = (budget - below) / (p - jnp.arange(p))
+    lower_j = jnp.concatenate([jnp.zeros(1, d.dtype), d[:-1]])
+    tau = jnp.min(jnp.where((tau_j >= lower_j) & (tau_j <= d), tau_j, jnp.inf))
+    fits = ~(jnp.sum(curvature) > budget) | ~jnp.isfinite(budget)
+    shrink = ~fits & (curvature > tau)
+    return jnp.where(shrink, jnp.sqrt(tau / jnp.where(shrink, curvature, 1.0)), 1.0)
 
 
 def check_gradient_averages(q) -> None:

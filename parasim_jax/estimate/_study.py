@@ -17,7 +17,8 @@ from ._pool import check_pool_slots
 from .._interrupt import Interrupted
 from ._gradient import STOP_INTERRUPTED, FitResult, LeastSquaresFit, fit_multistart
 from ._spsa import (SPSA, GainSchedule, SPSAResult, _chunk_batch, _drive, _finalise_batch, _init_batch,
-                    _interrupted_if_short, check_gradient_averages)
+                    _interrupted_if_short, check_gradient_averages,
+                    check_rescale)
 
 TABLE1_LABELS = {
     "cd_offset": "C_d offset",
@@ -59,6 +60,12 @@ class StudyConfig:
         gradient_averages: simultaneous-perturbation gradient estimates averaged per iteration
             (Spall 1998; 1, the paper's, by default). Each costs two more simulations per
             iteration and start.
+        rescale_every: ``None`` (default, the paper's algorithm) or ``N``: every ``N``
+            iterations each start measures its coordinate curvatures (``2 p`` simulations) and
+            shrinks the steps of the stiffest coordinates (:class:`SPSA`'s diagonal curvature
+            scaling, a heuristic of this library). Needs blocking.
+        rescale_rho: its bound on ``a_k`` times the expected curvature along a perturbation.
+        rescale_max: the largest scale of a soft coordinate (>= 1; 1 only shrinks stiff ones).
         channels: measured channels in the cost.
         chunk_size: iterations per compiled chunk (the progress bar's granularity).
         outlier_factor: see :func:`find_outliers`.
@@ -90,6 +97,9 @@ class StudyConfig:
     polish_iterations: int = 0
     pool_slots: int | None = None
     gradient_averages: int = 1
+    rescale_every: int | None = None
+    rescale_rho: float = 1.0
+    rescale_max: float = 10.0
 
     def __post_init__(self):
         if self.n_starts < 1 or self.n_iterations < 0 or self.chunk_size < 1:
@@ -102,6 +112,9 @@ class StudyConfig:
             raise ValueError(f"polish_iterations must be an int >= 0, got {self.polish_iterations!r}")
         check_pool_slots(self.pool_slots)
         check_gradient_averages(self.gradient_averages)
+        check_rescale(self.rescale_every, self.rescale_rho, self.rescale_max)
+        if self.rescale_every is not None and not self.blocking:
+            raise ValueError("rescale_every needs blocking (the curvatures use H(theta_k))")
 
     def spsa(self) -> SPSA:
         return SPSA(
@@ -109,6 +122,8 @@ class StudyConfig:
             num_iterations=self.n_iterations, blocking=self.blocking, block_tolerance=self.block_tolerance,
             calibrate=self.calibrate, target_step=self.target_step, averaging=self.averaging,
             gradient_averages=int(self.gradient_averages),
+            rescale_every=None if self.rescale_every is None else int(self.rescale_every),
+            rescale_rho=float(self.rescale_rho), rescale_max=float(self.rescale_max),
         )
 
 
