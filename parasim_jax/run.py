@@ -198,6 +198,19 @@ def build_parser() -> argparse.ArgumentParser:
                    help="average Q simultaneous-perturbation gradient estimates per iteration, each with "
                    "its own perturbation (Spall 1998): 2 Q simulations per iteration and start instead of 2 "
                    "(default 1, the paper's)")
+    g.add_argument("--rescale-every", type=_number(int, minimum=1), default=None, metavar="N",
+                   help="diagonal curvature scaling (this library's heuristic, not the paper's): every N "
+                   "iterations each start measures the cost's curvature along each parameter (2 x 19 "
+                   "simulations) and scales its perturbations and steps per parameter, the stiff ones down "
+                   "and the soft ones up (at most --rescale-max), so that a_k times the curvature along a "
+                   "perturbation is --rescale-rho; frees starts whose every step one stiff parameter (such "
+                   "as a large initial spin) would block, and speeds the soft directions. Needs blocking "
+                   "(default: off; 50 is a good value)")
+    g.add_argument("--rescale-rho", type=_number(float, minimum=0, strict=True), default=None, metavar="RHO",
+                   help="with --rescale-every: the bound rho (default 1)")
+    g.add_argument("--rescale-max", type=_number(float, minimum=1), default=None, metavar="S",
+                   help="with --rescale-every: the largest scale of a soft parameter (default 10; 1 only "
+                   "shrinks the stiff ones)")
     return p
 
 
@@ -220,6 +233,12 @@ def main(argv: list[str] | None = None) -> int:
         parser.error("--target-step only acts with --calibrate (add --calibrate or drop --target-step)")
     if args.block_tolerance > 0 and args.no_blocking:
         parser.error("--block-tolerance only acts with blocking (drop --no-blocking or --block-tolerance)")
+    if args.rescale_every is not None and args.no_blocking:
+        parser.error("--rescale-every needs blocking (drop --no-blocking or --rescale-every)")
+    for opt in ("rescale_rho", "rescale_max"):
+        if getattr(args, opt) is not None and args.rescale_every is None:
+            flag = "--" + opt.replace("_", "-")
+            parser.error(f"{flag} only acts with --rescale-every (add --rescale-every N or drop {flag})")
     data_path = Path(args.data)
     from ._interrupt import Interrupted
     from .estimate._study import StudyConfig, run_study
@@ -231,6 +250,7 @@ def main(argv: list[str] | None = None) -> int:
         parser.error(f"--channels: the data {data_path} has no channel(s) {', '.join(missing)} "
                      f"(it has {', '.join(data.channels)})")
     kw = {} if args.target_step is None else {"target_step": args.target_step}
+    kw.update({k: getattr(args, k) for k in ("rescale_rho", "rescale_max") if getattr(args, k) is not None})
     try:
         config = StudyConfig(
             n_starts=args.starts, n_iterations=args.iterations, seed=args.seed, a=args.a, c=args.c, A=args.A,
@@ -238,7 +258,7 @@ def main(argv: list[str] | None = None) -> int:
             block_tolerance=args.block_tolerance, calibrate=args.calibrate,
             averaging=None if args.averaging == "none" else args.averaging, channels=tuple(args.channels),
             chunk_size=args.chunk_size, polish_iterations=args.polish, pool_slots=args.pool_slots,
-            gradient_averages=args.gradient_averages, **kw,
+            gradient_averages=args.gradient_averages, rescale_every=args.rescale_every, **kw,
         )
     except ValueError as e:
         parser.error(str(e))

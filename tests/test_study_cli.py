@@ -30,9 +30,10 @@ DATA = REPO / "data" / "synthetic_g12.csv"
 TRUTH = REPO / "data" / "synthetic_g12.truth.json"
 OPTIONS = ("--data", "--truth", "--output", "--starts", "--iterations", "--seed", "--a", "--c", "--A", "--alpha",
            "--gamma", "--no-blocking", "--calibrate", "--target-step", "--averaging", "--channels", "--chunk-size",
-           "--yaw-rate-bound", "--block-tolerance", "--polish", "--pool-slots", "--gradient-averages", "--quiet")
+           "--yaw-rate-bound", "--block-tolerance", "--polish", "--pool-slots", "--gradient-averages", "--rescale-every",
+           "--rescale-rho", "--rescale-max", "--quiet")
 TINY = ("--starts", "4", "--iterations", "6", "--chunk-size", "3", "--calibrate", "--yaw-rate-bound", "0.05",
-        "--gradient-averages", "2", "--quiet")
+        "--gradient-averages", "2", "--rescale-every", "4", "--quiet")
 
 
 def _cmd(*args):
@@ -196,9 +197,14 @@ def test_cli_help_lists_every_option():
     (("--polish", "-3"), ["--polish", ">= 0", "'-3'"]),
     (("--pool-slots", "-1"), ["--pool-slots", ">= 0", "'-1'"]),
     (("--gradient-averages", "0"), ["--gradient-averages", ">= 1", "'0'"]),
+    (("--rescale-every", "0"), ["--rescale-every", ">= 1", "'0'"]),
+    (("--rescale-every", "5", "--no-blocking"), ["--rescale-every", "needs blocking"]),
+    (("--rescale-rho", "2"), ["--rescale-rho", "only acts with --rescale-every"]),
+    (("--rescale-every", "5", "--rescale-max", "0.5"), ["--rescale-max", ">= 1", "'0.5'"]),
 ], ids=["missing-data", "unknown-channel", "zero-starts", "bad-int", "nan-gain", "zero-yaw-rate-bound",
         "negative-block-tolerance", "block-tolerance-without-blocking", "negative-polish", "negative-pool-slots",
-        "zero-gradient-averages"])
+        "zero-gradient-averages", "zero-rescale-every", "rescale-without-blocking", "rescale-rho-alone",
+        "rescale-max-below-one"])
 def test_cli_bad_inputs_exit_2(args, fragments, tmp_path):
     proc = _run_cli(*args, "--quiet", "--output", tmp_path / "out")
     assert proc.returncode == 2, (proc.returncode, proc.stderr)
@@ -231,6 +237,7 @@ def test_cli_run_folder(cli_run):
     assert set(cfg) == set(StudyConfig.__dataclass_fields__)
     assert (cfg["n_starts"], cfg["n_iterations"], cfg["chunk_size"], cfg["calibrate"]) == (4, 6, 3, True)
     assert cfg["block_tolerance"] == 0.0 and cfg["gradient_averages"] == 2
+    assert cfg["rescale_every"] == 4 and cfg["rescale_rho"] == 1.0 and cfg["rescale_max"] == 10.0
     assert [p["name"] for p in s["parameter_space"]][:7] == list(PAPER_TABLE1)
     assert all({"name", "unit", "nominal", "lower", "upper"} <= set(p) for p in s["parameter_space"])
     assert len(s["starts"]) == 4
@@ -248,8 +255,9 @@ def test_cli_run_folder(cli_run):
     assert s["truth"]["effective_cd"]["error_percent"] is not None
     assert s["truth"]["file"] == str(TRUTH.resolve())  # found next to the data
     assert s["n_evaluations_total"] == sum(st["n_evaluations"] for st in s["starts"])
-    # H(theta_0), 10 calibration pairs, then 2 x 2 perturbed points + the candidate per iteration
-    assert all(st["n_evaluations"] == 1 + 2 * 10 + (2 * 2 + 1) * 6 for st in s["starts"])
+    # H(theta_0), 10 calibration pairs, 2 x 2 perturbed points + the candidate per iteration, and
+    # 2 x 19 curvature points before iterations 1 and 5
+    assert all(st["n_evaluations"] == 1 + 2 * 10 + (2 * 2 + 1) * 6 + 2 * 2 * 19 for st in s["starts"])
     assert s["wall_s"] > 0 and s["compile_s"] >= 0 and s["run_s"] >= 0
     with open(out / "table1.csv", newline="") as f:
         rows = list(csv.reader(f))
@@ -268,7 +276,8 @@ def test_cli_figures_and_report(cli_run):
         assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
         assert f"(figures/{stem}.png)" in report
     for text in ("Table 1", "| C_d offset |", "noise floor", "Effective drag coefficient", "Identifiability",
-                 "Outliers", "2 gradient estimates averaged per iteration"):
+                 "Outliers", "2 gradient estimates averaged per iteration",
+                 "diagonal curvature scaling every 4 iterations (rho = 1, scales at most 10)"):
         assert text.lower() in report.lower(), text
 
 

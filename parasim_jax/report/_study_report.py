@@ -757,7 +757,9 @@ def _write_report(path: Path, s: dict, figures: dict) -> None:
         + (f"on (target step {cfg['target_step']:g})" if cfg["calibrate"] else "off")
         + f"; averaging {cfg['averaging'] or 'none'}"
         + (f"; {cfg['gradient_averages']} gradient estimates averaged per iteration"
-           if cfg.get("gradient_averages", 1) > 1 else ""),
+           if cfg.get("gradient_averages", 1) > 1 else "")
+        + (f"; diagonal curvature scaling every {cfg['rescale_every']} iterations (rho = {cfg['rescale_rho']:g}, "
+           f"scales at most {cfg['rescale_max']:g})" if cfg.get("rescale_every") else ""),
         f"- {s['n_evaluations_total']} cost evaluations (simulations) in all",
         f"- time: {s['wall_s']:.1f} s wall, of which about {s['compile_s']:.1f} s compiling and "
         f"{s['run_s']:.1f} s running SPSA",
