@@ -359,13 +359,18 @@ def test_alone_equals_batch(kwargs):
     rng = np.random.default_rng(12)
     theta0s = jnp.asarray(rng.uniform(-0.5, 1.5, size=(5, P)))
     keys = jr.split(jr.key(12), 5)
+    # With the curvature scaling the compiled loops of 5 starts and of 1 round differently in the
+    # last bits from the refresh before iteration 36 on (the first difference: 1.6e-12 in one y+),
+    # and the iteration carries that forward (at most 3e-10 absolute by iteration 60, on values of
+    # order 1); the blocking decisions and the evaluation counts stay exactly the same.
+    tol = 1e-9 if "rescale_every" in kwargs else 1e-12
     batch = multistart(skewed_quartic, theta0s, keys, -0.5, 1.5, spsa=spsa, chunk_size=20, progress=False)
     assert batch.history.theta.shape == (5, 61, P)
     for i in range(5):
         alone = minimize(skewed_quartic, theta0s[i], keys[i], -0.5, 1.5, spsa=spsa, chunk_size=20, progress=False)
         for a, b in zip(jax.tree.leaves(eqx.filter(alone, eqx.is_inexact_array)),
                         jax.tree.leaves(eqx.filter(jax.tree.map(lambda x: x[i], batch), eqx.is_inexact_array))):
-            np.testing.assert_allclose(a, b, rtol=0, atol=1e-12, equal_nan=True)
+            np.testing.assert_allclose(a, b, rtol=0, atol=tol, equal_nan=True)
         assert int(alone.n_blocked) == int(batch.n_blocked[i])
         assert int(alone.n_evaluations) == int(batch.n_evaluations[i])
 
