@@ -691,7 +691,10 @@ def _water_filled_shrink(curvature, budget):
     # tau between the j-th and (j+1)-th smallest: sum = below_j + (p - j) tau
     tau_j = (budget - below) / (p - jnp.arange(p))
     lower_j = jnp.concatenate([jnp.zeros(1, d.dtype), d[:-1]])
-    tau = jnp.min(jnp.where((tau_j >= lower_j) & (tau_j <= d), tau_j, jnp.inf))
+    # the solution's j is the last with tau_j >= lower_j (below it tau_j > d_j, above it
+    # tau_j < lower_j); picking it so needs no upper test that rounding could fail at d_j
+    j = p - 1 - jnp.argmax((tau_j >= lower_j)[::-1])
+    tau = tau_j[j]
     fits = ~(jnp.sum(curvature) > budget) | ~jnp.isfinite(budget)
     shrink = ~fits & (curvature > tau)
     return jnp.where(shrink, jnp.sqrt(tau / jnp.where(shrink, curvature, 1.0)), 1.0)
