@@ -313,9 +313,7 @@ class SPSA(eqx.Module):
         if self.n_calibration < 1:
             raise ValueError(f"n_calibration must be >= 1, got {self.n_calibration}")
         check_gradient_averages(self.gradient_averages)
-        check_rescale(self.rescale_every, self.rescale_rho, self.rescale_max, self.rescale_step)
-        if self.rescale_every is not None and not self.blocking:
-            raise ValueError("rescale_every needs blocking (the curvatures use H(theta_k))")
+        check_rescale(self.rescale_every, self.rescale_rho, self.rescale_max, self.rescale_step, self.blocking)
 
     # -- building blocks -------------------------------------------------------------------
 
@@ -648,11 +646,14 @@ class SPSA(eqx.Module):
         )
 
 
-def check_rescale(every, rho, s_max=10.0, step=1.0) -> None:
-    """Raise ``ValueError`` unless ``every`` is ``None`` or an int >= 1, ``rho`` and ``step`` are
-    finite numbers > 0 and ``s_max`` one >= 1 (the ``rescale_*`` settings of :class:`SPSA`)."""
+def check_rescale(every, rho, s_max=10.0, step=1.0, blocking=True) -> None:
+    """Raise ``ValueError`` unless ``every`` is ``None`` or an int >= 1 (and then ``blocking`` is
+    on), ``rho`` and ``step`` are finite numbers > 0 and ``s_max`` one >= 1 (the ``rescale_*``
+    settings of :class:`SPSA`)."""
     if every is not None and (isinstance(every, bool) or not isinstance(every, (int, np.integer)) or every < 1):
         raise ValueError(f"rescale_every must be None or an int >= 1, got {every!r}")
+    if every is not None and not blocking:
+        raise ValueError("rescale_every needs blocking (the curvatures use H(theta_k))")
     for name, v, low in (("rescale_rho", rho, 0.0), ("rescale_max", s_max, 1.0), ("rescale_step", step, 0.0)):
         if isinstance(v, bool) or not isinstance(v, (int, float, np.integer, np.floating)) or not (
                 math.isfinite(v) and (v >= low if low else v > 0)):

@@ -112,9 +112,7 @@ class StudyConfig:
             raise ValueError(f"polish_iterations must be an int >= 0, got {self.polish_iterations!r}")
         check_pool_slots(self.pool_slots)
         check_gradient_averages(self.gradient_averages)
-        check_rescale(self.rescale_every, self.rescale_rho, self.rescale_max)
-        if self.rescale_every is not None and not self.blocking:
-            raise ValueError("rescale_every needs blocking (the curvatures use H(theta_k))")
+        check_rescale(self.rescale_every, self.rescale_rho, self.rescale_max, blocking=self.blocking)
 
     def spsa(self) -> SPSA:
         return SPSA(
