@@ -12,6 +12,7 @@ from __future__ import annotations
 from typing import Literal
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -20,36 +21,44 @@ from .._types import Array, ArrayLike, Float
 
 
 def _clamped_spline_system(x, y, xp):
-    """The tridiagonal system of a cubic spline with zero end slopes, in array module ``xp``."""
-    n = x.shape[0]
+    """The tridiagonal system of a cubic spline with zero end slopes, in array module ``xp``.
+
+    Returns ``(lower, diag, upper, rhs)``: the sub-, main and super-diagonals, each of length
+    ``n`` (``lower[0] = upper[-1] = 0``), and the right-hand side ``(n,)`` or ``(n, k)``. Row
+    ``i`` reads ``lower[i] M[i-1] + diag[i] M[i] + upper[i] M[i+1] = rhs[i]``.
+    """
     h = xp.diff(x)
     slope = xp.diff(y, axis=0) / h.reshape((-1,) + (1,) * (y.ndim - 1))
-    i = np.arange(1, n - 1)
-    A = xp.zeros((n, n), dtype=x.dtype)
+    zero = xp.zeros((1,), dtype=h.dtype)
+    lower = xp.concatenate([zero, h])
+    upper = xp.concatenate([h, zero])
+    diag = 2 * xp.concatenate([h[:1], h[:-1] + h[1:], h[-1:]])
     rhs = xp.concatenate([6 * slope[:1], 6 * (slope[1:] - slope[:-1]), -6 * slope[-1:]], axis=0)
-    if xp is np:
-        A[0, 0], A[0, 1] = 2 * h[0], h[0]
-        A[n - 1, n - 2], A[n - 1, n - 1] = h[-1], 2 * h[-1]
-        A[i, i - 1], A[i, i], A[i, i + 1] = h[:-1], 2 * (h[:-1] + h[1:]), h[1:]
-    else:
-        A = A.at[0, 0].set(2 * h[0]).at[0, 1].set(h[0])
-        A = A.at[n - 1, n - 2].set(h[-1]).at[n - 1, n - 1].set(2 * h[-1])
-        A = A.at[i, i - 1].set(h[:-1]).at[i, i].set(2 * (h[:-1] + h[1:])).at[i, i + 1].set(h[1:])
-    return A, rhs
+    return lower, diag, upper, rhs
 
 
 def _clamped_spline_second_derivatives(x, y) -> Array:
     """Second derivatives M of the cubic spline through (x, y) with zero end slopes.
 
-    A dense solve (tables are small). Concrete tables are solved in NumPy (no JAX dispatch or
-    compilation at construction); traced ones in JAX, so coefficients stay differentiable with
-    respect to the table values inside a transformed function.
+    The system is tridiagonal and strictly diagonally dominant (``|diag_i| = 2 (h_{i-1} + h_i)``
+    against off-diagonals summing to ``h_{i-1} + h_i``), so it is solved in O(n) without
+    pivoting. Concrete tables are solved in NumPy/SciPy (``scipy.linalg.solve_banded``: no
+    JAX dispatch or compilation at construction); traced ones with
+    ``jax.lax.linalg.tridiagonal_solve``, which JAX differentiates (forward and reverse mode,
+    checked in jax 0.10.2 by ``tests/test_table_banded.py``), so coefficients stay
+    differentiable with respect to the table values inside a transformed function.
     """
-    xp = np if is_concrete((x, y)) else jnp
+    concrete = is_concrete((x, y))
+    xp = np if concrete else jnp
     x, y = xp.asarray(x), xp.asarray(y)
-    A, rhs = _clamped_spline_system(x, y, xp)
+    lower, diag, upper, rhs = _clamped_spline_system(x, y, xp)
     flat = rhs.reshape(x.shape[0], -1)
-    return xp.linalg.solve(A, flat).reshape(y.shape)
+    if concrete:
+        from scipy.linalg import solve_banded
+
+        bands = np.stack([np.roll(upper, 1), diag, np.roll(lower, -1)])  # LAPACK band storage
+        return solve_banded((1, 1), bands, flat, check_finite=False).reshape(y.shape)
+    return jax.lax.linalg.tridiagonal_solve(lower, diag, upper, flat).reshape(y.shape)
 
 
 class Table1D(eqx.Module):
