@@ -96,8 +96,14 @@ def test_flightdata_views_and_methods():
     "change, fragments",
     [
         (lambda a: a["channels"].update(X=np.zeros(4)), ["'X'", "4 samples", "t has 5", "mismatched"]),
-        (lambda a: a["channels"]["Zdot"].__setitem__(3, np.nan), ["'Zdot'", "index 3", "non-finite"]),
+        # NaN in a channel is a missing sample (multi-rate data); in an input it is an error
+        (lambda a: a["inputs"]["wind_y"].__setitem__(3, np.nan), ["'wind_y'", "index 3", "non-finite"]),
         (lambda a: a["inputs"]["wind_x"].__setitem__(1, np.inf), ["'wind_x'", "index 1", "non-finite"]),
+        (lambda a: a["channels"]["Zdot"].__setitem__(2, -np.inf), ["'Zdot'", "index 2", "non-finite"]),
+        (lambda a: a["channels"]["X"].__setitem__(slice(1, None), np.nan), ["'X'", "1 sample(s) present", "at least 2"]),
+        (lambda a: [a["channels"][c].__setitem__(4, np.nan) for c in ("Zdot", "X", "theta")],
+         ["no channel is present at index 4"]),
+        (lambda a: a.update(t=np.array([0.0, 1.0, np.nan, 2.0, 3.0])), ["'t'", "index 2", "non-finite"]),
         (lambda a: a.update(t=np.array([0.0, 1.0, 1.0, 2.0, 3.0])), ["duplicate time", "index 2", "index 1"]),
         (lambda a: a.update(t=np.array([0.0, 1.0, 2.0, 1.5, 3.0])), ["backwards", "index 3"]),
         (lambda a: a["channels"].update(altitude=np.zeros(5)), ["unknown channel", "'altitude'"]),
@@ -109,7 +115,7 @@ def test_flightdata_views_and_methods():
         (lambda a: a["metadata"].update(bad=np.float32(1.0)), ["JSON-serialisable"]),
         (lambda a: a.update(channels={}, units={"t": "s", "wind_x": "m/s", "wind_y": "m/s"}), ["no measured channels"]),
     ],
-    ids=["length", "nan", "inf", "duplicate-time", "decreasing-time", "unknown-channel", "unknown-input",
+    ids=["length", "nan-input", "inf", "inf-channel", "one-sample-channel", "empty-row", "nan-time", "duplicate-time", "decreasing-time", "unknown-channel", "unknown-input",
          "missing-unit", "non-si-unit", "extra-unit", "half-wind", "metadata", "no-channels"],
 )
 def test_flightdata_validation(change, fragments):
@@ -157,6 +163,65 @@ def test_round_trip_is_exact(tmp_path):
     assert b"pickle" not in csv_path.read_bytes()
 
 
+def _multirate(n=41, seed=3):
+    """Z at every sample, X/Y every 10th, Zdot every 5th (a baro + GPS log on one grid)."""
+    rng = np.random.default_rng(seed)
+    t = np.arange(n) * 0.1
+    ch = {c: rng.normal(scale=100.0, size=n) for c in ("X", "Y", "Z", "Zdot")}
+    for c, every in (("X", 10), ("Y", 10), ("Zdot", 5)):
+        ch[c][np.arange(n) % every != 0] = np.nan
+    inputs = {"wind_x": rng.normal(size=n), "wind_y": rng.normal(size=n)}
+    return FlightData.from_arrays(t, ch, inputs, {"name": "multirate"})
+
+
+def test_multirate_views():
+    d = _multirate()
+    assert d.is_multirate and not _small().is_multirate
+    assert d.n_samples("X") == 5 and d.n_samples("Zdot") == 9 and d.n_samples("Z") == 41
+    np.testing.assert_array_equal(d.sample_times("X"), d.t[::10])
+    np.testing.assert_array_equal(d.mask("Zdot"), np.arange(41) % 5 == 0)
+    m = d.masks(("Zdot", "X"))
+    assert m.shape == (41, 2) and m.dtype == bool
+    np.testing.assert_array_equal(m[:, 1], d.mask("X"))
+    y = d.measurements(("X", "Z"))
+    np.testing.assert_array_equal(np.isnan(y), ~d.masks(("X", "Z")))
+    np.testing.assert_allclose(d.rate_hz, 10.0, rtol=1e-12)
+    np.testing.assert_allclose(d.channel_rate_hz("X"), 1.0, rtol=1e-12)
+    np.testing.assert_allclose(d.channel_rate_hz("Zdot"), 2.0, rtol=1e-12)
+    assert d.first_sample(("X", "Z")) == {"X": float(d.channels["X"][0]), "Z": float(d.channels["Z"][0])}
+    shifted = d.subset(every=1, t_max=3.95)  # rows 0..39
+    assert shifted.n_samples("X") == 4 and shifted.is_multirate
+    assert "X (5)" in repr(d) and "Zdot (9)" in repr(d) and "multi-rate" in repr(d)
+    assert "5 samples at 1 Hz" in d.summary() and "41 samples at 10 Hz" in d.summary()
+    assert "samples at" not in _small().summary()
+    with pytest.raises(ValueError, match="'psi' not measured"):
+        d.mask("psi")
+    with pytest.raises(ValueError, match="'X'.*at least 2"):
+        d.subset(t_max=0.95)  # X left with one sample
+
+
+def test_multirate_round_trip_with_empty_cells(tmp_path):
+    d = _multirate()
+    csv_path, _ = write_flight_data(d, tmp_path / "mr.csv")
+    lines = csv_path.read_text().splitlines()
+    assert lines[0] == "t,X,Y,Z,Zdot,wind_x,wind_y"
+    assert lines[2].split(",")[1:3] == ["", ""] and lines[2].split(",")[4] == ""  # row 2: X, Y, Zdot missing
+    assert "nan" not in csv_path.read_text().lower()
+    back = read_flight_data(csv_path)
+    for c in d.columns:
+        np.testing.assert_array_equal(back.column(c), d.column(c))  # NaN positions included
+    np.testing.assert_array_equal(back.masks(), d.masks())
+
+
+def test_reader_accepts_a_byte_order_mark(tmp_path):
+    (tmp_path / CSV_NAME).write_bytes(b"\xef\xbb\xbf" + GOOD_CSV.replace("1,2,-91", "1,,-91").encode())
+    (tmp_path / JSON_NAME).write_text(json.dumps(GOOD_SIDECAR))
+    d = read_flight_data(tmp_path / CSV_NAME)
+    assert d.columns == ("t", "X", "Z", "wind_x", "wind_y")
+    np.testing.assert_array_equal(d.channels["X"], [1.0, np.nan, 3.0])
+    assert d.n_samples("X") == 2 and d.n_samples("Z") == 3
+
+
 GOOD_SIDECAR = {
     "format": "parasim_jax.flightdata", "version": 1, "channels": ["X", "Z"], "inputs": ["wind_x", "wind_y"],
     "units": {"t": "s", "X": "m", "Z": "m", "wind_x": "m/s", "wind_y": "m/s"}, "metadata": {"name": "bad"},
@@ -191,7 +256,15 @@ BAD_FILES = {
     "inf": (GOOD_CSV.replace("3,-82,2", "3,-82,inf"), GOOD_SIDECAR, CSV_NAME, ["column 'wind_x'", "row 3 (line 4)"]),
     "unparseable": (GOOD_CSV.replace("0,1,-100", "0,1m,-100"), GOOD_SIDECAR, CSV_NAME,
                     ["column 'X'", "row 1 (line 2)", "'1m' is not a number"]),
-    "empty-field": (GOOD_CSV.replace("1,2,-91", "1,,-91"), GOOD_SIDECAR, CSV_NAME, ["column 'X'", "row 2", "not a number"]),
+    # an empty cell is a missing sample in a channel column only
+    "empty-input": (GOOD_CSV.replace("1,2,-91,2,-1", "1,2,-91,,-1"), GOOD_SIDECAR, CSV_NAME,
+                    ["column 'wind_x'", "row 2 (line 3)", "not a number", "only a channel column"]),
+    "empty-time": (GOOD_CSV.replace("1,2,-91,2,-1", ",2,-91,2,-1"), GOOD_SIDECAR, CSV_NAME,
+                   ["column 't'", "row 2 (line 3)", "not a number"]),
+    "empty-channel-row": (GOOD_CSV.replace("1,2,-91,2,-1", "1,,,2,-1"), GOOD_SIDECAR, CSV_NAME,
+                          ["row 2 (line 3)", "no channel value"]),
+    "one-sample-channel": (GOOD_CSV.replace("1,2,-91", "1,,-91").replace("2,3,-82", "2,,-82"), GOOD_SIDECAR,
+                           CSV_NAME, ["column 'X'", "1 sample(s)", "at least 2"]),
     "duplicate-time": (GOOD_CSV.replace("2,3,-82", "1,3,-82"), GOOD_SIDECAR, CSV_NAME,
                        ["column 't'", "duplicate time", "row 3 (line 4)", "row 2"]),
     "decreasing-time": (GOOD_CSV.replace("2,3,-82", "0.5,3,-82"), GOOD_SIDECAR, CSV_NAME,

@@ -5,7 +5,11 @@ A dataset is two files with the same stem (see ``data/README.md`` for an example
 * ``flight.csv`` -- a header ``t,<channels...>,<inputs...>`` and one row per sample; ``t`` in
   seconds, channels named as :data:`parasim_jax.OUTPUT_NAMES`, inputs ``wind_x, wind_y[, wind_z]``
   (NED wind, m/s). Values are written at full float precision (``repr``), so a write-read
-  round trip is exact.
+  round trip is exact. An **empty cell in a channel column** means "that channel was not
+  sampled at this time" (multi-rate logs: a 10 Hz barometer beside a 1 Hz GPS on one time
+  grid); it reads as NaN in :attr:`FlightData.channels`. ``t`` and the inputs may not have
+  empty cells, and the text ``nan``/``inf`` is rejected everywhere. A UTF-8 byte-order
+  mark at the start of the file (Excel's "CSV UTF-8") is accepted.
 * ``flight.json`` -- ``{"format": "parasim_jax.flightdata", "version": 1, "channels": [...],
   "inputs": [...], "units": {...}, "metadata": {...}}``.
 
@@ -46,15 +50,21 @@ def _where(row: int) -> str:
 
 
 def read_numeric_csv(
-    path: Path, select: Callable[[list[str]], Sequence[str]], what: str = "file"
+    path: Path, select: Callable[[list[str]], Sequence[str]], what: str = "file",
+    allow_missing: Callable[[str], bool] | Iterable[str] = (),
 ) -> tuple[list[str], dict[str, np.ndarray]]:
     """Parse the selected columns of a CSV with a header row into float arrays.
+
+    A UTF-8 byte-order mark at the start of the file (Excel's "CSV UTF-8") is skipped.
 
     Args:
         path: the CSV file (must exist).
         select: called with the stripped header; returns the columns to parse (and raises a
             ``ValueError`` naming ``path`` when the header is wrong).
         what: how to call the file in messages ("wind file", "flight-data CSV").
+        allow_missing: columns (or a predicate on the column name) where an empty cell is
+            allowed and reads as NaN ("not sampled at this time"); elsewhere an empty cell
+            is an error. The text ``nan``/``inf`` is an error in every column.
 
     Returns:
         ``(header, {column: values})``.
@@ -64,7 +74,8 @@ def read_numeric_csv(
             not a number or is NaN/inf; the message names the file, the column and the row
             (row 1 = first data row = line 2).
     """
-    with open(path, newline="") as f:
+    missing_ok = allow_missing if callable(allow_missing) else frozenset(allow_missing).__contains__
+    with open(path, newline="", encoding="utf-8-sig") as f:
         reader = csv.reader(f)
         try:
             header = next(reader)
@@ -76,6 +87,7 @@ def read_numeric_csv(
         if dupes:
             raise ValueError(f"{path}: column(s) {dupes} appear more than once in the header (line 1)")
         idx = {c: header.index(c) for c in cols}
+        may_miss = {c: bool(missing_ok(c)) for c in cols}
         values: dict[str, list[float]] = {c: [] for c in cols}
         for row, fields in enumerate(reader, start=1):
             if not fields or all(not x.strip() for x in fields):
@@ -87,12 +99,20 @@ def read_numeric_csv(
                 )
             for c in cols:
                 text = fields[idx[c]].strip()
+                if not text and may_miss[c]:
+                    values[c].append(math.nan)  # not sampled at this time
+                    continue
                 try:
                     v = float(text)
                 except ValueError:
-                    raise ValueError(f"{path}: column {c!r}, {_where(row)}: {text!r} is not a number") from None
+                    hint = (" (an empty cell means a missing sample, which only a channel column may have)"
+                            if not text else "")
+                    raise ValueError(f"{path}: column {c!r}, {_where(row)}: {text!r} is not a number{hint}") from None
                 if not math.isfinite(v):
-                    raise ValueError(f"{path}: column {c!r}, {_where(row)} is {text!r} (NaN/inf not allowed)")
+                    raise ValueError(
+                        f"{path}: column {c!r}, {_where(row)} is {text!r} (NaN/inf not allowed"
+                        + ("; leave the cell empty for a missing sample)" if may_miss[c] else ")")
+                    )
                 values[c].append(v)
     return header, {c: np.asarray(v, dtype=float) for c, v in values.items()}
 
@@ -122,7 +142,7 @@ def check_times(t: np.ndarray, prefix: str, rows: str = "file") -> None:
 # --- FlightData ------------------------------------------------------------------------------
 
 
-def _as_column(name: str, values, n: int | None, kind: str) -> np.ndarray:
+def _as_column(name: str, values, n: int | None, kind: str, allow_nan: bool = False) -> np.ndarray:
     try:
         a = np.array(values, dtype=float)  # a copy: the dataset owns its arrays
     except (TypeError, ValueError) as e:
@@ -131,13 +151,21 @@ def _as_column(name: str, values, n: int | None, kind: str) -> np.ndarray:
         raise ValueError(f"FlightData: {kind} {name!r} must be 1-D, got shape {a.shape}")
     if n is not None and a.shape[0] != n:
         raise ValueError(f"FlightData: {kind} {name!r} has {a.shape[0]} samples, t has {n} (mismatched lengths)")
-    bad = np.flatnonzero(~np.isfinite(a))
+    bad = np.flatnonzero(np.isinf(a) if allow_nan else ~np.isfinite(a))
     if bad.size:
         i = int(bad[0])
+        note = " (NaN marks a missing sample; inf is never allowed)" if allow_nan else ""
         raise ValueError(
             f"FlightData: {kind} {name!r} has a non-finite value {a[i]!r} at index {i} (0-based; "
-            f"{bad.size} non-finite value(s) in all)"
+            f"{bad.size} non-finite value(s) in all){note}"
         )
+    if allow_nan:
+        present = int(np.sum(~np.isnan(a)))
+        if present < 2:
+            raise ValueError(
+                f"FlightData: {kind} {name!r} has {present} sample(s) present (the rest NaN = not sampled); "
+                "a channel needs at least 2"
+            )
     a.setflags(write=False)
     return a
 
@@ -151,8 +179,13 @@ class FlightData:
         channels: measured output channels, each ``(n,)``, named as
             :data:`parasim_jax.OUTPUT_NAMES` (the paper's study needs ``X, Y, Z, Xdot, Ydot,
             Zdot``; ``phi, theta, psi, p, q, r`` are optional). At least one channel.
-        inputs: recorded inputs at the sample times, each ``(n,)``: ``wind_x, wind_y`` and
-            optionally ``wind_z`` (NED velocity of the air, m/s). May be empty (still air).
+            **NaN means "channel not sampled at t[i]"** (multi-rate data: e.g. a 10 Hz
+            barometric Z beside 1 Hz GPS positions on the union of their sample times); see
+            :meth:`mask`, :meth:`sample_times`, :meth:`n_samples`. Every channel needs at
+            least 2 samples present, and every time row at least one channel present.
+        inputs: recorded inputs at the sample times, each ``(n,)``, finite everywhere:
+            ``wind_x, wind_y`` and optionally ``wind_z`` (NED velocity of the air, m/s). May
+            be empty (still air).
         units: the unit of every column, ``t`` included; must be the SI unit the simulator
             uses (:data:`STANDARD_UNITS`: m, m/s, rad, rad/s, s).
         metadata: JSON-serialisable facts about the test (name, description, source,
@@ -162,7 +195,9 @@ class FlightData:
     canonical order (``OUTPUT_NAMES``, ``wind_x, wind_y, wind_z``).
 
     Raises:
-        ValueError: mismatched lengths, NaN/inf (naming the column and the 0-based index),
+        ValueError: mismatched lengths, inf in a channel or NaN/inf in ``t`` or an input
+            (naming the column and the 0-based index), a channel with fewer than 2 samples
+            present, a time row where no channel is present (naming the index),
             non-increasing or duplicate times (naming the indices), unknown channel or input
             names, ``wind_z`` without ``wind_x``/``wind_y``, missing or non-SI units,
             metadata that is not JSON-serialisable.
@@ -188,7 +223,15 @@ class FlightData:
                 raise ValueError(f"FlightData: unknown {kind} name(s) {unknown}; allowed: {list(allowed)}")
         if not self.channels:
             raise ValueError(f"FlightData: no measured channels (expected some of {list(OUTPUT_NAMES)})")
-        channels = {k: _as_column(k, self.channels[k], n, "channel") for k in OUTPUT_NAMES if k in self.channels}
+        channels = {k: _as_column(k, self.channels[k], n, "channel", allow_nan=True)
+                    for k in OUTPUT_NAMES if k in self.channels}
+        empty = np.flatnonzero(np.all(np.isnan(np.stack(list(channels.values()), axis=1)), axis=1))
+        if empty.size:
+            i = int(empty[0])
+            raise ValueError(
+                f"FlightData: no channel is present at index {i} (0-based, t = {float(t[i])!r} s; {empty.size} such "
+                "row(s) in all): every time row needs at least one sampled channel (drop the row)"
+            )
         inputs = {k: _as_column(k, self.inputs[k], n, "input") for k in INPUT_NAMES if k in self.inputs}
         if inputs and not {"wind_x", "wind_y"} <= set(inputs):
             raise ValueError(f"FlightData: wind inputs need both 'wind_x' and 'wind_y' (got {list(inputs)})")
@@ -249,8 +292,63 @@ class FlightData:
 
     @property
     def rate_hz(self) -> float:
-        """Sample rate from the median time step [Hz]."""
+        """Sample rate of the time grid ``t`` from its median step [Hz] (see
+        :meth:`channel_rate_hz` for one channel's own rate)."""
         return float(1.0 / np.median(np.diff(self.t)))
+
+    # --- multi-rate views -----------------------------------------------------------------
+
+    def _channel(self, name: str) -> np.ndarray:
+        if name not in self.channels:
+            raise ValueError(f"FlightData {self.name!r}: channel {name!r} not measured; available: {list(self.channels)}")
+        return self.channels[name]
+
+    def mask(self, name: str) -> np.ndarray:
+        """``(n,)`` bool, True where channel ``name`` was sampled (its value is not NaN).
+
+        Raises:
+            ValueError: ``name`` is not a measured channel.
+        """
+        return ~np.isnan(self._channel(name))
+
+    def masks(self, names: Iterable[str] | None = None) -> np.ndarray:
+        """``(n, k)`` bool, column j True where channel ``names[j]`` was sampled (default all
+        channels, ``OUTPUT_NAMES`` order; the columns of :meth:`measurements`).
+
+        Raises:
+            ValueError: a requested channel was not measured.
+        """
+        names = self.channel_names if names is None else tuple(names)
+        if not names:
+            return np.ones((len(self), 0), dtype=bool)
+        return np.stack([self.mask(c) for c in names], axis=1)
+
+    def sample_times(self, name: str) -> np.ndarray:
+        """The times [s] at which channel ``name`` was sampled, ``t[mask(name)]``."""
+        return self.t[self.mask(name)]
+
+    def n_samples(self, name: str) -> int:
+        """How many samples channel ``name`` has (its non-NaN values)."""
+        return int(np.sum(self.mask(name)))
+
+    def channel_rate_hz(self, name: str) -> float:
+        """Channel ``name``'s own sample rate from the median step of :meth:`sample_times` [Hz]."""
+        return float(1.0 / np.median(np.diff(self.sample_times(name))))
+
+    @property
+    def is_multirate(self) -> bool:
+        """True when some channel is missing at some time (any NaN in ``channels``)."""
+        return any(bool(np.any(np.isnan(v))) for v in self.channels.values())
+
+    def first_sample(self, names: Iterable[str] | None = None) -> dict[str, float]:
+        """Each channel's first *present* value (``{name: value}``; default all channels).
+
+        On a single-rate dataset this is row 0; on multi-rate data a channel's first sample
+        may come later than ``t[0]`` (see :meth:`sample_times`). Use it instead of
+        ``channels[c][0]``, which is NaN where ``c`` was not sampled at ``t[0]``.
+        """
+        names = self.channel_names if names is None else tuple(names)
+        return {c: float(self._channel(c)[np.flatnonzero(self.mask(c))[0]]) for c in names}
 
     def __len__(self) -> int:
         return int(self.t.shape[0])
@@ -266,7 +364,8 @@ class FlightData:
         raise KeyError(f"no column {name!r}; available: {list(self.columns)}")
 
     def measurements(self, names: Iterable[str] | None = None) -> np.ndarray:
-        """Measured outputs as an ``(n, k)`` array, columns in the order of ``names``.
+        """Measured outputs as an ``(n, k)`` array, columns in the order of ``names``; NaN
+        where a channel was not sampled (:meth:`masks` gives the same-shaped mask).
 
         Args:
             names: channels to stack (default: all, in ``OUTPUT_NAMES`` order).
@@ -300,10 +399,12 @@ class FlightData:
         """The samples with ``t <= t_max``, then every ``every``-th of them (from the first).
 
         Metadata is kept; ``rate_hz`` (if present) is divided by ``every`` and a ``subset``
-        entry records what was taken.
+        entry records what was taken. On multi-rate data the rows are taken as they are
+        (missing samples stay missing).
 
         Raises:
-            ValueError: ``every < 1`` or fewer than 2 samples left.
+            ValueError: ``every < 1`` or fewer than 2 samples left, or (multi-rate data) a
+                channel left with fewer than 2 samples present.
         """
         if int(every) != every or every < 1:
             raise ValueError(f"subset: every must be a positive integer, got {every!r}")
@@ -330,17 +431,26 @@ class FlightData:
         for key in ("description", "source", "noise_description"):
             if key in self.metadata:
                 lines.append(f"  {key}: {self.metadata[key]}")
+        multi = self.is_multirate
         for c in self.columns:
             v = self.column(c)
             kind = "time" if c == "t" else ("channel" if c in self.channels else "input")
-            lines.append(f"  {c:>6} [{self.units[c]:>5}] {kind:<7} {v.min():12.4g} .. {v.max():12.4g}")
+            line = f"  {c:>6} [{self.units[c]:>5}] {kind:<7} {np.nanmin(v):12.4g} .. {np.nanmax(v):12.4g}"
+            if multi and c in self.channels:
+                line += f"  {self.n_samples(c):>6} samples at {self.channel_rate_hz(c):.3g} Hz"
+            lines.append(line)
         return "\n".join(lines)
 
     def __repr__(self) -> str:
         ins = ", ".join(self.inputs) if self.inputs else "none (still air)"
+        if self.is_multirate:
+            chans = ", ".join(f"{c} ({self.n_samples(c)})" for c in self.channels)
+            chans = f"multi-rate channels (samples) {chans}"
+        else:
+            chans = f"channels {', '.join(self.channels)}"
         return (
             f"FlightData({self.name!r}: {len(self)} samples, t = {self.t[0]:g}..{self.t[-1]:g} s at "
-            f"{self.rate_hz:.3g} Hz; channels {', '.join(self.channels)}; inputs {ins})"
+            f"{self.rate_hz:.3g} Hz; {chans}; inputs {ins})"
         )
 
 
@@ -360,7 +470,8 @@ def write_flight_data(data: FlightData, path: str | os.PathLike) -> tuple[Path, 
     """Write ``data`` as ``<stem>.csv`` + ``<stem>.json`` (overwriting them).
 
     Values are written with ``repr(float)``, the shortest text that reads back to the same
-    double, so :func:`read_flight_data` returns identical arrays.
+    double, so :func:`read_flight_data` returns identical arrays; a missing channel sample
+    (NaN) is written as an empty cell, so the missing positions round-trip too.
 
     Args:
         data: the dataset.
@@ -377,7 +488,7 @@ def write_flight_data(data: FlightData, path: str | os.PathLike) -> tuple[Path, 
     with open(csv_path, "w", newline="") as f:
         f.write(",".join(cols) + "\n")
         for row in zip(*arrays):
-            f.write(",".join(repr(float(v)) for v in row) + "\n")
+            f.write(",".join("" if v != v else repr(float(v)) for v in row) + "\n")
     sidecar = {
         "format": FORMAT,
         "version": VERSION,
@@ -453,9 +564,11 @@ def read_flight_data(path: str | os.PathLike) -> FlightData:
         FileNotFoundError: ``path`` itself does not exist.
         ValueError: the partner file (sidecar or CSV) is missing; wrong ``format``/``version``;
             unknown, missing, duplicate or undeclared columns (in either file); missing or
-            non-SI units; ragged or empty rows; values that are not numbers or are NaN/inf;
-            non-increasing or duplicate times; fewer than 2 rows. Messages name the file, the
-            column and the row (row 1 = first data row = line 2 of the CSV).
+            non-SI units; ragged or empty rows; values that are not numbers or are NaN/inf
+            (the text); an empty cell in ``t`` or an input; a channel with fewer than 2 samples;
+            a row where every channel is empty; non-increasing or duplicate times; fewer than
+            2 rows. Messages name the file, the column and the row (row 1 = first data row =
+            line 2 of the CSV). An empty channel cell is a missing sample (NaN).
     """
     path = Path(path)
     csv_path, json_path = _paths(path)
@@ -485,11 +598,21 @@ def read_flight_data(path: str | os.PathLike) -> FlightData:
                 )
         return declared
 
-    _, values = read_numeric_csv(csv_path, select, what="flight-data CSV")
+    _, values = read_numeric_csv(csv_path, select, what="flight-data CSV", allow_missing=side["channels"])
     n = values["t"].shape[0]
     if n < 2:
         raise ValueError(f"{csv_path}: a flight-data file needs at least 2 data rows, found {n}")
     check_times(values["t"], f"{csv_path}: ")
+    for c in side["channels"]:
+        present = int(np.sum(~np.isnan(values[c])))
+        if present < 2:
+            raise ValueError(f"{csv_path}: column {c!r} has {present} sample(s) (the other cells are empty); "
+                             "a channel needs at least 2")
+    empty = np.flatnonzero(np.all(np.isnan(np.stack([values[c] for c in side["channels"]], axis=1)), axis=1))
+    if empty.size:
+        row = int(empty[0]) + 1
+        raise ValueError(f"{csv_path}: {_where(row)} has no channel value (every channel cell is empty; "
+                         f"{empty.size} such row(s)); each row needs at least one sampled channel")
     try:
         return FlightData(
             t=values["t"],
