@@ -117,6 +117,7 @@ def pooled_costs(cost, theta, threshold=None, *, slots: int | None = None, retur
 
     system, wind, atm = cost.system.checked(), cost.wind, cost.atmosphere
     ts, y_meas, weights, channels = cost.ts, cost.y, cost.weights, cost.channels
+    mask = cost.mask  # (n, k): 0 where a sample is missing (multi-rate data), so it adds nothing
     n_ts = ts.shape[0]
     t0, t1 = ts[0], ts[-1]
     t1_clip_floor = t1
@@ -152,7 +153,8 @@ def pooled_costs(cost, theta, threshold=None, *, slots: int | None = None, retur
 
     def sample_cost(j, y):
         out = output_channels(y[None])
-        e = y_meas[j] - jnp.stack([out[c][0] for c in channels])
+        m = mask[j]
+        e = m * jnp.where(m > 0, y_meas[j] - jnp.stack([out[c][0] for c in channels]), 0.0)
         h = atm.altitude(y[11])
         ok = jnp.all(jnp.isfinite(e)) & atm.in_range(jnp.where(jnp.isfinite(h), h, 0.0))
         return jnp.sum(e * e * weights), ok

@@ -221,6 +221,16 @@ def initial_guesses(space: ParameterSpace, n_starts: int, key) -> np.ndarray:
     return z
 
 
+def first_samples(data):
+    """What :func:`paper_parameters` should centre its initial-state box on: each motion
+    channel's first *present* sample (``FlightData.first_sample``; on multi-rate data a
+    channel's first sample can come after ``t[0]``, where ``channels[c][0]`` is NaN), or
+    ``data`` itself when it is not a FlightData (a dict of first samples)."""
+    if not hasattr(data, "first_sample"):
+        return data
+    return data.first_sample(tuple(c for c in PAPER_CHANNELS if c in data.channels))
+
+
 def study_setup(data, channels, n_starts: int, seed: int, *, space=None, system=None, pool_slots=None):
     """What every multistart run on ``data`` starts from: the parameter space (default
     :func:`paper_parameters` of the first sample), the PEM cost (with ``pool_slots``, see
@@ -231,7 +241,7 @@ def study_setup(data, channels, n_starts: int, seed: int, *, space=None, system=
         ``(space, cost, z0 (n_starts, p), keys (n_starts,))``.
     """
     if space is None:
-        space = paper_parameters(data)
+        space = paper_parameters(first_samples(data))
     cost = make_pem_cost(data, space, system=system, channels=channels, pool_slots=pool_slots)
     key_init, key_runs = jax.random.split(jax.random.PRNGKey(seed))
     z0 = initial_guesses(space, n_starts, key_init)
