@@ -81,6 +81,11 @@ from .model._aero import (
     flight_angles as flight_angles,
 )
 from .model._atmosphere import AbstractAtmosphere as AbstractAtmosphere, ConstantDensity as ConstantDensity, ISA as ISA
+from .model._atmosphere import (
+    SiteAtmosphere as SiteAtmosphere,
+    SoundingAtmosphere as SoundingAtmosphere,
+    isa_pressure as isa_pressure,
+)
 from .model._dynamics import (
     STATE_NAMES as STATE_NAMES,
     STATE_UNITS as STATE_UNITS,
@@ -112,6 +117,13 @@ from .model._system import (
     ModelParams as ModelParams,
     ParachuteSystem as ParachuteSystem,
     rigid_body_from_components as rigid_body_from_components,
+    expected_descent_rate as expected_descent_rate,
+    system_from_spec as system_from_spec,
+)
+from .model._spec import (
+    read_atmosphere as read_atmosphere,
+    read_sounding as read_sounding,
+    read_system as read_system,
 )
 from .model._table import Table1D as Table1D
 from .model._wind import (

@@ -155,6 +155,115 @@ def G12(**overrides) -> ParachuteSystem:
     return ParachuteSystem(**{k: (jnp.asarray(v, dtype=float) if not isinstance(v, Table1D) else v) for k, v in fields.items()})
 
 
+# --- Other canopies, scaled from the G-12 -----------------------------------------------
+_G12_CD0 = _CD_VALUES[0]
+
+
+def _g12_scaled_fields(mass_kg: float, nominal_diameter_m: float, cd: float) -> dict:
+    """The fields of :func:`system_from_spec` before overrides (see its docstring)."""
+    s = nominal_diameter_m / _G12_D0  # length scale
+    m_g12 = sum(c[0] for c in _G12_COMPONENTS)
+    components = []
+    for m_i, z_i, it_i, ia_i in _G12_COMPONENTS:
+        k = mass_kg / m_g12  # every component keeps its share of the mass
+        components.append((m_i * k, z_i * s, it_i * k * s**2, ia_i * k * s**2))
+    rb = rigid_body_from_components(components)
+    cd_values = np.asarray(_CD_VALUES) * (cd / _G12_CD0)
+    return dict(
+        mass=rb["mass"],
+        Ixx=rb["Ixx"],
+        Iyy=rb["Iyy"],
+        Izz=rb["Izz"],
+        J1=rb["J1"],
+        R_p=_G12_RP * s,  # = (R_p / D0)_G12 * D0, written so that D0 = D_G12 gives the G-12 exactly
+        l_SL=_G12_LSL * s,
+        S_ref=math.pi * nominal_diameter_m**2 / 4,
+        c_ref=nominal_diameter_m,
+        R_CB=np.array([0.0, 0.0, _G12_ZC * s]),
+        R_DB=rb["R_DB"],
+        cd_table=Table1D.from_points(np.deg2rad(_CD_ALPHA_DEG), cd_values, symmetry="even", name="system_from_spec cd_table"),
+        cm_table=Table1D.from_points(np.deg2rad(_CM_ALPHA_DEG), _CM_VALUES, symmetry="odd", name="system_from_spec cm_table"),
+    )
+
+
+def system_from_spec(mass_kg: float, nominal_diameter_m: float, cd: float, **overrides) -> ParachuteSystem:
+    """A parachute system other than the G-12, from its mass, canopy size and drag coefficient.
+
+    Everything not given is scaled from the :func:`G12` preset, a flat circular canopy of
+    nominal diameter D_G12 = 64 ft = 19.507 m carrying 1,060 kg in all. With ``D0 =
+    nominal_diameter_m``, length scale ``s = D0 / D_G12`` and mass scale ``k = mass_kg /
+    1060 kg``:
+
+    * ``S_ref = pi D0^2 / 4`` (nominal area), ``c_ref = D0``;
+    * ``R_p = (6.7 m / D_G12) D0 = 0.3435 D0`` (inflated radius) and ``l_SL = (14.0 m / D_G12)
+      D0 = 0.7177 D0`` (lines projected on the axis): the G-12's proportions;
+    * ``C_d*(alpha_T)``: the G-12 table times ``cd / 0.80``, so ``C_d*(0) = cd`` and the
+      fall-off with angle of attack keeps the G-12's shape;
+    * ``C_m*(alpha)``: the G-12 table unchanged (a dimensionless coefficient of the same
+      canopy shape);
+    * mass properties: :func:`rigid_body_from_components` of the G-12's three components
+      (payload 94.3 %, canopy 4.25 %, lines 1.42 % of the mass), each with mass ``k m_i``,
+      position ``s z_i`` along the axis from B and own inertias ``k s^2 I_i`` (a body scaled
+      by ``s`` in every length and by ``k`` in mass); ``R_CB = (0, 0, 0.85 s)`` m, ``R_DB`` from
+      the components;
+    * ``gravity`` = standard gravity.
+
+    The rules are geometric similarity, not a design method: a rocket's recovery canopy
+    (lighter cloth, heavier payload for its size) has a different mass split and apparent
+    mass to mass ratio; override what you know. With the G-12's own mass, diameter and
+    C_d*(0) the result equals :func:`G12` (tested).
+
+    Args:
+        mass_kg: total mass of payload, canopy and lines [kg], > 0.
+        nominal_diameter_m: nominal (flat, constructed) canopy diameter D0 [m], > 0.
+        cd: drag coefficient C_d*(0) on S_ref at zero angle of attack [-], > 0.
+        **overrides: any :class:`ParachuteSystem` field except ``mass`` (given by
+            ``mass_kg``), replacing the scaled value (e.g. ``R_p=0.7``, ``cm_table=...``).
+
+    Returns:
+        The :class:`ParachuteSystem`.
+
+    Raises:
+        ValueError: a non-finite or non-positive argument, an unknown field or ``mass`` among
+            the overrides, or (from :class:`ParachuteSystem`) an invalid overridden value.
+    """
+    for name, v in (("mass_kg", mass_kg), ("nominal_diameter_m", nominal_diameter_m), ("cd", cd)):
+        if isinstance(v, bool) or not isinstance(v, (int, float, np.integer, np.floating)) or not (math.isfinite(v) and v > 0):
+            raise ValueError(f"system_from_spec: {name} must be a finite number > 0, got {v!r}")
+    fields = _g12_scaled_fields(float(mass_kg), float(nominal_diameter_m), float(cd))
+    if "mass" in overrides:
+        raise ValueError("system_from_spec: give the mass as mass_kg, not as an override 'mass'")
+    unknown = set(overrides) - set(fields) - {"gravity"}
+    if unknown:
+        raise ValueError(f"system_from_spec: unknown ParachuteSystem field(s) {sorted(unknown)}")
+    fields.update(overrides)
+    return ParachuteSystem(**{k: (jnp.asarray(v, dtype=float) if not isinstance(v, Table1D) else v) for k, v in fields.items()})
+
+
+def expected_descent_rate(system: ParachuteSystem, atmosphere, altitude_msl, params: "ModelParams | None" = None) -> Array:
+    """Steady vertical descent speed in still air, where drag balances weight.
+
+    ``v = sqrt(2 m g / (rho(h) S_ref C_d))`` with ``C_d = theta_1 + theta_2 C_d*(0)`` (the
+    model's drag at zero angle of attack, Eqn 16; ``params=None``: ``C_d*(0)``). Apparent
+    mass does not enter (no acceleration). A coning or gliding canopy flies at an angle of
+    attack with less drag and falls faster than this.
+
+    Args:
+        system: the parachute system.
+        atmosphere: an :class:`~parasim_jax.AbstractAtmosphere` (density at ``altitude_msl``).
+        altitude_msl: altitude(s) above mean sea level [m] (JAX-vmappable scalar).
+        params: optional :class:`ModelParams` (the drag offset and scale are used).
+
+    Returns:
+        Descent speed [m/s], positive.
+    """
+    cd = system.cd_table(0.0)
+    if params is not None:
+        cd = params.cd_offset + params.cd_scale * cd
+    rho = atmosphere.density(jnp.asarray(altitude_msl, dtype=float))
+    return jnp.sqrt(2.0 * system.mass * system.gravity / (rho * system.S_ref * cd))
+
+
 class ModelParams(eqx.Module):
     """The model modification factors theta_1..theta_7 of Eqns 16-18 (defaults = paper's model).
 
