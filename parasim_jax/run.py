@@ -30,6 +30,8 @@ import time
 from datetime import datetime, timezone
 from pathlib import Path
 
+from .cli._common import _HelpFormatter, _number, comma_list  # noqa: F401 (re-exported for compare, diagnose)
+
 DATA_DIR = Path(__file__).resolve().parents[1] / "data"
 DEFAULT_DATA = DATA_DIR / "synthetic_g12.csv"
 CHANNELS = ("X", "Y", "Z", "Xdot", "Ydot", "Zdot")
@@ -40,42 +42,6 @@ EXIT_INTERRUPTED = 130  # the shell's code for a run stopped by Ctrl-C (128 + SI
 def truth_path_for(data_path: Path) -> Path:
     """``<dir>/<stem>.truth.json`` next to ``<dir>/<stem>.csv`` (where synthetic truth is kept)."""
     return Path(data_path).with_suffix(".truth.json")
-
-
-def _number(kind, *, minimum=None, strict: bool = False):
-    """An argparse type: a finite ``kind`` (int/float) >= (or >, if strict) ``minimum``."""
-
-    def parse(text: str):
-        try:
-            v = kind(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"must be {'an integer' if kind is int else 'a number'}, "
-                                             f"got {text!r}") from None
-        if kind is float and not math.isfinite(v):
-            raise argparse.ArgumentTypeError(f"must be a finite number, got {text!r}")
-        if minimum is not None and (v <= minimum if strict else v < minimum):
-            raise argparse.ArgumentTypeError(f"must be {'>' if strict else '>='} {minimum:g}, got {text!r}")
-        return v
-
-    return parse
-
-
-def comma_list(choices: tuple[str, ...], what: str):
-    """An argparse type: a comma-separated, non-empty list of distinct names from ``choices``."""
-
-    def parse(text: str) -> tuple[str, ...]:
-        names = tuple(c.strip() for c in text.split(",") if c.strip())
-        unknown = [c for c in names if c not in choices]
-        if unknown:
-            raise argparse.ArgumentTypeError(f"unknown {what}(s) {', '.join(unknown)}; choose from {','.join(choices)}")
-        if not names:
-            raise argparse.ArgumentTypeError(f"no {what}s given; choose from {','.join(choices)}")
-        dup = sorted({c for c in names if names.count(c) > 1})
-        if dup:
-            raise argparse.ArgumentTypeError(f"{what}(s) {', '.join(dup)} given more than once")
-        return names
-
-    return parse
 
 
 _channels = comma_list(CHANNELS, "channel")
@@ -107,15 +73,6 @@ def load_data_and_truth(parser: argparse.ArgumentParser, data_path, truth_path):
         except (ValueError, FileNotFoundError) as e:
             parser.error(f"--truth: {e}")
     return data, truth_path
-
-
-class _HelpFormatter(argparse.ArgumentDefaultsHelpFormatter, argparse.RawDescriptionHelpFormatter):
-    """Show defaults, except where the help text explains a computed default (None / False)."""
-
-    def _get_help_string(self, action):
-        if action.default is None or action.default is False:
-            return action.help
-        return super()._get_help_string(action)
 
 
 def build_parser() -> argparse.ArgumentParser:

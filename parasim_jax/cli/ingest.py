@@ -1,0 +1,122 @@
+"""Turn a flight logger's file into a flight-test dataset: ``python -m parasim_jax.ingest LOG``.
+
+Reads an AltOS (TeleMetrum, TeleMega) CSV export, or any CSV through a column/unit mapping
+(``--mapping``), finds the site, the day's atmosphere and the flight's events, selects one
+canopy's descent (``--window main|drogue|T0:T1``) and writes a run folder (``--output``):
+
+* ``flight.csv`` + ``flight.json`` -- the multi-rate FlightData (each channel at its own
+  sensor's times, empty cells where a sensor did not sample), ready for ``run``/``diagnose``;
+* ``ingest.json`` -- site, atmosphere, events, window, channels, and everything removed and why;
+* ``figures/ingest.png`` -- the whole flight with the events and the window.
+
+Every option is checked, and the output folder too, before the log is read.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import textwrap
+from pathlib import Path
+
+from ._common import EXIT_BAD_INPUT, HelpFormatter, number
+
+
+def _window(text: str):
+    if text in ("main", "drogue"):
+        return text
+    try:
+        a, b = (float(v) for v in text.split(":"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be main, drogue or T0:T1 in seconds, got {text!r}") from None
+    if not a < b:
+        raise argparse.ArgumentTypeError(f"T0:T1 needs T0 < T1, got {text!r}")
+    return (a, b)
+
+
+def _site(text: str):
+    try:
+        lat, lon = (float(v) for v in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be LAT,LON in degrees, got {text!r}") from None
+    if not (-90 <= lat <= 90 and -180 <= lon <= 360):
+        raise argparse.ArgumentTypeError(f"{text!r} is not a latitude,longitude in degrees")
+    return (lat, lon)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="python -m parasim_jax.ingest",
+        description=textwrap.fill(
+            "Read a flight logger's file (an AltOS CSV export, or any CSV through --mapping), detect launch, "
+            "apogee, deployments and landing, convert pressure to height through the day's atmosphere and GPS to "
+            "north/east at the launch site, select one canopy's descent and write it as a flight-test dataset "
+            "with a report of what was done and removed.", width=88),
+        epilog=textwrap.fill("Exit status: 0 on success; 2 for bad options or a log that cannot be ingested "
+                             "(the message names the file, column and row).", width=88),
+        formatter_class=HelpFormatter, allow_abbrev=False,
+    )
+    p.add_argument("log", type=Path, help="the logger's CSV file")
+    p.add_argument("--output", type=Path, required=True, metavar="DIR",
+                   help="folder to write flight.csv, flight.json, ingest.json and figures/ into (created if missing)")
+    p.add_argument("--window", type=_window, default="main", metavar="main|drogue|T0:T1",
+                   help="the descent to keep: under the main canopy, under the drogue, or T0:T1 seconds of log time")
+    p.add_argument("--mapping", type=Path, default=None, metavar="JSON",
+                   help="column/unit mapping for a CSV that is not an AltOS export (see parasim_jax.logs.read_mapping)")
+    p.add_argument("--elevation", type=number(float), default=None, metavar="M",
+                   help="launch-site elevation [m above mean sea level] (default: the pad's median GPS altitude)")
+    p.add_argument("--site", type=_site, default=None, metavar="LAT,LON",
+                   help="the NED origin [deg] (default: the pad's median GPS fix)")
+    p.add_argument("--temperature", type=number(float), default=None, metavar="DEG_C",
+                   help="ground air temperature [deg C] (default: fitted so the baro heights match GPS)")
+    p.add_argument("--settle", type=number(float, minimum=0), default=5.0, metavar="S",
+                   help="seconds after a deployment before the window starts (opening shock, inflation)")
+    p.add_argument("--min-height", type=number(float, minimum=0), default=20.0, metavar="M",
+                   help="the window ends this far above the landing level [m]")
+    p.add_argument("--name", default=None, help="the dataset's name (default: the log's stem and the window)")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    from .._io import check_output_dir
+
+    if not args.log.is_file():
+        parser.error(f"the log file {str(args.log)!r} does not exist")
+    if args.mapping is not None and not args.mapping.is_file():
+        parser.error(f"--mapping: {str(args.mapping)!r} does not exist")
+    try:
+        check_output_dir(args.output)
+    except ValueError as e:
+        parser.error(f"--output: {e}")
+    from ..logs import IngestOptions, ingest, write_ingest
+
+    try:
+        opts = IngestOptions(window=args.window, elevation_m=args.elevation, site=args.site,
+                             temperature_c=args.temperature, settle_s=args.settle, min_height_m=args.min_height)
+        ing = ingest(args.log, opts, mapping=args.mapping, name=args.name)
+    except (ValueError, FileNotFoundError) as e:
+        print(f"{parser.prog}: error: {e}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    report = write_ingest(ing, args.output)
+    ev = report["events"]["detected"]
+    atm = report["atmosphere"]
+    print(f"wrote {args.output.resolve()}")
+    print(f"{ing.flight!r}")
+    print("events: " + ", ".join(f"{k.replace('_', ' ')} {v:.2f} s" for k, v in ev.items() if v is not None))
+    se = f" +- {atm['temperature_se_C']:.1f}" if "temperature_se_C" in atm else ""
+    print(f"atmosphere: site {atm['elevation_m']:.0f} m, {atm['pressure_Pa']:.0f} Pa, {atm['temperature_C']:.1f}{se} deg C "
+          f"({atm['temperature_from']}); density {atm['density_at_site_kg_m3']:.3f} kg/m^3 "
+          f"(ISA {atm['isa_density_at_site_kg_m3']:.3f})")
+    w = report["window"]
+    print(f"window: {w['t0']:.2f}..{w['t1']:.2f} s ({w['rule']})")
+    for r in report["removed"]:
+        print(f"removed: {r['count']} {r['what']} ({r['reason']})")
+    if "figure_error" in report:
+        print(f"the figure failed: {report['figure_error']}", file=sys.stderr)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
