@@ -13,6 +13,7 @@ import numpy as np
 
 from .._checks import is_concrete
 from .._types import Array, ArrayLike, Float
+from ._table import Table1D
 
 # ISO 2533:1975 / U.S. Standard Atmosphere 1976 constants
 _G0 = 9.80665  # m/s^2
@@ -407,8 +408,8 @@ class SoundingAtmosphere(AbstractAtmosphere):
     datum_altitude: Float[Array, ""] = eqx.field(converter=_as_float)
     temperature_ends: Float[Array, "2"]
     log_pressure_ends: Float[Array, "2"]
-    temperature_rest: "Table1D"
-    log_pressure_rest: "Table1D"
+    temperature_rest: Table1D
+    log_pressure_rest: Table1D
     margin: float = eqx.field(static=True, default=100.0)
 
     @classmethod
@@ -436,8 +437,6 @@ class SoundingAtmosphere(AbstractAtmosphere):
                 altitudes, a non-finite value, a temperature or pressure <= 0 or a pressure that
                 does not fall with altitude (naming the 0-based index), a negative margin.
         """
-        from ._table import Table1D
-
         concrete = is_concrete((altitude, temperature, pressure))
         xp = np if concrete else jnp
         h, T, p = (xp.asarray(v, dtype=float) for v in (altitude, temperature, pressure))
