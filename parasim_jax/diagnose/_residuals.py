@@ -5,6 +5,11 @@ Per channel: RMSE, bias, NRMSE fit percent, Theil's inequality coefficient, a ro
 estimate; the residual autocorrelation with its 99 % band and a Ljung-Box whiteness test;
 the cross-correlation of the residual with each input and candidate regressor with its 99 %
 band and a Bonferroni-corrected test.
+
+On multi-rate data (a ``mask`` saying which samples exist) every statistic of a channel is
+computed on that channel's own samples: its residual sequence at the times it was sampled
+(lags count the channel's samples, not the time grid's), with the regressors read at the
+same times, and the bands and tests use the channel's own sample count.
 """
 
 from __future__ import annotations
@@ -44,6 +49,8 @@ class ChannelStats:
             its chi-squared p-value.
         max_acf: largest ``|r_k|``, k = 1..L; ``acf_outside``: lags outside the 99 % band.
         white: passes the whiteness test at the analysis's corrected level.
+        n_samples: the channel's samples the statistics use (its own, on multi-rate data).
+        max_lag: L, the lags of its whiteness test and cross-correlations.
     """
 
     rmse: float
@@ -57,6 +64,8 @@ class ChannelStats:
     max_acf: float
     acf_outside: int
     white: bool
+    n_samples: int
+    max_lag: int
 
 
 @dataclasses.dataclass
@@ -65,11 +74,14 @@ class ResidualAnalysis:
 
     Attributes:
         channels: output channel names; ``t``: sample times [s].
-        residuals: ``(n, k)`` measured minus predicted.
+        residuals: ``(n, k)`` measured minus predicted; NaN where a sample is missing.
         stats: ``{channel: ChannelStats}``.
-        acf: ``{channel: (L + 1,)}`` autocorrelation, lag 0..L; ``band``: the 99 %
-            confidence half-width ``2.576 / sqrt(N)`` for a white residual.
-        ccf: ``{channel: {regressor: (2L + 1,)}}`` for lags -L..L.
+        acf: ``{channel: (L_c + 1,)}`` autocorrelation, lag 0..L_c (the channel's own lags);
+            ``band``: the 99 % confidence half-width ``2.576 / sqrt(N)`` for a white
+            residual with N the largest channel sample count; ``bands``: per channel, with
+            that channel's own N (all equal to ``band`` on single-rate data).
+        ccf: ``{channel: {regressor: (2L_c + 1,)}}`` for lags -L_c..L_c.
+        max_lag: the largest L_c; ``n_samples``: ``{channel: N_c}``.
         xcorr: ``{channel: {regressor: {"max_abs", "lag", "p", "correlated"}}}``, where ``p``
             is the Bonferroni p-value over lags of the largest ``|r_k|`` and ``correlated``
             means ``p`` is below the corrected level.
@@ -90,6 +102,8 @@ class ResidualAnalysis:
     level: float
     white: bool
     uncorrelated: bool
+    bands: dict = dataclasses.field(default_factory=dict)
+    n_samples: dict = dataclasses.field(default_factory=dict)
 
     @property
     def passes(self) -> bool:
@@ -112,6 +126,8 @@ class ResidualAnalysis:
             "level": self.level,
             "max_lag": self.max_lag,
             "band_99": self.band,
+            "band_99_per_channel": dict(self.bands),
+            "n_samples": dict(self.n_samples),
             "white": self.white,
             "uncorrelated": self.uncorrelated,
             "passes": self.passes,
@@ -135,6 +151,7 @@ def analyse_residuals(
     *,
     max_lag: int | None = None,
     level: float = 0.01,
+    mask: np.ndarray | None = None,
 ) -> ResidualAnalysis:
     """Compare measured ``y`` with predicted ``yhat`` (both ``(n, k)``, ``channels`` order).
 
@@ -143,12 +160,19 @@ def analyse_residuals(
         y, yhat: measurements and the model's prediction.
         channels: the channel names of the columns.
         regressors: ``{name: (n,)}`` to cross-correlate the residuals with (e.g. the wind
-            inputs, height, airspeed; see :data:`REGRESSOR_DESCRIPTIONS`).
-        max_lag: lags of the auto- and cross-correlations (default :func:`default_max_lag`).
+            inputs, height, airspeed; see :data:`REGRESSOR_DESCRIPTIONS`); finite wherever a
+            channel was sampled.
+        max_lag: lags of the auto- and cross-correlations (default per channel
+            :func:`default_max_lag` of its sample count).
         level: family-wise significance level of the tests.
+        mask: ``(n, k)`` bool, True where channel j was sampled at ``t[i]`` (multi-rate
+            data, e.g. ``data.masks(channels)``); ``y`` and ``yhat`` are ignored where it is
+            False (NaN allowed there). Default: every sample exists.
 
     Raises:
-        ValueError: shapes that do not match, fewer than 10 samples, non-finite values.
+        ValueError: shapes that do not match, fewer than 10 samples in a channel, non-finite
+            values where a sample exists (without ``mask``: anywhere), a ``max_lag`` that
+            does not fit a channel.
     """
     y = np.asarray(y, dtype=float)
     yhat = np.asarray(yhat, dtype=float)
@@ -158,51 +182,68 @@ def analyse_residuals(
         raise ValueError(f"analyse_residuals: y {y.shape}, yhat {yhat.shape}, t {t.shape} and {len(channels)} channels "
                          "do not match")
     n = y.shape[0]
-    if n < 10:
-        raise ValueError(f"analyse_residuals needs at least 10 samples, got {n}")
-    if not (np.all(np.isfinite(y)) and np.all(np.isfinite(yhat))):
+    if mask is None:
+        mask = np.ones(y.shape, dtype=bool)
+    else:
+        mask = np.asarray(mask, dtype=bool)
+        if mask.shape != y.shape:
+            raise ValueError(f"analyse_residuals: mask {mask.shape} does not match y {y.shape}")
+    if not (np.all(np.isfinite(y[mask])) and np.all(np.isfinite(yhat[mask]))):
         raise ValueError("analyse_residuals: the measurements or the prediction contain NaN or inf "
-                         "(did the simulation fail?)")
-    L = default_max_lag(n) if max_lag is None else int(max_lag)
-    if not 1 <= L < n // 2:
-        raise ValueError(f"max_lag must be in [1, {n // 2 - 1}], got {L}")
+                         "(did the simulation fail? for multi-rate data pass mask=data.masks(channels))")
+    counts = mask.sum(axis=0)
+    short = {c: int(m) for c, m in zip(channels, counts) if m < 10}
+    if short:
+        raise ValueError(f"analyse_residuals needs at least 10 samples per channel, got {short}")
     regressors = {k: np.asarray(v, dtype=float) for k, v in (regressors or {}).items()}
     for k, v in regressors.items():
         if v.shape != (n,):
             raise ValueError(f"regressor {k!r} has shape {v.shape}, expected ({n},)")
-    e = y - yhat
-    band = norm_isf(0.005) / math.sqrt(n)
+    e = np.where(mask, y - np.where(mask, yhat, 0.0), np.nan)
+    z99 = norm_isf(0.005)
+    band = z99 / math.sqrt(int(np.max(counts)))
     level_white = level / len(channels)
     n_pairs = max(1, len(channels) * len(regressors))
     level_xc = level / n_pairs
 
-    stats, acfs, ccfs, xcorr = {}, {}, {}, {}
+    stats, acfs, ccfs, xcorr, bands, n_samples = {}, {}, {}, {}, {}, {}
     for j, c in enumerate(channels):
-        ej, yj, hj = e[:, j], y[:, j], yhat[:, j]
+        keep = mask[:, j]
+        nj = int(np.sum(keep))
+        L = default_max_lag(nj) if max_lag is None else int(max_lag)
+        if not 1 <= L < nj // 2:
+            raise ValueError(f"max_lag must be in [1, {nj // 2 - 1}] (channel {c!r} has {nj} samples), got {L}")
+        ej, yj, hj = e[keep, j], y[keep, j], yhat[keep, j]
         rms = lambda a: float(np.sqrt(np.mean(a * a)))
         den = float(np.linalg.norm(yj - np.mean(yj)))
         fit = 100.0 * (1.0 - float(np.linalg.norm(ej)) / den) if den > 0 else float("nan")
         theil = rms(ej) / (rms(yj) + rms(hj)) if rms(yj) + rms(hj) > 0 else 0.0
+        bj = z99 / math.sqrt(nj)
         r = acf(ej, L)
-        Q, dof = ljung_box(r, n)
+        Q, dof = ljung_box(r, nj)
         p_white = chi2_sf(Q, dof)
         stats[c] = ChannelStats(
             rmse=rms(ej), bias=float(np.mean(ej)), fit_percent=fit, theil=theil, sigma=noise_sigma(ej),
             ljung_box=Q, ljung_box_dof=dof, whiteness_p=p_white, max_acf=float(np.max(np.abs(r[1:]))),
-            acf_outside=int(np.sum(np.abs(r[1:]) > band)), white=bool(p_white >= level_white),
+            acf_outside=int(np.sum(np.abs(r[1:]) > bj)), white=bool(p_white >= level_white), n_samples=nj,
+            max_lag=L,
         )
-        acfs[c] = r
+        acfs[c], bands[c], n_samples[c] = r, bj, nj
         ccfs[c], xcorr[c] = {}, {}
         for u, uv in regressors.items():
-            rc = ccf(ej, uv, L)
+            uj = uv[keep]
+            if not np.all(np.isfinite(uj)):
+                raise ValueError(f"regressor {u!r} is not finite at the samples of channel {c!r}")
+            rc = ccf(ej, uj, L)
             i = int(np.argmax(np.abs(rc)))
-            z = abs(rc[i]) * math.sqrt(n)
+            z = abs(rc[i]) * math.sqrt(nj)
             # two-sided p of the largest of 2L+1 correlations, Bonferroni over the lags
             p = min(1.0, (2 * L + 1) * math.erfc(z / math.sqrt(2)))
             ccfs[c][u] = rc
             xcorr[c][u] = {"max_abs": float(abs(rc[i])), "lag": i - L, "p": p, "correlated": bool(p < level_xc)}
     return ResidualAnalysis(
-        channels=channels, t=t, residuals=e, stats=stats, acf=acfs, band=band, ccf=ccfs, xcorr=xcorr, max_lag=L,
-        level=level, white=all(s.white for s in stats.values()),
+        channels=channels, t=t, residuals=e, stats=stats, acf=acfs, band=band, ccf=ccfs, xcorr=xcorr,
+        max_lag=max(s.max_lag for s in stats.values()), level=level, white=all(s.white for s in stats.values()),
         uncorrelated=not any(x["correlated"] for regs in xcorr.values() for x in regs.values()),
+        bands=bands, n_samples=n_samples,
     )

@@ -31,7 +31,7 @@ from ..data._flightdata import PAPER_CHANNELS
 from ..estimate._cost import PEMCost, make_pem_cost
 from ..estimate._gradient import LeastSquaresFit, fit_multistart
 from ..estimate._parameters import MODEL_PARAMETER_NAMES, Parameter, ParameterSpace, paper_parameters
-from ..estimate._study import initial_guesses
+from ..estimate._study import first_samples, initial_guesses
 from ..model._dynamics import body_to_ned, flight_conditions, vector_field
 from ..model._effects import AbstractEffect
 from ..model._library import effect_library
@@ -313,13 +313,14 @@ class CandidateModels:
             missing = [c for c in _MOTION if c not in data.channels]
             if missing:
                 raise ValueError(f"the default parameter box needs the first sample of {missing}; give `space`")
-            space = paper_parameters(data)
+            space = paper_parameters(first_samples(data))
         self.base = space
         self.space = space.with_effects(self.candidates)
         self.channels = tuple(channels)
         cost = make_pem_cost(data, self.space, effects=self.candidates, channels=self.channels, system=system)
         self.cost = dataclasses.replace(cost, space=_canonical(self.space))
         self.pem_weights = np.asarray(cost.weights)  # Eqn 22, for the reported PEM cost
+        self.mask = np.asarray(cost.mask) > 0  # (n, k): True where the sample exists (multi-rate data)
         self.groups = {lab: tuple(i for i, n in enumerate(self.space.names) if n.startswith(lab + "."))
                        for lab in self.candidates}
         self.n_base = len(space)
@@ -380,14 +381,28 @@ class CandidateModels:
         return yhat, status, states
 
     def measured(self) -> np.ndarray:
-        return np.asarray(self.cost.y)
+        """The fitted channels' measurements ``(n, k)``; NaN where a sample is missing
+        (:attr:`mask` is False)."""
+        return np.where(self.mask, np.asarray(self.cost.y), np.nan)
+
+    @property
+    def n_residuals(self) -> int:
+        """The number of measured samples over all fitted channels (``mask.sum()``; ``n k``
+        on single-rate data): the N of the BIC."""
+        return int(np.sum(self.mask))
 
     def chi2(self, yhat: np.ndarray) -> float:
-        e = (self.measured() - yhat) / self.sigma
-        return float(np.sum(e * e)) if np.all(np.isfinite(e)) else float("inf")
+        """``sum (e / sigma)^2`` over the samples that exist (``inf`` if the prediction is
+        not finite at one of them)."""
+        e = np.where(self.mask, (np.asarray(self.cost.y) - yhat) / self.sigma, 0.0)
+        ok = np.all(np.isfinite(np.where(self.mask, yhat, 0.0)))
+        return float(np.sum(e * e)) if ok and np.all(np.isfinite(e)) else float("inf")
 
     def whitened_jacobian(self, theta) -> tuple[np.ndarray, np.ndarray]:
-        """``(rho (n k,), J (n k, p))`` whitened residuals and their Jacobian [physical units]."""
+        """``(rho (n k,), J (n k, p))`` whitened residuals and their Jacobian [physical units].
+
+        Rows are sample-major (sample i, channel c at ``i k + c``); a missing sample's row is
+        exactly 0 in both (the cost's mask), so it adds nothing to ``J^T J`` or ``J^T rho``."""
         r, J = _jacobian(self.cost, jnp.asarray(theta, dtype=float))
         scale = np.tile(1.0 / (np.sqrt(np.asarray(self.cost.weights)) * self.sigma), len(self.data.t))
         return np.asarray(r) * scale, np.asarray(J) * scale[:, None]
@@ -399,7 +414,10 @@ class CandidateModels:
         for k in ("wind_x", "wind_y"):
             if k in self.data.inputs:
                 out[k] = np.asarray(self.data.inputs[k], dtype=float)
-        z = np.asarray(self.data.channels["Z"]) if "Z" in self.data.channels else np.asarray(states)[:, 11]
+        z = np.asarray(states)[:, 11]
+        if "Z" in self.data.channels:  # the measured height where it exists, the model's elsewhere
+            zm = np.asarray(self.data.channels["Z"], dtype=float)
+            z = np.where(np.isnan(zm), z, zm)
         out.update(height=-z, airspeed=airspeed, alpha_T=alpha_T, qbar=qbar, heading=np.asarray(states)[:, 8],
                    time=np.asarray(self.data.t, dtype=float))
         return out
@@ -456,20 +474,22 @@ class CandidateModels:
         thetas = np.atleast_2d(thetas)
         fixed_list = fixed_list or [{}] * len(thetas)
         yhat, status, states = self.predict(thetas)
-        y = self.measured()
+        y = self.measured()  # NaN where missing
+        y0 = np.where(self.mask, y, 0.0)
         w = self.pem_weights
-        n_res = y.size
+        n_res = self.n_residuals
         out = []
         for eff, th, fx, yh, st, xs in zip(effects_list, thetas, fixed_list, yhat, status, states):
             free = self.free_indices(eff, fx)
             ok = int(st) == 0 and np.all(np.isfinite(yh))
-            pem = float(np.sum((y - yh) ** 2 * w)) if ok else float("inf")
+            pem = float(np.sum(np.where(self.mask, y0 - yh, 0.0) ** 2 * w)) if ok else float("inf")
             if not ok:
                 c2 = float("inf")
             else:
                 c2 = self.chi2(yh) if self.sigma is not None else float("nan")
             k = len(free)
-            ra = analyse_residuals(self.data.t, y, yh, self.channels, self.regressors(th, xs)) if ok else None
+            ra = (analyse_residuals(self.data.t, y, yh, self.channels, self.regressors(th, xs), mask=self.mask)
+                  if ok else None)
             out.append(ModelFit(effects=tuple(eff), free=tuple(self.names[i] for i in free), theta=th, pem_cost=pem,
                                 chi2=c2, n_params=k, aic=c2 + 2 * k, bic=c2 + k * math.log(n_res), residuals=ra,
                                 status=int(st), prediction=yh))
@@ -478,10 +498,13 @@ class CandidateModels:
     def set_noise(self, yhat=None, sigma=None) -> np.ndarray:
         """Set the per-channel noise sigma -- given, or estimated from a fit's residuals
         (:func:`noise_sigma`) -- and from then on fit by maximum likelihood: the fits'
-        weights become ``1 / sigma^2`` (the reported PEM cost keeps Eqn 22's weights)."""
+        weights become ``1 / sigma^2`` (the reported PEM cost keeps Eqn 22's weights).
+
+        Each channel's sigma is estimated from its own samples only (the residual sequence
+        at the times the channel was sampled)."""
         if sigma is None:
             e = self.measured() - yhat
-            sigma = [max(noise_sigma(e[:, j]), 1e-12) for j in range(e.shape[1])]
+            sigma = [max(noise_sigma(e[self.mask[:, j], j]), 1e-12) for j in range(e.shape[1])]
         self.sigma = np.asarray(sigma, dtype=float)
         if self.sigma.shape != (len(self.channels),) or not np.all(self.sigma > 0):
             raise ValueError(f"sigma must be {len(self.channels)} positive numbers, got {sigma}")
@@ -772,31 +795,49 @@ def diagnose(
     return diag
 
 
+#: The fewest times at which every motion channel was sampled for the force hint to run.
+HINT_MIN_COMMON_SAMPLES = 20
+
+
 def _hint(search: CandidateModels, fit: ModelFit) -> ForceHint | None:
+    """The equation-error force hint at the times where all six motion channels were
+    sampled (every time on single-rate data); None without them or with fewer than
+    :data:`HINT_MIN_COMMON_SAMPLES` such times."""
     data = search.data
     need = [c for c in _MOTION if c not in data.channels]
     if need:
         return None
+    rows = np.all(np.stack([~np.isnan(np.asarray(data.channels[c], dtype=float)) for c in _MOTION], axis=1), axis=1)
+    if int(np.sum(rows)) < HINT_MIN_COMMON_SAMPLES:
+        return None
     _, _, states = search.predict(fit.theta[None])
-    states = states[0]
-    pos = np.stack([np.asarray(data.channels[c]) for c in ("X", "Y", "Z")], axis=1)
-    vel = np.stack([np.asarray(data.channels[c]) for c in ("Xdot", "Ydot", "Zdot")], axis=1)
-    t = np.asarray(data.t, dtype=float)
-    wx = np.asarray(data.inputs.get("wind_x", np.zeros_like(t)), dtype=float)
-    wy = np.asarray(data.inputs.get("wind_y", np.zeros_like(t)), dtype=float)
+    states = np.asarray(states[0])
+    out = output_channels(jnp.asarray(states))
+    # velocity features from the model's trajectory, not the measurements: the measurement
+    # noise is in the residual force too, and a regressor carrying it would explain it
+    vm_full = np.stack([np.asarray(out[c]) for c in ("Xdot", "Ydot", "Zdot")], axis=1)
+    pos_full = np.stack([np.asarray(data.channels[c]) for c in ("X", "Y", "Z")], axis=1)
+    vel = np.stack([np.asarray(data.channels[c]) for c in ("Xdot", "Ydot", "Zdot")], axis=1)[rows]
+    # the model's acceleration is evaluated on the whole grid (one compiled program for every
+    # dataset of this shape) and read at `rows`; elsewhere it sees the model's own motion
+    pos_full = np.where(rows[:, None], pos_full, states[:, 9:12])
+    t_full = np.asarray(data.t, dtype=float)
+    t = t_full[rows]
+    wx = np.asarray(data.inputs.get("wind_x", np.zeros_like(t_full)), dtype=float)[rows]
+    wy = np.asarray(data.inputs.get("wind_y", np.zeros_like(t_full)), dtype=float)[rows]
 
     def accel(v_s):
-        return np.asarray(_hybrid_acceleration(search.cost, jnp.asarray(fit.theta), jnp.asarray(states),
-                                               jnp.asarray(pos), jnp.asarray(v_s)))
+        v_full = vm_full.copy()
+        v_full[rows] = v_s
+        a = np.asarray(_hybrid_acceleration(search.cost, jnp.asarray(fit.theta), jnp.asarray(states),
+                                            jnp.asarray(pos_full), jnp.asarray(v_full)))
+        return a[rows]
 
     from ._hint import savgol_derivative
 
     v_s = np.stack([savgol_derivative(vel[:, i], t, smooth=True) for i in range(3)], axis=1)
     span = max(t[-1] - t[0], 1e-9)
-    # velocity features from the model's trajectory, not the measurements: the measurement
-    # noise is in the residual force too, and a regressor carrying it would explain it
-    out = output_channels(jnp.asarray(states))
-    vm = np.stack([np.asarray(out[c]) for c in ("Xdot", "Ydot", "Zdot")], axis=1)
+    pos, vm = pos_full[rows], vm_full[rows]
     features = {
         "const": np.ones_like(t), "height": -pos[:, 2] / 1000.0, "wind_x": wx, "wind_y": wy,
         "air_x": vm[:, 0] - wx, "air_y": vm[:, 1] - wy, "air_z": vm[:, 2],

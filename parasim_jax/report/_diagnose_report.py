@@ -40,9 +40,14 @@ def plot_residuals(diag, path=None):
     axes = np.atleast_1d(axes)
     t = diag.nominal.residuals.t
     for j, (ax, c) in enumerate(zip(axes, ch)):
-        ax.plot(t, diag.nominal.residuals.residuals[:, j], color="tab:red", lw=1, label=_label(diag.nominal))
-        if after is not None:
-            ax.plot(t, after.residuals.residuals[:, j], color="tab:blue", lw=1, label=_label(after))
+        # each channel at its own samples (NaN where it was not sampled, on multi-rate data)
+        for f, color in ((diag.nominal, "tab:red"), (after, "tab:blue")):
+            if f is None:
+                continue
+            r = f.residuals.residuals[:, j]
+            ok = np.isfinite(r)
+            sparse = ok.sum() < 0.5 * ok.size
+            ax.plot(t[ok], r[ok], color=color, lw=1, marker="." if sparse else None, ms=3, label=_label(f))
         s = diag.sigma[c]
         ax.axhspan(-2 * s, 2 * s, color="0.85", zorder=0, label="±2σ noise")
         ax.set_ylabel(f"{c} [{_UNITS.get(c, '')}]")
@@ -60,11 +65,13 @@ def plot_whiteness(diag, path=None):
     fig, axes = plt.subplots(2, math.ceil(len(ch) / 2), figsize=(10, 5), sharey=True)
     for ax, c in zip(np.ravel(axes), ch):
         ra = diag.nominal.residuals
-        lags = np.arange(ra.max_lag + 1)
+        lags = np.arange(len(ra.acf[c]))  # the channel's own lags (its own samples)
         ax.stem(lags[1:], ra.acf[c][1:], linefmt="tab:red", markerfmt=".", basefmt=" ", label="nominal")
         if after is not None:
-            ax.plot(lags[1:], after.residuals.acf[c][1:], "o-", color="tab:blue", ms=3, lw=1, label=_label(after))
-        ax.axhspan(-ra.band, ra.band, color="0.85", zorder=0)
+            la = np.arange(len(after.residuals.acf[c]))
+            ax.plot(la[1:], after.residuals.acf[c][1:], "o-", color="tab:blue", ms=3, lw=1, label=_label(after))
+        band = ra.bands.get(c, ra.band)
+        ax.axhspan(-band, band, color="0.85", zorder=0)
         ax.set_title(f"{c}: LB p = {ra.stats[c].whiteness_p:.1g}" + (
             f" → {after.residuals.stats[c].whiteness_p:.2g}" if after is not None else ""), fontsize=9)
         ax.set_xlabel("lag [samples]")
@@ -91,7 +98,9 @@ def plot_xcorr(diag, path=None):
                     ax.plot(k, i, "o", color="cyan", ms=4)
         ax.set_xticks(range(len(regs)), regs, rotation=45, ha="right", fontsize=8)
         ax.set_yticks(range(len(ra.channels)), ra.channels)
-        ax.set_title(f"{_label(f)}: max |r|, 99 % band {ra.band:.2f}", fontsize=9)
+        bands = [ra.bands.get(c, ra.band) for c in ra.channels]
+        btxt = f"{ra.band:.2f}" if max(bands) - min(bands) < 5e-3 else f"{min(bands):.2f}..{max(bands):.2f}"
+        ax.set_title(f"{_label(f)}: max |r|, 99 % band {btxt}", fontsize=9)
     fig.colorbar(im, ax=axes[0].tolist(), shrink=0.8)
     return _save(fig, path)
 
@@ -179,7 +188,13 @@ def truth_check(diag, truth) -> dict:
     and each relevant model's PEM cost over the noise floor."""
     from ..data import noise_floor
 
-    floor = noise_floor(truth, diag.search.pem_weights, len(diag.nominal.residuals.t), channels=diag.channels)
+    # E[H] = sum_c N_c P_cc sigma_c^2 with each channel's own sample count N_c (multi-rate data)
+    counts = diag.search.mask.sum(axis=0)
+    if np.all(counts == len(diag.nominal.residuals.t)):
+        floor = noise_floor(truth, diag.search.pem_weights, len(diag.nominal.residuals.t), channels=diag.channels)
+    else:
+        floor = float(sum(noise_floor(truth, {c: float(w)}, int(n_c), channels=(c,))
+                          for c, w, n_c in zip(diag.channels, diag.search.pem_weights, counts)))
     hidden = dict(truth.get("effect_params", {}))
     labels = sorted({k.split(".")[0] for k in hidden})
     out = {"noise_floor": floor, "hidden_effects": labels, "hidden_params": hidden,
@@ -209,6 +224,10 @@ def diagnosis_markdown(diag, truth_summary=None) -> str:
     for c, s in d.nominal.residuals.stats.items():
         lines.append(f"| {c} | {s.rmse:.4g} | {s.bias:+.3g} | {s.fit_percent:.2f} | {s.theil:.3g} | {s.sigma:.3g} | "
                      f"{s.whiteness_p:.2g} | {'yes' if s.white else 'no'} |")
+    counts = {c: s.n_samples for c, s in d.nominal.residuals.stats.items()}
+    if len(set(counts.values())) > 1:
+        lines += ["", "Multi-rate data: each channel's statistics use its own samples ("
+                  + ", ".join(f"{c} {n}" for c, n in counts.items()) + ")."]
     lines += ["", "## Candidate effects", "",
               "| rank | effect | score | dof | score p | distinguishable | refit cost drop | LR p | ΔAIC | ΔBIC | estimates (± SE) |",
               "|---|---|---|---|---|---|---|---|---|---|---|"]

@@ -398,8 +398,9 @@ def plot_trajectory_3d_fit(result: StudyResult, data, traj: Trajectory | None = 
     fig = Figure(figsize=(7.5, 6.5))
     ax = fig.add_subplot(projection="3d")
     if all(c in data.channels for c in ("X", "Y", "Z")):
-        ax.scatter(data.channels["Y"], data.channels["X"], -np.asarray(data.channels["Z"]), color="k", s=4,
-                   label="measured", depthshade=False)
+        pts = np.stack([np.asarray(data.channels[c], dtype=float) for c in ("Y", "X", "Z")], axis=1)
+        pts = pts[np.all(np.isfinite(pts), axis=1)]  # the times all three were sampled (multi-rate data)
+        ax.scatter(pts[:, 0], pts[:, 1], -pts[:, 2], color="k", s=4, label="measured", depthshade=False)
     xs, ys, alt = np.asarray(traj["X"]), np.asarray(traj["Y"]), -np.asarray(traj["Z"])
     ax.plot(ys, xs, alt, color="C0", lw=1.8, label="simulated (median model)")
     floor = float(np.min(alt))
@@ -432,7 +433,11 @@ def plot_errors(result: StudyResult, data, traj: Trajectory | None = None,
         note = ""
         if ch in data.channels:
             err = np.asarray(data.channels[ch]) - np.asarray(traj[ch])
-            ax.plot(t, err, color="C1", lw=1.2, label="measured - simulated")
+            ok = np.isfinite(err)  # the channel's own samples (NaN where it was not sampled)
+            sparse = ok.sum() < 0.5 * ok.size
+            ax.plot(t[ok], err[ok], color="C1", lw=1.2, marker="." if sparse else None, ms=3,
+                    label="measured - simulated")
+            err = err[ok]
             rms, emax = float(np.sqrt(np.mean(err**2))), float(np.max(np.abs(err)))
             note = f"RMS {rms:.3g} {unit}, max |e| {emax:.3g} {unit}"
             if ch in ("X", "Y", "Z"):
@@ -467,14 +472,19 @@ def plot_errors(result: StudyResult, data, traj: Trajectory | None = None,
 
 def wind_error_xcorr(result: StudyResult, data, traj: Trajectory | None = None, max_lag: int | None = None,
                      confidence: float = 0.99) -> CrossCorrelation:
-    """Fig. 24's numbers: cross-correlation of ``data.inputs['wind_x']`` with the X-position error."""
+    """Fig. 24's numbers: cross-correlation of ``data.inputs['wind_x']`` with the X-position error.
+
+    On multi-rate data, at the times X was sampled (lags in X's own samples, ``dt`` its
+    median sample step)."""
     _check(result, data)
     if "wind_x" not in data.inputs or "X" not in data.channels:
         raise ValueError("the X-wind / X-position cross-correlation needs input 'wind_x' and channel 'X' in the data")
     traj, _ = _traj(result, traj)
     err = np.asarray(data.channels["X"]) - np.asarray(traj["X"])
-    dt = float(np.median(np.diff(np.asarray(data.t))))
-    return cross_correlation(data.inputs["wind_x"], err, dt=dt, max_lag=max_lag, confidence=confidence)
+    ok = np.isfinite(err)
+    dt = float(np.median(np.diff(np.asarray(data.t)[ok])))
+    return cross_correlation(np.asarray(data.inputs["wind_x"])[ok], err[ok], dt=dt, max_lag=max_lag,
+                             confidence=confidence)
 
 
 def plot_wind_error_xcorr(result: StudyResult, data, traj: Trajectory | None = None, max_lag: int | None = None,
@@ -592,14 +602,20 @@ def study_summary(result: StudyResult, data, traj: Trajectory | None = None, tru
     if truth is not None:
         weights = dict(zip(result.cost.channels, map(float, np.asarray(result.cost.weights))))
         n = int(np.asarray(result.cost.ts).shape[0])
-        floor = _noise_floor(truth, weights, n)
+        counts = dict(zip(result.cost.channels, map(int, np.asarray(result.cost.mask).sum(axis=0))))
+        if all(v == n for v in counts.values()):
+            floor = _noise_floor(truth, weights, n)
+        else:  # multi-rate data: each channel's own sample count, sum_i N_i P_ii sigma_i^2
+            floor = float(sum(_noise_floor(truth, {c: w}, counts[c], channels=(c,)) for c, w in weights.items()))
         ratio = np.asarray(result.final_cost)[inl] / floor
         ratio = ratio[np.isfinite(ratio)]
-        p, k = len(sp), len(result.cost.channels)
+        p, n_res = len(sp), sum(counts.values())
         nf = {
-            "value": floor, "n_samples": n, "weights": weights,
-            "definition": "E[H] at the true parameters = N sum_i P_ii sigma_i^2 (pure measurement noise)",
-            "expected_after_fit": floor * (1.0 - p / (n * k)),
+            "value": floor, "n_samples": n, "n_samples_per_channel": counts, "weights": weights,
+            "weight_rule": getattr(result.cost, "weight_rule", "paper"),
+            "definition": "E[H] at the true parameters = sum_i N_i P_ii sigma_i^2 (pure measurement noise; "
+                          "N_i = channel i's samples)",
+            "expected_after_fit": floor * (1.0 - p / n_res),
             "final_cost_ratio": _ratio_stats(ratio),
             "ratio_over": "inlier starts",
         }
