@@ -250,7 +250,8 @@ def data_noise_sigma(t, y, order: int = NOISE_DIFFERENCE_ORDER) -> float:
     c /= np.linalg.norm(c, axis=1, keepdims=True)
     r = np.sum(c * y[idx], axis=1)
     sigma = float(1.4826 * np.median(np.abs(r - np.median(r))))
-    if not (sigma > 0 and math.isfinite(sigma)):
+    # below rounding level (a constant channel differenced at irregular times is not exactly 0)
+    if not (sigma > 1e-12 * float(np.max(np.abs(y))) and math.isfinite(sigma)):
         raise ValueError(f"the noise estimate is {sigma!r} (a constant or quantised channel?); give sigma explicitly")
     return sigma
 
