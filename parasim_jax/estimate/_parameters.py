@@ -301,9 +301,9 @@ def paper_parameters(
             at the first sample time (SI, NED), or a :class:`~parasim_jax.data.FlightData`
             (its first sample is taken).
     """
-    if hasattr(first_sample, "channels"):  # FlightData
-        ch = first_sample.channels
-        first_sample = {k: float(ch[k][0]) for k in _FIRST_SAMPLE if k in ch}
+    if hasattr(first_sample, "channels"):  # FlightData: each channel's first present sample
+        data = first_sample
+        first_sample = data.first_sample([k for k in _FIRST_SAMPLE if k in data.channels])
     missing = [k for k in _FIRST_SAMPLE if k not in first_sample]
     if missing:
         raise ValueError(f"paper_parameters needs the first sample of {missing}")

@@ -195,7 +195,17 @@ def read_atmosphere(path: str | os.PathLike, datum_altitude: float) -> tuple[Abs
             the sounding file (naming that file, column and row).
     """
     path = Path(path)
-    obj = _load_json_object(path, "atmosphere file")
+    return atmosphere_from_dict(_load_json_object(path, "atmosphere file"), datum_altitude, where=path)
+
+
+def atmosphere_from_dict(obj: dict, datum_altitude: float, where: str | os.PathLike = "atmosphere") -> tuple[
+        AbstractAtmosphere, AltitudeTableWind | None]:
+    """:func:`read_atmosphere` of an already-parsed object (e.g. a FlightData's
+    ``metadata["atmosphere"]``, which :func:`parasim_jax.read_log` writes); ``where`` names it
+    in messages and is the folder a sounding's relative ``file`` is relative to."""
+    path = Path(where)
+    if not isinstance(obj, dict):
+        raise ValueError(f"{path}: the atmosphere must be a JSON object, got {type(obj).__name__}")
     if "model" not in obj:
         raise ValueError(f"{path}: missing key 'model' (one of {sorted(_ATMOSPHERE_KEYS)})")
     model = obj["model"]
@@ -240,6 +250,7 @@ _VECTOR_FIELDS = ("R_CB", "R_DB")
 _TABLE_FIELDS = {"cd_table": "even", "cm_table": "odd"}
 _SPEC_KEYS = ("mass_kg", "nominal_diameter_m", "cd")
 _PRESETS = {"G12": G12}
+_NOTE_KEYS = {"description", "source"}  # free text, kept with the file and ignored
 
 
 def _override(path: Path, obj: dict, key: str):
@@ -282,7 +293,8 @@ def read_system(path: str | os.PathLike) -> ParachuteSystem:
 
         {"preset": "G12"}
 
-    each with optional :class:`~parasim_jax.ParachuteSystem` field overrides under their
+    each with optional ``description`` and ``source`` texts (ignored) and optional
+    :class:`~parasim_jax.ParachuteSystem` field overrides under their
     field names (SI units): numbers for ``mass`` (preset only; give ``mass_kg`` otherwise),
     ``Ixx, Iyy, Izz`` [kg m^2], ``J1`` [kg m], ``R_p, l_SL, c_ref`` [m], ``S_ref`` [m^2],
     ``gravity`` [m/s^2]; lists of 3 numbers for ``R_CB, R_DB`` [m]; and
@@ -312,7 +324,7 @@ def read_system(path: str | os.PathLike) -> ParachuteSystem:
         presets = {k.lower(): k for k in _PRESETS}
         if not isinstance(name, str) or name.replace("-", "").lower() not in presets:
             raise ValueError(f"{path}: key 'preset' must be one of {sorted(_PRESETS)}, got {json.dumps(name)}")
-        _check_keys(path, obj, fields | {"preset"}, f"preset {name!r}")
+        _check_keys(path, obj, fields | {"preset"} | _NOTE_KEYS, f"preset {name!r}")
         build, fixed = _PRESETS[presets[name.replace("-", "").lower()]], {}
     else:
         missing = [k for k in _SPEC_KEYS if k not in obj]
@@ -323,7 +335,7 @@ def read_system(path: str | os.PathLike) -> ParachuteSystem:
             )
         if "mass" in obj:
             raise ValueError(f"{path}: key 'mass' is given by 'mass_kg' in a spec (a 'mass' override is for presets)")
-        _check_keys(path, obj, (fields - {"mass"}) | set(_SPEC_KEYS), "a system spec")
+        _check_keys(path, obj, (fields - {"mass"}) | set(_SPEC_KEYS) | _NOTE_KEYS, "a system spec")
         fixed = {k: _number(path, obj, k, positive=True) for k in _SPEC_KEYS}
         build = system_from_spec
     overrides = {k: _override(path, obj, k) for k in obj if k in fields}
@@ -333,3 +345,20 @@ def read_system(path: str | os.PathLike) -> ParachuteSystem:
         return build(**overrides)
     except ValueError as e:
         raise ValueError(f"{path}: {e}") from None
+
+
+def data_atmosphere(data, override: str | os.PathLike | None = None) -> AbstractAtmosphere:
+    """The atmosphere a dataset was flown in.
+
+    ``override`` (a JSON file, :func:`read_atmosphere`) if given; else the dataset's
+    ``metadata["atmosphere"]`` (what :func:`parasim_jax.read_log` records: the day's
+    atmosphere at the site); else the ISA. The datum is ``metadata["datum_altitude_m"]``
+    (default 0: sea level), so the field elevation is never silently dropped.
+    """
+    meta = getattr(data, "metadata", {}) or {}
+    datum = float(meta.get("datum_altitude_m", 0.0))
+    if override is not None:
+        return read_atmosphere(override, datum)[0]
+    if isinstance(meta.get("atmosphere"), dict):
+        return atmosphere_from_dict(meta["atmosphere"], datum, where=f"{getattr(data, 'name', 'data')} metadata")[0]
+    return ISA(datum_altitude=datum)

@@ -1,0 +1,115 @@
+"""Fit a canopy's drag to one logged descent: ``python -m parasim_jax.descent``.
+
+With no options it fits the bundled real flight (the Prometheus 2022 TeleMetrum log, its
+main-canopy descent) with the bundled description of that rocket. ``--data`` takes either a
+flight-test dataset (``flight.csv`` + ``flight.json``, e.g. written by ``python -m
+parasim_jax.ingest``) or a logger's raw file (ingested on the fly, ``--window``). The
+atmosphere is the dataset's own (the day's, recorded by the ingest) unless ``--atmosphere``
+is given. Writes ``descent.json``, ``report.md`` and ``figures/descent.png``.
+"""
+
+from __future__ import annotations
+
+import sys
+import textwrap
+from datetime import datetime, timezone
+from pathlib import Path
+
+from ._common import EXIT_BAD_INPUT, HelpFormatter, number
+from .ingest import _window
+
+LOG_DIR = Path(__file__).resolve().parents[2] / "data" / "logs"
+DEFAULT_LOG = LOG_DIR / "prometheus_2022_telemetrum.csv"
+DEFAULT_SYSTEM = LOG_DIR / "prometheus_2022_system.json"
+
+
+def build_parser():
+    import argparse
+
+    p = argparse.ArgumentParser(
+        prog="python -m parasim_jax.descent",
+        description=textwrap.fill(
+            "Estimate the effective drag coefficient of a canopy, the initial state and a constant wind from one "
+            "logged descent, with standard errors (inflated for coloured residuals), flags for estimates on their "
+            "bounds, the cost against the noise floor and a check that the data can be the given system.", width=88),
+        epilog=textwrap.fill("Exit status: 0 on success; 2 for bad options or bad files (before any fitting).", width=88),
+        formatter_class=HelpFormatter, allow_abbrev=False)
+    p.add_argument("--data", type=Path, default=DEFAULT_LOG, metavar="PATH",
+                   help="flight.csv (with its flight.json) or a logger's raw file")
+    p.add_argument("--window", type=_window, default="main", metavar="main|drogue|T0:T1",
+                   help="for a raw log: the descent to keep")
+    p.add_argument("--system", type=Path, default=DEFAULT_SYSTEM, metavar="JSON",
+                   help="the parachute system: {mass_kg, nominal_diameter_m, cd} or {preset: G12} (see read_system)")
+    p.add_argument("--atmosphere", type=Path, default=None, metavar="JSON",
+                   help="the day's atmosphere (isa, site or sounding; see read_atmosphere) (default: the dataset's own)")
+    p.add_argument("--wind", choices=("constant", "none"), default="constant",
+                   help="estimate a constant wind, or use the data's (still air without a record)")
+    p.add_argument("--starts", type=number(int, minimum=1), default=2, metavar="N", help="Levenberg-Marquardt starts")
+    p.add_argument("--iterations", type=number(int, minimum=1), default=40, metavar="N", help="steps per start")
+    p.add_argument("--output", type=Path, default=None, metavar="DIR",
+                   help="run folder (default: runs/<YYYYmmdd-HHMMSSZ>-descent)")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    return p
+
+
+def load_data(parser, path: Path, window):
+    """A FlightData from ``flight.csv`` or a raw log (ingested); errors exit with status 2."""
+    from ..data._flightdata import read_flight_data
+
+    if not path.is_file():
+        parser.error(f"--data: {str(path)!r} does not exist")
+    try:
+        if path.with_suffix(".json").is_file() and path.suffix == ".csv":
+            return read_flight_data(path), None
+        from ..logs import IngestOptions, ingest
+
+        ing = ingest(path, IngestOptions(window=window))
+        return ing.flight, ing
+    except (ValueError, FileNotFoundError) as e:
+        parser.error(f"--data: {e}")
+
+
+def main(argv=None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    from .._io import check_output_dir
+
+    out = args.output or Path("runs") / f"{datetime.now(timezone.utc).strftime('%Y%m%d-%H%M%SZ')}-descent"
+    try:
+        check_output_dir(out)
+    except ValueError as e:
+        parser.error(f"--output: {e}")
+    from ..model._spec import data_atmosphere, read_system
+
+    try:
+        system = read_system(args.system)
+    except (ValueError, FileNotFoundError) as e:
+        parser.error(f"--system: {e}")
+    data, _ = load_data(parser, args.data, args.window)
+    try:
+        atmosphere = data_atmosphere(data, args.atmosphere)
+    except (ValueError, FileNotFoundError) as e:
+        parser.error(f"--atmosphere: {e}")
+    import warnings
+
+    from ..estimate._descent import SystemMismatchWarning, fit_descent
+    from ..report._descent_report import write_descent_run
+
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always", SystemMismatchWarning)
+        try:
+            fit = fit_descent(data, system, atmosphere, wind=args.wind, starts=args.starts, iterations=args.iterations,
+                              progress=not args.quiet)
+        except ValueError as e:
+            print(f"{parser.prog}: error: {e}", file=sys.stderr)
+            return EXIT_BAD_INPUT
+    for w in caught:
+        print(f"WARNING: {w.message}", file=sys.stderr)
+    write_descent_run(fit, out, command=" ".join(["python -m parasim_jax.descent", *(argv or sys.argv[1:])]))
+    print(f"wrote {Path(out).resolve()}")
+    print(fit.summary())
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
