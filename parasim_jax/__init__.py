@@ -124,6 +124,8 @@ from .model._spec import (
     read_atmosphere as read_atmosphere,
     read_sounding as read_sounding,
     read_system as read_system,
+    atmosphere_from_dict as atmosphere_from_dict,
+    data_atmosphere as data_atmosphere,
 )
 from .model._table import Table1D as Table1D
 from .model._wind import (
@@ -175,6 +177,16 @@ from .estimate import (
     CompareConfig as CompareConfig,
     compare_methods as compare_methods,
 )
+
+from .estimate._descent import (
+    DescentFit as DescentFit,
+    SystemMismatchWarning as SystemMismatchWarning,
+    check_system as check_system,
+    fit_descent as fit_descent,
+)
+from .estimate._uncertainty import Uncertainty as Uncertainty, effective_cd as effective_cd, parameter_uncertainty as parameter_uncertainty
+from .logs import IngestOptions as IngestOptions, Ingested as Ingested, read_log as read_log
+from .logs import ingest as ingest_log, write_ingest as write_ingest
 
 from .diagnose import (
     CandidateModels as CandidateModels,

@@ -25,6 +25,7 @@ coloured residuals), the ones on a bound, and the cost against the noise floor.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 import warnings
 from typing import Sequence
@@ -151,6 +152,43 @@ class DescentFit:
         """The fitted model's trajectory on the data's time grid."""
         return self.cost_fn.predict(jnp.asarray(self.theta))
 
+    def periodicity(self) -> dict:
+        """The strongest period in each channel's residuals (:func:`~parasim_jax.diagnose._periodic.spectral_peak`)."""
+        from ..diagnose._periodic import spectral_peak
+
+        tr = self.predict()
+        out = {}
+        for c in self.cost_fn.channels:
+            m = self.data.mask(c)
+            e = self.data.channels[c][m] - np.asarray(tr[c])[m]
+            out[c] = spectral_peak(self.data.t[m], e)
+        return out
+
+    def periodic_findings(self, level: float = 0.01) -> list[str]:
+        """Plain-words statements of the residual periods significant at ``level`` whose
+        sinusoid is larger than twice the channel's noise sigma."""
+        from ..diagnose._periodic import p_text
+
+        sig = {c: 1.0 / math.sqrt(w) for c, w in zip(self.cost_fn.channels, np.asarray(self.cost_fn.weights))}
+        out = []
+        for c, pk in self._periodicity.items():
+            if pk and pk["p_value"] <= level and pk["amplitude"] > 2 * sig[c]:
+                unit = "m/s" if c.endswith("dot") else "m"
+                out.append(f"{c} residuals oscillate with a period of {pk['period_s']:.1f} s and an amplitude of "
+                           f"{pk['amplitude']:.2g} {unit} ({100 * pk['power']:.0f} % of their variance; {p_text(pk)}; the "
+                           f"channel's noise sigma is {sig[c]:.2g} {unit})")
+        return out
+
+    @functools.cached_property
+    def _periodicity(self) -> dict:
+        return self.periodicity()
+
+    def figure(self):
+        """Measured and fitted channels against time and the residuals against height."""
+        from ..report._descent_report import descent_figure
+
+        return descent_figure(self)
+
     def to_dict(self) -> dict:
         return {
             "effective_cd": {"value": self.cd_eff, "se": self.cd_eff_se,
@@ -160,6 +198,7 @@ class DescentFit:
                         "sigma": {c: float(1.0 / math.sqrt(w)) for c, w in zip(self.cost_fn.channels,
                                                                                 np.asarray(self.cost_fn.weights))}},
             "system_check": self.check, "estimates": self.uncertainty.to_dict(),
+            "residual_periods": self._periodicity, "periodic_findings": self.periodic_findings(),
             "starts": [float(c) for c in self.starts], "stop_messages": list(self.messages),
         }
 
@@ -170,6 +209,11 @@ class DescentFit:
                  "(1 would be a model that explains everything but white noise)", u.table()]
         if u.at_bound:
             lines.append("on a bound of the box (estimate and SE not meaningful): " + ", ".join(u.at_bound))
+        found = self.periodic_findings()
+        if found:
+            lines.append("Periodic misfit: something periodic that the fitted model does not have (e.g. a canopy circling, "
+                         "coning or swinging, or a wind that changes with height):")
+            lines += ["  " + f for f in found]
         if not self.check.get("plausible", True):
             lines.append("WARNING: " + self.check["message"])
         return "\n".join(lines)
