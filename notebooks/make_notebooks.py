@@ -434,8 +434,112 @@ has a worked example (a canopy that disreefs mid-flight).
 """),
 ]
 
+REAL_FLIGHT_LOG = [
+    md(r"""
+# From a real flight log to a drag coefficient and a diagnosis
+
+This notebook takes a **real** logger file, nothing made by our model: the AltOS TeleMetrum export of
+the Western Engineering Rocketry Team's *Prometheus* flight at Spaceport America Cup on 24 June 2022
+(from RocketPy's repository, MIT licence; the trimmed excerpt and its licence are in `data/logs/`).
+The rocket (about 16.9 kg after burnout) came down under a 24 in drogue from apogee, then under a
+72 in main (vendor C_d 2.2) from about 457 m above the ground, with the drogue and the body still
+attached. There is no wind record.
+
+The steps: **ingest** the log (site, the day's atmosphere, events, the main-canopy window), **check**
+that the data can be our system, **fit** the effective drag coefficient with its standard error,
+and **look at what the model misses**.
+"""),
+    code(r"""
+%matplotlib inline
+import numpy as np
+import parasim_jax as ps
+
+LOG = "../data/logs/prometheus_2022_telemetrum.csv"
+SYSTEM = "../data/logs/prometheus_2022_system.json"
+ing = ps.ingest_log(LOG)            # = python -m parasim_jax.ingest LOG --output DIR
+data, report = ing.flight, ing.report
+print(data)
+for r in report["removed"]:
+    print(f"removed {r['count']:5d} {r['what']}: {r['reason']}")
+ev = report["events"]
+print({k: v for k, v in ev["detected"].items()})
+print("logger's own states:", [(s["state"], s["t"]) for s in ev["logger_states"]])
+"""),
+    code(r"""
+ing.figure()
+"""),
+    md(r"""
+**The day's atmosphere.** The pad is 1,390 m above sea level (GPS) and it was a hot June afternoon:
+the ground temperature is fitted so that the barometric heights agree with the GPS heights (the
+logger's own standard atmosphere under-reads heights on a hot day). The density at the site is then
+several per cent below the ISA's there and about 20 % below sea level's: a fit in sea-level air
+gets the drag coefficient wrong by that much.
+"""),
+    code(r"""
+atm = report["atmosphere"]
+print(f"site {atm['elevation_m']:.0f} m, ground {atm['pressure_Pa']:.0f} Pa, "
+      f"{atm['temperature_C']:.1f} +- {atm['temperature_se_C']:.1f} deg C ({atm['temperature_from']})")
+print(f"density at the site {atm['density_at_site_kg_m3']:.3f} kg/m^3; ISA there {atm['isa_density_at_site_kg_m3']:.3f}; "
+      f"sea level 1.225")
+top = float(np.max(ing.height[1]))
+print(f"apogee {top:.0f} m above the pad; the logger's standard atmosphere says "
+      f"{atm['logger_standard_atmosphere']['apogee_height_m']:.0f} m")
+"""),
+    md(r"""
+**Is this the system?** The model needs the user's own parachute. A G-12 cargo parachute (1,060 kg)
+would fall much faster in this air; the rocket described in `prometheus_2022_system.json` falls about
+as fast as measured. `ps.check_system` says so before any fitting (and `fit_descent` warns).
+"""),
+    code(r"""
+system = ps.read_system(SYSTEM)
+print(ps.check_system(data, ps.G12(), ing.atmosphere)["message"])
+print(ps.check_system(data, system, ing.atmosphere)["message"])
+"""),
+    md(r"""
+**The fit.** `ps.fit_descent` estimates C_d,eff (as a scale on the system's C_d), the initial velocity
+and position and a constant wind, with each channel weighted by its own measured noise (so nothing
+depends on where the origin is) and each channel used only where it was sampled (baro height at
+10 Hz, GPS at 1 Hz). Every estimate carries a standard error, inflated for coloured residuals
+(Newey-West); estimates on a bound of their box are flagged. This takes a minute or two (the
+compilation of the simulator and its exact Jacobians dominates).
+"""),
+    code(r"""
+fit = ps.fit_descent(data, system, ing.atmosphere)
+print(fit.summary())
+"""),
+    code(r"""
+fit.figure()
+"""),
+    md(r"""
+**Reading it.** C_d,eff comes out near 2.7, above the vendor's 2.2 for the main alone: the drogue and
+the rocket body still hang in the flow and add drag (an independent estimate with the site's density
+gives about 2.7 too). In sea-level air the same descent would have needed a C_d lower by the density
+ratio, which happens to land near the vendor's number: a fit in the wrong air looks right for the
+wrong reason.
+
+The cost is tens of times the noise floor: the model does not explain the data to the noise. The
+residuals are not noise either: the GPS positions and velocities swing with periods of 12-26 s and
+amplitudes of metres per second. The fitted model has no periodic motion, and none of the library's
+effects is a circling or swinging canopy; the fit says so plainly instead of naming an unrelated
+effect. Because the residuals are coloured, the white-noise standard errors are several times too
+small; the inflated ones are what to quote.
+"""),
+    code(r"""
+rho_day = float(ing.atmosphere.density(ing.atmosphere.altitude(float(np.median(data.channels["Z"][data.mask("Z")])))))
+print(f"C_d,eff = {fit.cd_eff:.3f} +- {fit.cd_eff_se:.3f}; in sea-level air the same descent gives "
+      f"{fit.cd_eff * rho_day / 1.225:.2f} (density ratio {rho_day / 1.225:.3f})")
+for line in fit.periodic_findings():
+    print("-", line)
+# what this notebook claims, checked (the test suite executes it)
+assert 2.5 < fit.cd_eff < 2.9 and fit.cd_eff_se < 0.1
+assert fit.cost_ratio > 5                            # the model misses something ...
+assert any(f.startswith(("Xdot", "Ydot")) for f in fit.periodic_findings())   # ... periodic, in the GPS velocities
+assert fit.check["plausible"]                        # the system can be this flight
+"""),
+]
+
 NOTEBOOKS = {"simulate_g12_drop.ipynb": SIMULATE_G12_DROP, "choose_an_optimiser.ipynb": CHOOSE_AN_OPTIMISER,
-             "find_the_missing_effect.ipynb": FIND_THE_MISSING_EFFECT}
+             "find_the_missing_effect.ipynb": FIND_THE_MISSING_EFFECT, "real_flight_log.ipynb": REAL_FLIGHT_LOG}
 
 
 def main() -> None:
