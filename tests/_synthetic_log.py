@@ -66,11 +66,11 @@ def drift(t):
     return 3.0 * s, -2.0 * s
 
 
-def write_log(path, *, seed=0, spikes_at=(444, 823), t_end=None):
+def write_log(path, *, seed=0, spikes_at=(444, 823), t_end=None, rate_hz=10.0):
     """Write the log; returns the truth dict (spike rows are 1-based data rows of the file)."""
     rng = np.random.default_rng(seed)
     t_end = EVENTS["landing"] + 6.0 if t_end is None else t_end
-    t = np.round(np.arange(0.0, t_end, 0.1), 2)
+    t = np.round(np.arange(0.0, t_end, 1.0 / rate_hz), 2)
     h = height(t)
     p = pressure(h) + rng.normal(0, 2.0, t.shape)
     n, e = drift(t)
