@@ -17,6 +17,7 @@ from datetime import datetime, timezone
 from pathlib import Path
 
 from .estimate._compare import METHODS
+from .cli._common import add_model_options, load_model
 from .run import DEFAULT_DATA, _HelpFormatter, _channels, _number, comma_list, load_data_and_truth
 
 _methods = comma_list(METHODS, "method")
@@ -42,6 +43,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="synthetic truth file (default: <stem>.truth.json next to the data, if it exists)")
     p.add_argument("--output", type=Path, default=None, metavar="DIR",
                    help="run folder (default: runs/<YYYYmmdd-HHMMSSZ>-compare, UTC)")
+    add_model_options(p)
     p.add_argument("--methods", type=_methods, default=",".join(METHODS), metavar="M1,M2",
                    help=f"comma-separated methods from {','.join(METHODS)}")
     p.add_argument("--starts", type=_number(int, minimum=1), default=40, metavar="N", help="number of starts")
@@ -72,6 +74,7 @@ def main(argv: list[str] | None = None) -> int:
     from .report._compare_report import compare_table, write_compare_run
 
     data, truth_path = load_data_and_truth(parser, data_path, args.truth)
+    system, atmosphere, _ = load_model(parser, args, data)
     missing = [c for c in args.channels if c not in data.channels]
     if missing:
         parser.error(f"--channels: the data has no channel(s) {', '.join(missing)}")
@@ -84,7 +87,7 @@ def main(argv: list[str] | None = None) -> int:
     )
     out_dir = args.output or Path("runs") / f"{datetime.now(timezone.utc).strftime('%Y%m%d-%H%M%SZ')}-compare"
     try:
-        result = compare_methods(data, config, progress=not args.quiet)
+        result = compare_methods(data, config, system=system, atmosphere=atmosphere, progress=not args.quiet)
     except ValueError as e:
         parser.error(f"the comparison cannot start on {data_path}: {e}")
     s = write_compare_run(result, out_dir, truth=truth_path)

@@ -30,7 +30,7 @@ import time
 from datetime import datetime, timezone
 from pathlib import Path
 
-from .cli._common import _HelpFormatter, _number, comma_list  # noqa: F401 (re-exported for compare, diagnose)
+from .cli._common import _HelpFormatter, _number, add_model_options, comma_list, load_model  # noqa: F401 (re-exported for compare, diagnose)
 
 DATA_DIR = Path(__file__).resolve().parents[1] / "data"
 DEFAULT_DATA = DATA_DIR / "synthetic_g12.csv"
@@ -102,6 +102,7 @@ def build_parser() -> argparse.ArgumentParser:
     io.add_argument("--output", type=Path, default=None, metavar="DIR",
                     help="run folder to write (created if missing; existing files are overwritten) "
                     "(default: runs/<YYYYmmdd-HHMMSSZ>-study in the current directory, UTC time)")
+    add_model_options(p)
     st = p.add_argument_group("study")
     st.add_argument("--starts", type=_number(int, minimum=1), default=40, metavar="N",
                     help="number of SPSA starts, each from random theta_1..7 in their bounds")
@@ -206,6 +207,7 @@ def main(argv: list[str] | None = None) -> int:
     if missing:
         parser.error(f"--channels: the data {data_path} has no channel(s) {', '.join(missing)} "
                      f"(it has {', '.join(data.channels)})")
+    system, atmosphere, system_check = load_model(parser, args, data)
     kw = {} if args.target_step is None else {"target_step": args.target_step}
     kw.update({k: getattr(args, k) for k in ("rescale_rho", "rescale_max") if getattr(args, k) is not None})
     try:
@@ -227,8 +229,8 @@ def main(argv: list[str] | None = None) -> int:
         if args.yaw_rate_bound is not None:
             from .estimate._parameters import paper_parameters
 
-            space = paper_parameters(data, yaw_rate_bound=args.yaw_rate_bound)
-        result = run_study(data, config, space=space, progress=not args.quiet)
+            space = paper_parameters(data, yaw_rate_bound=args.yaw_rate_bound)  # each channel's first present sample
+        result = run_study(data, config, space=space, system=system, atmosphere=atmosphere, progress=not args.quiet)
     except ValueError as e:  # e.g. a nominal prediction that fails on this data
         parser.error(f"the study cannot start on {data_path}: {e}")
     except Interrupted as stop:  # Ctrl-C: keep the iterations done (a second Ctrl-C aborts the writing)
@@ -236,7 +238,7 @@ def main(argv: list[str] | None = None) -> int:
         phase = "the Levenberg-Marquardt polish" if result.polish is not None else "SPSA"
         print(f"interrupted {phase} after {stop.completed} of {stop.requested} iterations: writing the run folder "
               "with the estimates so far", file=sys.stderr)
-    extra = {"argv": list(sys.argv[1:] if argv is None else argv),
+    extra = {"argv": list(sys.argv[1:] if argv is None else argv), "system_check": system_check,
              "truth_path": None if truth_path is None else str(Path(truth_path).resolve())}
     out = write_study_run(result, data, out_dir, truth=truth_path, extra=extra, data_path=data_path,
                           tool="python -m parasim_jax.run")

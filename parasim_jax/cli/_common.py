@@ -62,3 +62,44 @@ class HelpFormatter(argparse.ArgumentDefaultsHelpFormatter, argparse.RawDescript
 # the names the older CLI modules import
 _number = number
 _HelpFormatter = HelpFormatter
+
+
+def add_model_options(parser: argparse.ArgumentParser) -> None:
+    """``--system FILE`` and ``--atmosphere FILE``, shared by every CLI that fits a model."""
+    from pathlib import Path
+
+    g = parser.add_argument_group("the model of your flight")
+    g.add_argument("--system", type=Path, default=None, metavar="JSON",
+                   help="the parachute system: {mass_kg, nominal_diameter_m, cd} scaled from the G-12, or "
+                        "{preset: G12} with overrides (parasim_jax.read_system) (default: the G-12 preset)")
+    g.add_argument("--atmosphere", type=Path, default=None, metavar="JSON",
+                   help="the day's atmosphere: {model: isa|site|sounding, ...} (parasim_jax.read_atmosphere) "
+                        "(default: the dataset's own, recorded by the ingest, else the ISA at its datum_altitude_m)")
+
+
+def load_model(parser: argparse.ArgumentParser, args, data):
+    """``(system, atmosphere)`` from ``--system`` / ``--atmosphere`` (or their defaults), checked
+    before any long work: a bad file exits with status 2; data that cannot be the system (its
+    descent rate, :func:`parasim_jax.check_system`) gets a warning on stderr."""
+    import sys
+
+    from ..model._spec import data_atmosphere, read_system
+    from ..model._system import G12
+
+    try:
+        system = read_system(args.system) if args.system is not None else G12()
+    except (ValueError, FileNotFoundError) as e:
+        parser.error(f"--system: {e}")
+    try:
+        atmosphere = data_atmosphere(data, args.atmosphere)
+    except (ValueError, FileNotFoundError) as e:
+        parser.error(f"--atmosphere: {e}")
+    from ..estimate._descent import check_system
+
+    try:
+        chk = check_system(data, system, atmosphere)
+    except Exception as e:  # noqa: BLE001 - a check that cannot run must not stop the run
+        chk = {"plausible": True, "message": f"not checked ({type(e).__name__}: {e})"}
+    if not chk["plausible"]:
+        print(f"WARNING: {chk['message']}" + ("" if args.system is not None else " (give --system FILE)"), file=sys.stderr)
+    return system, atmosphere, chk

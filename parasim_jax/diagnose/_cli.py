@@ -21,6 +21,7 @@ from datetime import datetime, timezone
 from pathlib import Path
 
 from ..model._library import EFFECT_LIBRARY
+from ..cli._common import add_model_options, load_model
 from ..run import _HelpFormatter, _channels, _number, comma_list, load_data_and_truth
 
 DEFAULT_DATA = Path(__file__).resolve().parents[2] / "data" / "hidden_effects" / "wind_shear.csv"
@@ -54,6 +55,7 @@ def build_parser() -> argparse.ArgumentParser:
                         "(default: <stem>.truth.json next to the data, if it exists)")
     p.add_argument("--output", type=Path, default=None, metavar="DIR",
                    help="run folder (default: runs/<YYYYmmdd-HHMMSSZ>-diagnose, UTC)")
+    add_model_options(p)
     p.add_argument("--add", type=_effect, action="append", default=[], metavar="EFFECT",
                    help="switch this effect on (repeatable; in order) and write the cost ladder")
     p.add_argument("--candidates", type=_effects, default=",".join(EFFECT_LIBRARY), metavar="E1,E2",
@@ -86,6 +88,7 @@ def main(argv: list[str] | None = None) -> int:
     missing = [c for c in args.channels if c not in data.channels]
     if missing:
         parser.error(f"--channels: the data has no channel(s) {', '.join(missing)}")
+    system, atmosphere, system_check = load_model(parser, args, data)
     not_candidates = [a for a in args.add if a not in args.candidates]
     if not_candidates:
         parser.error(f"--add: {', '.join(not_candidates)} not among --candidates")
@@ -105,7 +108,8 @@ def main(argv: list[str] | None = None) -> int:
     try:
         diag = diagnose(data, effect_library(args.candidates), theta=theta, channels=tuple(args.channels),
                         top=args.top, refit_all_significant=not args.only_top, add=args.add,
-                        n_starts=args.starts, iterations=args.iterations, seed=args.seed, progress=not args.quiet)
+                        n_starts=args.starts, iterations=args.iterations, seed=args.seed, progress=not args.quiet,
+                        system=system, atmosphere=atmosphere)
     except (ValueError, KeyError) as e:
         parser.error(f"the diagnosis cannot run on {args.data}: {e}")
     profiles = []

@@ -294,6 +294,7 @@ class CandidateModels:
         space: the base parameters (default :func:`paper_parameters` of the first sample).
         channels: fitted channels (default the paper's positions and velocities).
         system: the parachute (default ``G12()``).
+        atmosphere: the day's atmosphere (default the dataset's own: :func:`~parasim_jax.data_atmosphere`).
         batch: models fitted per compiled batch (fits are padded to it).
         iterations: Levenberg-Marquardt steps per fit.
 
@@ -303,7 +304,7 @@ class CandidateModels:
     """
 
     def __init__(self, data, candidates: Mapping[str, AbstractEffect] | None = None, *,
-                 space: ParameterSpace | None = None, channels: Sequence[str] = PAPER_CHANNELS, system=None,
+                 space: ParameterSpace | None = None, channels: Sequence[str] = PAPER_CHANNELS, system=None, atmosphere=None,
                  batch: int = 4, iterations: int = 40):
         self.data = data
         self.candidates = dict(effect_library() if candidates is None else candidates)
@@ -317,7 +318,12 @@ class CandidateModels:
         self.base = space
         self.space = space.with_effects(self.candidates)
         self.channels = tuple(channels)
-        cost = make_pem_cost(data, self.space, effects=self.candidates, channels=self.channels, system=system)
+        if atmosphere is None:
+            from ..model._spec import data_atmosphere
+
+            atmosphere = data_atmosphere(data)
+        cost = make_pem_cost(data, self.space, effects=self.candidates, channels=self.channels, system=system,
+                             atmosphere=atmosphere)
         self.cost = dataclasses.replace(cost, space=_canonical(self.space))
         self.pem_weights = np.asarray(cost.weights)  # Eqn 22, for the reported PEM cost
         self.mask = np.asarray(cost.mask) > 0  # (n, k): True where the sample exists (multi-rate data)
@@ -621,6 +627,7 @@ def diagnose(
     space: ParameterSpace | None = None,
     channels: Sequence[str] = PAPER_CHANNELS,
     system=None,
+    atmosphere=None,
     top: int = 3,
     refit_all_significant: bool = True,
     also_from_estimate: bool = False,
@@ -648,7 +655,8 @@ def diagnose(
             Levenberg-Marquardt from ``n_starts`` starts (the nominal model and random
             theta_1..7, drawn from ``seed``).
         space: the base parameters (default the paper's 19 for this data).
-        channels, system: as :func:`~parasim_jax.make_pem_cost`.
+        channels, system: as :func:`~parasim_jax.make_pem_cost`; atmosphere: default the dataset's
+            own (:func:`~parasim_jax.data_atmosphere`).
         top: the candidates refitted whatever their score (the first ``top`` by the score's
             bounded predicted reduction).
         refit_all_significant: also refit every other candidate whose score is significant
@@ -673,7 +681,7 @@ def diagnose(
     t0 = time.perf_counter()
     if search is None:
         search = CandidateModels(data, candidates, space=space, channels=channels, system=system,
-                                 batch=4, iterations=iterations)
+                                 atmosphere=atmosphere, batch=4, iterations=iterations)
     add = list(add)
     unknown = [a for a in add if a not in search.groups]
     if unknown:

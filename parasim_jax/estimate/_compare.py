@@ -287,6 +287,7 @@ def compare_methods(
     *,
     space=None,
     system=None,
+    atmosphere=None,
     equivalents: dict | None = None,
     progress: bool = True,
 ) -> CompareResult:
@@ -296,7 +297,8 @@ def compare_methods(
         data: :class:`~parasim_jax.data.FlightData`.
         config: :class:`CompareConfig`.
         space: estimated parameters (default :func:`paper_parameters` of the first sample).
-        system: parachute (default ``G12()``).
+        system: parachute (default ``G12()``); atmosphere: default the dataset's own
+            (:func:`~parasim_jax.data_atmosphere`).
         equivalents: a :func:`measure_equivalents` result for this cost and these starts, if
             already measured (default: measure it here).
         progress: tqdm bars.
@@ -304,7 +306,8 @@ def compare_methods(
     Returns:
         :class:`CompareResult` (``runs`` keyed by method, plus the measured equivalents).
     """
-    space, cost, z0, keys = study_setup(data, config.channels, config.n_starts, config.seed, space=space, system=system)
+    space, cost, z0, keys = study_setup(data, config.channels, config.n_starts, config.seed, space=space, system=system,
+                                        atmosphere=atmosphere)
     eq = measure_equivalents(cost, z0) if equivalents is None else equivalents
     runs = {}
     for m in config.methods:

@@ -231,7 +231,7 @@ def first_samples(data):
     return data.first_sample(tuple(c for c in PAPER_CHANNELS if c in data.channels))
 
 
-def study_setup(data, channels, n_starts: int, seed: int, *, space=None, system=None, pool_slots=None):
+def study_setup(data, channels, n_starts: int, seed: int, *, space=None, system=None, atmosphere=None, pool_slots=None):
     """What every multistart run on ``data`` starts from: the parameter space (default
     :func:`paper_parameters` of the first sample), the PEM cost (with ``pool_slots``, see
     :class:`StudyConfig`), the normalised starts and one PRNG key per start, all drawn from
@@ -242,7 +242,11 @@ def study_setup(data, channels, n_starts: int, seed: int, *, space=None, system=
     """
     if space is None:
         space = paper_parameters(first_samples(data))
-    cost = make_pem_cost(data, space, system=system, channels=channels, pool_slots=pool_slots)
+    if atmosphere is None:
+        from ..model._spec import data_atmosphere
+
+        atmosphere = data_atmosphere(data)
+    cost = make_pem_cost(data, space, system=system, atmosphere=atmosphere, channels=channels, pool_slots=pool_slots)
     key_init, key_runs = jax.random.split(jax.random.PRNGKey(seed))
     z0 = initial_guesses(space, n_starts, key_init)
     keys = jax.random.split(key_runs, n_starts)
@@ -255,6 +259,7 @@ def run_study(
     *,
     space: ParameterSpace | None = None,
     system: ParachuteSystem | None = None,
+    atmosphere=None,
     progress: bool = True,
 ) -> StudyResult:
     """Estimate the parachute parameters from ``data`` by multistart constrained SPSA.
@@ -267,6 +272,9 @@ def run_study(
         config: :class:`StudyConfig` (the paper's settings by default).
         space: the estimated parameters (default :func:`paper_parameters` from the first sample).
         system: the parachute (default ``G12()``).
+        atmosphere: the day's atmosphere (default the dataset's own, :func:`~parasim_jax.data_atmosphere`:
+            ``metadata["atmosphere"]`` if recorded, else the ISA with the datum at
+            ``metadata["datum_altitude_m"]``).
         progress: show the progress bar.
 
     Raises:
@@ -275,7 +283,7 @@ def run_study(
     """
     t_start = time.perf_counter()
     space, cost, z0, keys = study_setup(data, config.channels, config.n_starts, config.seed, space=space, system=system,
-                                        pool_slots=config.pool_slots)
+                                        atmosphere=atmosphere, pool_slots=config.pool_slots)
     spsa = config.spsa()
     lower, upper = jnp.zeros(len(space)), jnp.ones(len(space))
     objective = cost.normalised
