@@ -18,6 +18,8 @@ from typing import Sequence
 
 import numpy as np
 
+from ..estimate._uncertainty import bartlett_meat
+
 
 @dataclasses.dataclass
 class Identifiability:
@@ -35,6 +37,7 @@ class Identifiability:
             diag(span)), ascending; the first columns are the combinations the data see
             least (in units of the bound ranges).
         hac_lags: the Newey-West truncation lag [samples].
+        cov_hac: the coloured-residual (Newey-West sandwich) covariance ``(p, p)``.
     """
 
     names: tuple[str, ...]
@@ -48,6 +51,7 @@ class Identifiability:
     eigenvalues: np.ndarray
     eigenvectors: np.ndarray
     hac_lags: int
+    cov_hac: np.ndarray | None = None
 
     def relative_se(self, which: str = "hac") -> np.ndarray:
         """Standard error as a fraction of the bound range (1 = the data say nothing)."""
@@ -166,10 +170,7 @@ def identifiability(
     k = J.shape[0] // n_samples
     L = newey_west_lags(n_samples) if hac_lags is None else int(hac_lags)
     s = (J * rho[:, None]).reshape(n_samples, k, p).sum(axis=1)  # per-sample scores
-    S = s.T @ s
-    for lag in range(1, L + 1):
-        G = s[lag:].T @ s[:-lag]
-        S = S + (1.0 - lag / (L + 1.0)) * (G + G.T)
+    S = bartlett_meat(s, L)
     # the sandwich uses the same pseudo-inverse; S from white residuals ~ F in expectation
     cov_hac = cov @ S @ cov
     se_hac = np.sqrt(np.maximum(np.diag(cov_hac), 0.0))
@@ -179,5 +180,5 @@ def identifiability(
         corr = cov / np.outer(d, d)
     return Identifiability(
         names=tuple(names), units=tuple(units), theta=np.asarray(theta, dtype=float), span=span, fim=F,
-        se_crlb=se, se_hac=se_hac, corr=corr, eigenvalues=w, eigenvectors=V, hac_lags=L,
+        se_crlb=se, se_hac=se_hac, corr=corr, eigenvalues=w, eigenvectors=V, hac_lags=L, cov_hac=cov_hac,
     )

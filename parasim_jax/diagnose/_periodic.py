@@ -5,7 +5,7 @@ sinusoid in the residuals that a whiteness test calls "coloured" without saying 
 :func:`spectral_peak` finds the period, the amplitude (in the channel's unit) and a p-value:
 the generalised Lomb-Scargle periodogram (floating mean; any sample spacing) of one
 channel's own samples over periods from ``4 dt`` (or ``min_period``) to half the record
-(or ``max_period``), and the p-value of its highest peak against white noise by Monte Carlo
+(or ``max_period``; default periods of at least :data:`MIN_PERIOD`), and the p-value of its highest peak against white noise by Monte Carlo
 (``n_sim`` white series on the same times: ``p = (1 + #{max_sim >= max_obs}) / (n_sim + 1)``,
 exact for that null by construction; ``tests/test_periodic.py`` checks the false-alarm rate).
 """
@@ -42,8 +42,13 @@ def _periodogram(t, X, f):
     return np.sum(proj * proj, axis=1) / np.where(tss > 0, tss, np.inf)
 
 
-def spectral_peak(t, x, *, min_period: float | None = None, max_period: float | None = None, n_sim: int = 199,
-                  seed: int = 0) -> dict | None:
+#: The shortest period looked for by default [s]: parachute motions (coning, swinging, circling)
+#: take seconds; faster wiggles of a 10 Hz barometer are noise and turbulence.
+MIN_PERIOD = 2.0
+
+
+def spectral_peak(t, x, *, min_period: float | None = MIN_PERIOD, max_period: float | None = None, n_sim: int = 999,
+                  seed: int = 0, chunk: int = 100) -> dict | None:
     """The strongest periodic component of ``x(t)`` (NaN samples are dropped).
 
     Returns:
@@ -67,7 +72,8 @@ def spectral_peak(t, x, *, min_period: float | None = None, max_period: float | 
     A = np.stack([np.ones_like(t), np.cos(w * t), np.sin(w * t)], axis=1)
     coef = np.linalg.lstsq(A, x, rcond=None)[0]
     rng = np.random.default_rng(seed)
-    peak_sim = np.max(_periodogram(t, rng.normal(size=(t.size, n_sim)), f), axis=0)
+    peak_sim = np.concatenate([np.max(_periodogram(t, rng.normal(size=(t.size, min(chunk, n_sim - i))), f), axis=0)
+                               for i in range(0, n_sim, chunk)])
     p = (1 + int(np.sum(peak_sim >= P[k]))) / (n_sim + 1)
     return {"period_s": float(1.0 / f[k]), "amplitude": float(np.hypot(coef[1], coef[2])), "power": float(P[k]),
             "p_value": p, "n_sim": int(n_sim), "n_samples": int(t.size)}

@@ -236,6 +236,10 @@ class Diagnosis:
         hint: the library-independent :class:`ForceHint` (None without velocity channels).
         ladder: ``[ModelFit]`` from the nominal model to the one with every ``add`` effect.
         timings: seconds per stage.
+        periodic: the strongest period in each channel's residuals of the best model (the
+            best refit, else the nominal fit): :func:`~parasim_jax.diagnose._periodic.spectral_peak`,
+            with ``significant`` (p <= level / number of channels, and an amplitude above twice
+            the noise sigma).
     """
 
     dataset: str
@@ -255,10 +259,36 @@ class Diagnosis:
     level: float
     aic_margin: float
     search: "CandidateModels" = dataclasses.field(repr=False, default=None)
+    periodic: dict = dataclasses.field(default_factory=dict)
 
     @property
     def best(self) -> str | None:
         return self.found[0] if self.found else None
+
+    def effective_cd(self) -> dict:
+        """C_d,eff = theta_1 + theta_2 C_d*(0) at the nominal estimate, with its coloured-residual
+        (Newey-West) standard error by the delta method over theta_1, theta_2."""
+        from ..estimate._uncertainty import effective_cd
+
+        ident = self.identifiability
+        names = list(ident.names)
+        vals = {n: float(ident.theta[names.index(n)]) for n in ("cd_offset", "cd_scale") if n in names}
+        cov = None
+        if ident.cov_hac is not None:
+            cov = {(a, b): float(ident.cov_hac[names.index(a), names.index(b)]) for a in vals for b in vals}
+        system = self.search.cost.system if self.search is not None else None
+        if system is None:
+            return {"value": None, "se": None}
+        v, se = effective_cd(system, vals, cov)
+        return {"value": v, "se": se, "definition": "theta_1 + theta_2 C_d*(0) at the nominal fit; SE Newey-West"}
+
+    def at_bound(self, tol: float = 1e-3) -> list[str]:
+        """Base parameters of the nominal fit that sit on a bound of their box."""
+        if self.search is None:
+            return []
+        s = self.search
+        z = (np.asarray(self.nominal.theta, dtype=float)[: s.n_base] - s.lower[: s.n_base]) / s.span[: s.n_base]
+        return [s.names[i] for i in range(s.n_base) if z[i] < tol or z[i] > 1 - tol]
 
     def to_dict(self) -> dict:
         names = list(self.names)
@@ -269,6 +299,9 @@ class Diagnosis:
             "aic_margin": self.aic_margin,
             "noise_sigma": self.sigma,
             "verdict": self.verdict,
+            "effective_cd": self.effective_cd(),
+            "at_bound": self.at_bound(),
+            "residual_periods": self.periodic,
             "found": self.found,
             "indistinguishable": self.indistinguishable,
             "ranking": self.ranking,
@@ -799,8 +832,28 @@ def diagnose(
         candidates=results, ranking=ranking, found=found, indistinguishable=alike, verdict="", hint=force,
         ladder=ladder, timings=timings, level=level, aic_margin=aic_margin, search=search,
     )
+    diag.periodic = _periodic_residuals(search, results[found[0]].refit if found else nominal, level)
     diag.verdict = verdict(diag)
     return diag
+
+
+def _periodic_residuals(search: "CandidateModels", fit: "ModelFit", level: float) -> dict:
+    from ._periodic import spectral_peak
+
+    out = {}
+    y = search.measured()
+    t = np.asarray(search.data.t, dtype=float)
+    for j, c in enumerate(search.channels):
+        e = y[:, j] - np.asarray(fit.prediction)[:, j]
+        ok = np.isfinite(e)
+        pk = spectral_peak(t[ok], e[ok])
+        if pk is not None:
+            # Bonferroni over the channels, as the residual tests do
+            pk["significant"] = bool(pk["p_value"] <= level / len(search.channels)
+                                     and pk["amplitude"] > 2 * float(search.sigma[j]))
+            pk["noise_sigma"] = float(search.sigma[j])
+        out[c] = pk
+    return out
 
 
 #: The fewest times at which every motion channel was sampled for the force hint to run.
@@ -894,4 +947,23 @@ def verdict(diag: Diagnosis) -> str:
     if diag.hint is not None and any(diag.hint.significant.values()):
         lines.append("Library-independent hint (equation-error force): " + " | ".join(
             s for s, ax in zip(diag.hint.sentences(), ("north", "east", "down")) if diag.hint.significant[ax]))
+    periodic = {c: pk for c, pk in diag.periodic.items() if pk and pk.get("significant")}
+    if periodic:
+        from ._periodic import p_text
+
+        head = (f"After adding {diag.found[0]}, the residuals still oscillate" if diag.found
+                else "The nominal model's residuals oscillate")
+        lines.append(head + ": " + "; ".join(
+            f"{c} with a period of {pk['period_s']:.1f} s and an amplitude of {pk['amplitude']:.2g} "
+            f"{'m/s' if c.endswith('dot') else 'm'} ({p_text(pk)})" for c, pk in periodic.items())
+            + ". A periodic motion of that period (a canopy circling, coning or swinging, or a wind that changes with "
+            "height) may be what is missing: write it as an AbstractEffect and test it with diagnose.")
+    cd = diag.effective_cd()
+    if cd.get("value") is not None:
+        se = "" if cd.get("se") is None else f" +- {cd['se']:.2g} (1 SE, coloured residuals)"
+        lines.append(f"Effective C_d of the nominal fit: {cd['value']:.4g}{se}.")
+    on_bound = diag.at_bound()
+    if on_bound:
+        lines.append("On a bound of their box in the nominal fit (estimates and SEs not meaningful; widen the box or fix "
+                     "them): " + ", ".join(on_bound) + ".")
     return "\n".join(lines)

@@ -165,14 +165,15 @@ class DescentFit:
         return out
 
     def periodic_findings(self, level: float = 0.01) -> list[str]:
-        """Plain-words statements of the residual periods significant at ``level`` whose
-        sinusoid is larger than twice the channel's noise sigma."""
+        """Plain-words statements of the residual periods significant at ``level`` (Bonferroni
+        over the channels: each at ``level / k``) whose sinusoid is larger than twice the
+        channel's noise sigma."""
         from ..diagnose._periodic import p_text
 
         sig = {c: 1.0 / math.sqrt(w) for c, w in zip(self.cost_fn.channels, np.asarray(self.cost_fn.weights))}
         out = []
         for c, pk in self._periodicity.items():
-            if pk and pk["p_value"] <= level and pk["amplitude"] > 2 * sig[c]:
+            if pk and pk["p_value"] <= level / len(sig) and pk["amplitude"] > 2 * sig[c]:
                 unit = "m/s" if c.endswith("dot") else "m"
                 out.append(f"{c} residuals oscillate with a period of {pk['period_s']:.1f} s and an amplitude of "
                            f"{pk['amplitude']:.2g} {unit} ({100 * pk['power']:.0f} % of their variance; {p_text(pk)}; the "

@@ -24,6 +24,17 @@ import numpy as np
 BOUND_TOLERANCE = 1e-3
 
 
+def bartlett_meat(g: np.ndarray, lag: int) -> np.ndarray:
+    """``sum_{|l| <= lag} (1 - |l| / (lag + 1)) sum_k g_k g_{k+l}^T``: the Newey-West (Bartlett
+    kernel) estimate of the covariance of the sum of the scores ``g (m, p)`` (one row per
+    sample, in time order); positive semi-definite for any lag."""
+    S = g.T @ g
+    for l in range(1, int(lag) + 1):
+        G = g[l:].T @ g[:-l]
+        S = S + (1.0 - l / (lag + 1.0)) * (G + G.T)
+    return S
+
+
 def _acf_lag(x: np.ndarray) -> int:
     n = x.shape[0]
     if n < 8:
@@ -132,11 +143,7 @@ def parameter_uncertainty(cost, theta) -> Uncertainty:
         g = JJ[rows, c, :] * rc[:, None]
         L = _acf_lag(rc)
         lags[name] = L
-        M += g.T @ g
-        for lag in range(1, L + 1):
-            w = 1.0 - lag / (L + 1.0)
-            G = g[lag:].T @ g[:-lag]
-            M += w * (G + G.T)
+        M += bartlett_meat(g, L)
     cov = B @ M @ B * (n / (n - p))
     se = np.sqrt(np.maximum(np.diag(cov), 0.0))
     with np.errstate(invalid="ignore", divide="ignore"):
