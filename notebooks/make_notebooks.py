@@ -536,6 +536,22 @@ assert fit.cost_ratio > 5                            # the model misses somethin
 assert any(f.startswith(("Xdot", "Ydot")) for f in fit.periodic_findings())   # ... periodic, in the GPS velocities
 assert fit.check["plausible"]                        # the system can be this flight
 """),
+    md(r"""
+**The diagnosis.** `ps.diagnose` starts from the paper's model in still air (the log has no wind
+record), tests every effect of the library against the residuals, refits the promising ones and
+says in plain words what is missing, then looks at what the best model still leaves. Expect two
+findings: a wind (the still-air model lacks it; `wind_bias` is a constant wind) and, after it, the
+periodic motion that no effect in the library has. A few minutes: the nominal fit of all 19
+parameters from several starts, then the refits.
+"""),
+    code(r"""
+diag = ps.diagnose(data, system=system, progress=False)      # = python -m parasim_jax.diagnose --data ... --system ...
+print(diag.verdict)
+print(diag.effective_cd())
+assert diag.found and diag.found[0] == "wind_bias"          # the still-air model lacks the wind
+assert any(pk and pk["significant"] for pk in diag.periodic.values())   # and what remains is periodic
+assert "oscillate" in diag.verdict and "AbstractEffect" in diag.verdict
+"""),
 ]
 
 NOTEBOOKS = {"simulate_g12_drop.ipynb": SIMULATE_G12_DROP, "choose_an_optimiser.ipynb": CHOOSE_AN_OPTIMISER,

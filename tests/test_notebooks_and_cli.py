@@ -17,7 +17,11 @@ from parasim_jax.data import load_wind_csv
 
 REPO = Path(__file__).resolve().parents[1]
 NB_DIR = REPO / "notebooks"
-NOTEBOOKS = sorted(NB_DIR.glob("*.ipynb"))
+#: executed here; the real-log notebook (a few minutes of fitting) runs in test_real_log_notebook.py so
+#: that the two pytest workers share the load
+OWN_FILE = ("real_flight_log.ipynb",)
+ALL_NOTEBOOKS = sorted(NB_DIR.glob("*.ipynb"))
+NOTEBOOKS = [p for p in ALL_NOTEBOOKS if p.name not in OWN_FILE]
 DEFAULT_WIND = REPO / "data" / "default_wind.csv"
 
 
@@ -68,6 +72,7 @@ def test_kernel_runs_this_venv(venv_kernel):
 
 def test_there_are_notebooks():
     assert NOTEBOOKS, f"no notebooks in {NB_DIR}"
+    assert all((NB_DIR / n).is_file() for n in OWN_FILE)
 
 
 @pytest.mark.parametrize("path", NOTEBOOKS, ids=[p.name for p in NOTEBOOKS])

@@ -236,6 +236,8 @@ class Diagnosis:
         hint: the library-independent :class:`ForceHint` (None without velocity channels).
         ladder: ``[ModelFit]`` from the nominal model to the one with every ``add`` effect.
         timings: seconds per stage.
+        best_identifiability: identifiability of the best model (nominal + the best effect)
+            at its refit, the nominal's when nothing was found.
         periodic: the strongest period in each channel's residuals of the best model (the
             best refit, else the nominal fit): :func:`~parasim_jax.diagnose._periodic.spectral_peak`,
             with ``significant`` (p <= level / number of channels, and an amplitude above twice
@@ -260,17 +262,23 @@ class Diagnosis:
     aic_margin: float
     search: "CandidateModels" = dataclasses.field(repr=False, default=None)
     periodic: dict = dataclasses.field(default_factory=dict)
+    best_identifiability: Identifiability | None = None
 
     @property
     def best(self) -> str | None:
         return self.found[0] if self.found else None
 
+    @property
+    def best_model(self) -> str:
+        return "nominal" if not self.found else f"nominal + {self.found[0]}"
+
     def effective_cd(self) -> dict:
-        """C_d,eff = theta_1 + theta_2 C_d*(0) at the nominal estimate, with its coloured-residual
-        (Newey-West) standard error by the delta method over theta_1, theta_2."""
+        """C_d,eff = theta_1 + theta_2 C_d*(0) of the best model (the nominal one plus the best
+        effect, at its refit; the nominal fit when nothing was found), with its coloured-
+        residual (Newey-West) standard error by the delta method over theta_1, theta_2."""
         from ..estimate._uncertainty import effective_cd
 
-        ident = self.identifiability
+        ident = self.best_identifiability or self.identifiability
         names = list(ident.names)
         vals = {n: float(ident.theta[names.index(n)]) for n in ("cd_offset", "cd_scale") if n in names}
         cov = None
@@ -280,15 +288,18 @@ class Diagnosis:
         if system is None:
             return {"value": None, "se": None}
         v, se = effective_cd(system, vals, cov)
-        return {"value": v, "se": se, "definition": "theta_1 + theta_2 C_d*(0) at the nominal fit; SE Newey-West"}
+        return {"value": v, "se": se, "model": self.best_model,
+                "definition": "theta_1 + theta_2 C_d*(0) of the best model; SE Newey-West (delta method)"}
 
     def at_bound(self, tol: float = 1e-3) -> list[str]:
-        """Base parameters of the nominal fit that sit on a bound of their box."""
+        """Parameters of the best model (base and its effect's) that sit on a bound of their box."""
         if self.search is None:
             return []
         s = self.search
-        z = (np.asarray(self.nominal.theta, dtype=float)[: s.n_base] - s.lower[: s.n_base]) / s.span[: s.n_base]
-        return [s.names[i] for i in range(s.n_base) if z[i] < tol or z[i] > 1 - tol]
+        fit = self.candidates[self.found[0]].refit if self.found else self.nominal
+        idx = s.free_indices(fit.effects)
+        z = (np.asarray(fit.theta, dtype=float) - s.lower) / s.span
+        return [s.names[i] for i in idx if z[i] < tol or z[i] > 1 - tol]
 
     def to_dict(self) -> dict:
         names = list(self.names)
@@ -833,6 +844,8 @@ def diagnose(
         ladder=ladder, timings=timings, level=level, aic_margin=aic_margin, search=search,
     )
     diag.periodic = _periodic_residuals(search, results[found[0]].refit if found else nominal, level)
+    if found:
+        diag.best_identifiability = search.identifiability(results[found[0]].refit.theta, effects=(found[0],))
     diag.verdict = verdict(diag)
     return diag
 
@@ -961,9 +974,9 @@ def verdict(diag: Diagnosis) -> str:
     cd = diag.effective_cd()
     if cd.get("value") is not None:
         se = "" if cd.get("se") is None else f" +- {cd['se']:.2g} (1 SE, coloured residuals)"
-        lines.append(f"Effective C_d of the nominal fit: {cd['value']:.4g}{se}.")
+        lines.append(f"Effective C_d of the best model ({cd['model']}): {cd['value']:.4g}{se}.")
     on_bound = diag.at_bound()
     if on_bound:
-        lines.append("On a bound of their box in the nominal fit (estimates and SEs not meaningful; widen the box or fix "
-                     "them): " + ", ".join(on_bound) + ".")
+        lines.append(f"On a bound of their box in the best model ({diag.best_model}; estimates and SEs not meaningful; "
+                     "widen the box or fix them): " + ", ".join(on_bound) + ".")
     return "\n".join(lines)
