@@ -4,7 +4,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: run test bench clean
+.PHONY: run test test-all bench clean
 
 $(STAMP): pyproject.toml constraints.txt
 	$(PYTHON) -m venv $(VENV)
@@ -17,6 +17,10 @@ run: $(STAMP)
 
 test: $(STAMP)
 	$(PY) -m pytest
+
+# the default suite plus the long scenario runs marked `slow`
+test-all: $(STAMP)
+	$(PY) -m pytest -m "slow or not slow"
 
 bench: $(STAMP)
 	$(PY) benchmarks/bench_simulate.py

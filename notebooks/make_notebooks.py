@@ -542,10 +542,11 @@ record), tests every effect of the library against the residuals, refits the pro
 says in plain words what is missing, then looks at what the best model still leaves. Expect two
 findings: a wind (the still-air model lacks it; `wind_bias` is a constant wind) and, after it, the
 periodic motion that no effect in the library has. A few minutes: the nominal fit of all 19
-parameters from several starts, then the refits.
+parameters from several starts, then the refits of the two best-scored candidates.
 """),
     code(r"""
-diag = ps.diagnose(data, system=system, progress=False)      # = python -m parasim_jax.diagnose --data ... --system ...
+# = python -m parasim_jax.diagnose --data ... --system ... --top 2 --only-top (refit the two best-scored candidates)
+diag = ps.diagnose(data, system=system, top=2, refit_all_significant=False, progress=False)
 print(diag.verdict)
 print(diag.effective_cd())
 assert diag.found and diag.found[0] == "wind_bias"          # the still-air model lacks the wind

@@ -94,6 +94,13 @@ def build_parser() -> argparse.ArgumentParser:
                    "(duration * rate + 1 rows, rounded to whole samples)")
     p.add_argument("--altitude", type=float, default=DEFAULT_ALTITUDE, metavar="METRES",
                    help="release altitude above the datum (sea level, ISA) [m], i.e. Z0 = -altitude")
+    p.add_argument("--system", type=Path, default=None, metavar="JSON",
+                   help="the parachute system ({mass_kg, nominal_diameter_m, cd} or {preset: G12}; "
+                   "parasim_jax.read_system) (default: the G-12 preset). With a system other than the G-12 the "
+                   "release descent rate is the system's steady one")
+    p.add_argument("--atmosphere", type=Path, default=None, metavar="JSON",
+                   help="the day's atmosphere ({model: isa|site|sounding, ...}; parasim_jax.read_atmosphere) "
+                   "(default: the ISA); the datum (Z = 0) is then the site's elevation for a 'site' atmosphere")
     return p
 
 
@@ -165,7 +172,7 @@ def _write_report(path: Path, summary: dict, figures: dict) -> None:
         f"- wind file: `{s['inputs']['wind_file']}`",
         f"- release altitude {s['inputs']['altitude_m']:.0f} m, duration {s['inputs']['duration_s']:.1f} s, "
         f"{s['inputs']['n_samples']} samples at {s['inputs']['rate_hz']:.3g} Hz",
-        f"- system: G-12, mass {s['system']['mass']:.0f} kg, S_ref {s['system']['S_ref']:.1f} m^2; "
+        f"- system: {'G-12' if s['inputs'].get('system_file') is None else s['inputs']['system_file']}, mass {s['system']['mass']:.4g} kg, S_ref {s['system']['S_ref']:.1f} m^2; "
         "model parameters at their nominal values",
         "",
         "## Results",
@@ -216,7 +223,22 @@ def main(argv: list[str] | None = None) -> int:
     )
 
     atmosphere = ps.ISA()
-    if not (0 < args.altitude <= atmosphere.h_max):
+    system = ps.G12()
+    if args.system is not None:
+        try:
+            system = ps.read_system(args.system)
+        except (ValueError, FileNotFoundError) as e:
+            parser.error(f"--system: {e}")
+    if args.atmosphere is not None:
+        import json as _json
+
+        try:
+            spec = _json.loads(Path(args.atmosphere).read_text())
+            datum = float(spec.get("elevation_m", 0.0)) if isinstance(spec, dict) and spec.get("model") == "site" else 0.0
+            atmosphere = ps.read_atmosphere(args.atmosphere, datum)[0]
+        except (ValueError, FileNotFoundError, OSError) as e:
+            parser.error(f"--atmosphere: {e}")
+    if not (0 < args.altitude <= atmosphere.h_max - float(atmosphere.datum_altitude)):
         parser.error(f"--altitude must be in (0, {atmosphere.h_max:.0f}] m, got {args.altitude}")
     try:
         wind = load_wind_csv(args.wind)
@@ -231,9 +253,10 @@ def main(argv: list[str] | None = None) -> int:
     fig_dir = out_dir / "figures"
     fig_dir.mkdir(parents=True, exist_ok=True)
 
-    system = ps.G12()
     params = ps.ModelParams()
     y0 = default_y0(args.altitude)
+    if args.system is not None:  # start at this system's steady descent rate
+        y0[2] = float(ps.expected_descent_rate(system, atmosphere, float(atmosphere.datum_altitude) + args.altitude))
     ts = np.linspace(0.0, args.duration, n_intervals + 1)
     y0_j, ts_j = jnp.asarray(y0), jnp.asarray(ts)
 
@@ -282,7 +305,10 @@ def main(argv: list[str] | None = None) -> int:
             "wind_file": str(Path(args.wind).resolve()),
             "duration_s": float(args.duration), "rate_hz": float(n_intervals / args.duration),
             "altitude_m": float(args.altitude), "n_samples": int(ts.size),
-            "atmosphere": "ISA, datum at sea level", "frame": "NED (X north, Y east, Z down)",
+            "atmosphere": ("ISA, datum at sea level" if args.atmosphere is None
+                           else f"{Path(args.atmosphere).resolve()} (datum {float(atmosphere.datum_altitude):g} m MSL)"),
+            "system_file": None if args.system is None else str(Path(args.system).resolve()),
+            "frame": "NED (X north, Y east, Z down)",
         },
         "system": system_summary(system),
         "params": {n: float(getattr(params, n)) for n in ps.ModelParams.NAMES},

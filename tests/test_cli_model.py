@@ -3,6 +3,7 @@ dataset's own atmosphere (recorded by the ingest) is the default."""
 
 import argparse
 import json
+import math
 from pathlib import Path
 
 import numpy as np
@@ -91,3 +92,29 @@ def test_descent_cli_refuses_bad_input_before_fitting(tmp_path, capsys):
         with pytest.raises(SystemExit) as e:
             descent_cli.main(argv)
         assert e.value.code == 2 and msg in capsys.readouterr().err
+
+
+def test_simulate_cli_takes_a_system_and_the_days_atmosphere(tmp_path):
+    import os
+    import subprocess
+    import sys
+
+    atm = tmp_path / "atm.json"
+    atm.write_text(json.dumps({"model": "site", "elevation_m": 1401, "temperature_C": 27}))
+    out = tmp_path / "sim"
+    proc = subprocess.run([sys.executable, "-m", "parasim_jax.simulate_cli", "--system", str(SYSTEM), "--atmosphere",
+                           str(atm), "--altitude", "400", "--duration", "20", "--output", str(out)],
+                          capture_output=True, text=True, env=dict(os.environ, MPLBACKEND="Agg"), timeout=600)
+    assert proc.returncode == 0, proc.stderr
+    s = json.loads((out / "summary.json").read_text())
+    assert s["system"]["mass"] == pytest.approx(16.911)
+    assert "datum 1401 m MSL" in s["inputs"]["atmosphere"]
+    # the steady descent of this canopy in this air at ~1,700 m MSL (independent: sqrt(2 m g / (rho S C_d)))
+    system = ps.read_system(SYSTEM)
+    site = ps.SiteAtmosphere.from_surface(1401.0, 27.0)
+    rho = float(site.density(1401.0 + 300.0))
+    v = math.sqrt(2 * 16.911 * 9.80665 / (rho * float(system.S_ref) * 2.2))
+    assert abs(s["descent_rate_m_s"]["mean"] - v) < 0.02 * v
+    bad = subprocess.run([sys.executable, "-m", "parasim_jax.simulate_cli", "--system", str(tmp_path / "no.json"),
+                          "--output", str(tmp_path / "x")], capture_output=True, text=True, timeout=600)
+    assert bad.returncode == 2 and "--system" in bad.stderr

@@ -89,6 +89,7 @@ def test_steady_time_axis_separates_compile():
     np.testing.assert_allclose(t, 0.5 * np.arange(1, 8))
 
 
+@pytest.mark.slow  # a compare run of every method
 def test_run_folder_and_summary(tiny_run):
     out, stdout = tiny_run
     assert "wrote" in stdout and "| method |" in stdout
@@ -112,6 +113,7 @@ def test_run_folder_and_summary(tiny_run):
     assert rows[0] == "method,start,final_cost,evaluations,stop" and len(rows) == 1 + 3 * len(RUN_METHODS)
 
 
+@pytest.mark.slow  # a compare run of every method
 def test_lm_is_ahead_of_spsa_after_four_iterations(tiny_run):
     out, _ = tiny_run
     s = json.loads((out / "compare.json").read_text())

@@ -125,6 +125,7 @@ def test_frozen_parameters_and_per_start_functions():
 
 
 @pytest.mark.parametrize("name", SCENARIOS)
+@pytest.mark.slow  # four full diagnoses (the session fixture); wind_shear runs in the default suite through find_the_missing_effect.ipynb
 def test_hidden_effect_is_found_and_explains_the_data(diagnoses, name):
     diag, truth = diagnoses[name]
     hidden = sorted({k.split(".")[0] for k in truth["effect_params"]})
@@ -147,6 +148,7 @@ def test_hidden_effect_is_found_and_explains_the_data(diagnoses, name):
         assert abs(value - truth["effect_params"][n]) <= 3 * se_hac, (n, value, se_hac)
 
 
+@pytest.mark.slow  # four full diagnoses (the session fixture); wind_shear runs in the default suite through find_the_missing_effect.ipynb
 def test_glide_magnitude_is_estimated(diagnoses):
     # the glide's body direction trades off against the heading psi0, which position data
     # hardly see; its magnitude does not, so it is checked too (delta method on the HAC
@@ -165,6 +167,7 @@ def test_glide_magnitude_is_estimated(diagnoses):
     assert abs(c - math.hypot(truth["effect_params"]["glide.x"], truth["effect_params"]["glide.y"])) <= 3 * se
 
 
+@pytest.mark.slow  # four full diagnoses (the session fixture); wind_shear runs in the default suite through find_the_missing_effect.ipynb
 def test_control_reports_nothing(diagnoses):
     diag, truth = diagnoses["control"]
     assert diag.nominal.residuals.passes, diag.nominal.residuals.failures()
@@ -172,6 +175,7 @@ def test_control_reports_nothing(diagnoses):
     assert "No candidate effect is significant" in diag.verdict
 
 
+@pytest.mark.slow  # four full diagnoses (the session fixture); wind_shear runs in the default suite through find_the_missing_effect.ipynb
 def test_paper_identifiability_finding(diagnoses):
     # with positions and velocities only, C_m and the apparent-mass scales are not
     # identifiable and the C_d offset and scale are strongly correlated (the paper's finding)
@@ -204,6 +208,21 @@ def test_attitude_and_rate_channels_make_cm_identifiable():
     assert se["all"]["cm_scale"] < 0.2 * se["pos_vel"]["cm_scale"], (se["all"]["cm_scale"], se["pos_vel"]["cm_scale"])
 
 
+def test_diagnose_cli_refuses_bad_options(tmp_path, capsys):
+    from parasim_jax.diagnose._cli import main
+
+    with pytest.raises(SystemExit) as e:
+        main(["--help"])
+    assert e.value.code == 0
+    assert "--add" in capsys.readouterr().out
+    for argv in (["--data", str(DATA / "control.csv"), "--add", "warp_drive"], ["--data", str(tmp_path / "nope.csv")],
+                 ["--data", str(DATA / "control.csv"), "--system", str(tmp_path / "nope.json")]):
+        with pytest.raises(SystemExit) as e:
+            main(argv)
+        assert e.value.code == 2
+
+
+@pytest.mark.slow  # four full diagnoses (the session fixture); wind_shear runs in the default suite through find_the_missing_effect.ipynb
 def test_diagnose_cli(diagnoses, tmp_path, capsys):
     from parasim_jax.diagnose._cli import main
 

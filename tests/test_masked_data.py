@@ -105,6 +105,7 @@ def test_masked_cost_is_the_sum_over_present_samples(flight):
     assert abs(pooled[0] - by_hand) <= 1e-9 * by_hand, (pooled[0], by_hand)
 
 
+@pytest.mark.slow  # LM fits and a diagnosis on multi-rate data; test_descent.py fits multi-rate data in the default suite
 def test_values_under_the_mask_are_ignored(flight, lm_fits):
     # (b) garbage under the mask changes nothing: cost, gradient, LM fit
     cost, theta = flight["cost"], jnp.asarray(flight["theta"])
@@ -120,6 +121,7 @@ def test_values_under_the_mask_are_ignored(flight, lm_fits):
     np.testing.assert_array_equal(np.asarray(res.cost), np.asarray(res_g.cost))
 
 
+@pytest.mark.slow  # LM fits and a diagnosis on multi-rate data; test_descent.py fits multi-rate data in the default suite
 def test_lm_fit_recovers_the_drag_parameters(flight, lm_fits):
     # (c) the fit on masked data reaches the noise floor and its C_d parameters lie within
     # 3 Cramer-Rao standard errors (whitened Jacobian at the fit) of the truth
@@ -194,6 +196,7 @@ def diagnosis(flight):
     return ps.diagnose(flight["data"], cands, n_starts=2, iterations=20, top=2, progress=False)
 
 
+@pytest.mark.slow  # LM fits and a diagnosis on multi-rate data; test_descent.py fits multi-rate data in the default suite
 def test_diagnose_on_multirate_data(flight, diagnosis, tmp_path):
     # (d) runs, without NaN, with each channel's own sample count in its statistics
     diag, data = diagnosis, flight["data"]

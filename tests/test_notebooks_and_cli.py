@@ -75,17 +75,22 @@ def test_there_are_notebooks():
     assert all((NB_DIR / n).is_file() for n in OWN_FILE)
 
 
-@pytest.mark.parametrize("path", NOTEBOOKS, ids=[p.name for p in NOTEBOOKS])
-def test_notebook_executes(path, venv_kernel):
+def execute_notebook(path: Path, kernel_name: str) -> None:
+    """Execute a saved, output-free notebook from its folder; a failing cell fails the test."""
     import nbformat
     from nbclient.exceptions import CellExecutionError
 
     nb = nbformat.read(path, as_version=4)
     assert all(not c.get("outputs") for c in nb.cells if c.cell_type == "code"), f"{path.name} is saved with outputs"
     try:
-        _execute(nb, NB_DIR, venv_kernel)
+        _execute(nb, NB_DIR, kernel_name)
     except CellExecutionError as e:
         pytest.fail(f"{path.name} failed:\n{e}")
+
+
+@pytest.mark.parametrize("path", NOTEBOOKS, ids=[p.name for p in NOTEBOOKS])
+def test_notebook_executes(path, venv_kernel):
+    execute_notebook(path, venv_kernel)
 
 
 # --- CLI ------------------------------------------------------------------------------------

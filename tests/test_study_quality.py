@@ -21,6 +21,8 @@ import jax
 import numpy as np
 import pytest
 
+pytestmark = pytest.mark.slow  # 12 starts x 600 SPSA iterations and the polish
+
 import parasim_jax as ps
 
 DATA = Path(__file__).resolve().parents[1] / "data" / "synthetic_g12.csv"
