@@ -109,6 +109,7 @@ from .model._library import (
     WindBias as WindBias,
     WindScale as WindScale,
     WindShear as WindShear,
+    WindProfile as WindProfile,
     YawTorque as YawTorque,
     effect_library as effect_library,
 )

@@ -167,3 +167,38 @@ def test_the_wrong_system_is_flagged_before_fitting(synthetic_descent):
     chk = check_system(data, ps.G12(), atm)
     assert not chk["plausible"] and "Is this the right system" in chk["message"]
     assert check_system(data, system_from_spec(16.9, 1.8288, 2.2), atm)["plausible"]
+
+
+@pytest.mark.slow  # a second descent fit (another compiled program)
+def test_wind_profile_recovers_a_sheared_wind():
+    system = system_from_spec(16.9, 1.8288, 2.2)
+    atm = SiteAtmosphere.from_surface(1400.0, 27.0)
+    # the truth: a wind that grows linearly with height, written here (not WindProfile's code)
+    class LinearShear(ps.AbstractWind):
+        def __call__(self, t, position_ned):
+            h = -position_ned[2]
+            return jnp.stack([1.0 + 0.01 * h, -0.5 - 0.005 * h, 0.0 * h])
+
+    wind_true = LinearShear()
+    t = np.round(np.arange(0.0, 40.0 + 1e-9, 0.1), 3)
+    v = float(ps.estimate._descent.expected_descent_rate(system, atm, 1700.0))
+    y0 = jnp.array([4.0, -2.0, v, 0, 0, 0, 0, 0, 0, 0.0, 0.0, -300.0])
+    tr = ps.simulate(system, y0, t, wind=wind_true, atmosphere=atm, rtol=1e-9, atol=1e-9)
+    rng = np.random.default_rng(7)
+    channels = {}
+    for c, s in SIGMA.items():
+        col = np.asarray(tr[c]) + rng.normal(0, s, t.size)
+        if c in ("X", "Y", "Xdot", "Ydot"):
+            col[np.abs(t - np.round(t)) > 1e-9] = np.nan
+        channels[c] = col
+    data = ps.FlightData.from_arrays(t, channels, metadata={"name": "sheared descent", "datum_altitude_m": 1400.0})
+    fit = fit_descent(data, system, atm, wind="profile", starts=1, iterations=40)
+    u = fit.uncertainty
+    knots = np.asarray(fit.effects["wind"].heights)
+    for i, h in enumerate(knots):
+        north, east = 1.0 + 0.01 * h, -0.5 - 0.005 * h
+        for name, true in ((f"wind.north_{i}", north), (f"wind.east_{i}", east)):
+            val, se = u[name]
+            assert abs(val - true) < 3 * se + 0.05, (name, val, se, true)
+    assert abs(fit.cd_eff - 2.2) < 3 * fit.cd_eff_se
+    assert 0.8 < fit.cost_ratio < 1.25

@@ -239,6 +239,7 @@ def test_bad_arguments_raise_clear_errors():
 # -- the real cost ----------------------------------------------------------------------------
 
 
+@pytest.mark.slow  # a 19-parameter LM fit of the whole flight (79 s); test_descent fits a flight by LM in the default suite
 def test_levenberg_marquardt_fits_the_synthetic_flight(short_data):
     """From the study's random starts, LM reaches the cost of the true parameters on 30 s of data."""
     data = ps.read_flight_data(DATA).subset(t_max=30.0)

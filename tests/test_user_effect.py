@@ -14,6 +14,7 @@ import parasim_jax as ps
 from parasim_jax.data import make_synthetic_flight, noise_floor
 
 
+@pytest.mark.slow  # a full diagnose-and-ladder scenario (185 s); the notebooks run the loop in the default suite
 def test_user_written_effect_goes_through_the_whole_loop():
     # An effect the library does not have: the canopy disreefs at t = 40 s, adding drag.
     class Disreef(ps.AbstractEffect):

@@ -42,8 +42,9 @@ def build_parser():
                    help="the parachute system: {mass_kg, nominal_diameter_m, cd} or {preset: G12} (see read_system)")
     p.add_argument("--atmosphere", type=Path, default=None, metavar="JSON",
                    help="the day's atmosphere (isa, site or sounding; see read_atmosphere) (default: the dataset's own)")
-    p.add_argument("--wind", choices=("constant", "none"), default="constant",
-                   help="estimate a constant wind, or use the data's (still air without a record)")
+    p.add_argument("--wind", choices=("constant", "profile", "none"), default="constant",
+                   help="estimate a constant wind, or a wind profile in height (three knots), or use the data's "
+                   "(still air without a record)")
     p.add_argument("--starts", type=number(int, minimum=1), default=2, metavar="N", help="Levenberg-Marquardt starts")
     p.add_argument("--iterations", type=number(int, minimum=1), default=40, metavar="N", help="steps per start")
     p.add_argument("--output", type=Path, default=None, metavar="DIR",

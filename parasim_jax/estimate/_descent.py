@@ -14,7 +14,9 @@ depends on where the origin is), and a parameter box sized to the system and the
   to ``t[0]`` by its first velocity, +- a margin of 10 noise sigmas plus half the expected
   descent rate (velocities) or 5 noise sigmas plus one second of travel (positions);
 * a constant wind (``wind.north``, ``wind.east``, a :class:`~parasim_jax.WindBias`) in
-  +-15 m/s, when the data carry no wind record (``wind="constant"``, the default).
+  +-15 m/s (``wind="constant"``, the default), or a wind profile in height
+  (``wind="profile"``: :class:`~parasim_jax.WindProfile`, three knots), added to the data's
+  recorded wind (none: still air).
 
 It runs Levenberg-Marquardt (exact forward-mode Jacobians) from the box's centre and
 ``starts - 1`` points scattered about it (normal, 0.1 of each box), keeps the best, and reports every estimate with its standard
@@ -35,7 +37,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..data._flightdata import PAPER_CHANNELS
-from ..model._library import WindBias
+from ..model._library import WindBias, WindProfile
 from ..model._system import expected_descent_rate
 from ._cost import make_pem_cost
 from ._gradient import LeastSquaresFit, fit_multistart
@@ -101,13 +103,19 @@ def descent_parameters(data, system, atmosphere, channels: Sequence[str], wind: 
         params.append(Parameter(state, "m", centre, centre - half, centre + half, description=f"initial {state[0]}"))
     space = ParameterSpace(tuple(params))
     effects = {}
-    if wind == "constant" and not data.inputs:
+    if wind not in ("constant", "profile", "none"):
+        raise ValueError(f"wind must be 'constant', 'profile' or 'none', got {wind!r}")
+    if wind == "constant":
         effects = {"wind": WindBias()}
+    elif wind == "profile":
+        z = data.channels["Z"][data.mask("Z")]
+        lo, hi = float(np.min(-z)), float(np.max(-z))
+        effects = {"wind": WindProfile(heights=(lo, 0.5 * (lo + hi), hi))}
+    if effects:
         space = space.with_effects(effects)
-        for n in ("wind.north", "wind.east"):
-            space = space.replace(n, lower=-WIND_BOUND, upper=WIND_BOUND)
-    elif wind not in ("constant", "none"):
-        raise ValueError(f"wind must be 'constant' or 'none', got {wind!r}")
+        for n in space.names:
+            if n.startswith("wind."):
+                space = space.replace(n, lower=-WIND_BOUND, upper=WIND_BOUND)
     return space, effects
 
 
@@ -231,8 +239,10 @@ def fit_descent(data, system, atmosphere, *, channels: Sequence[str] | None = No
         atmosphere: the day's atmosphere (e.g. the ingest's :class:`~parasim_jax.SiteAtmosphere`;
             its datum must be the data's).
         channels: fitted channels (default: those of the paper's six the data have).
-        wind: ``"constant"`` (estimate a constant wind) or ``"none"`` (still air, or the
-            data's recorded wind).
+        wind: ``"constant"`` (estimate a constant wind, added to the data's recorded wind if
+            any), ``"profile"`` (a :class:`~parasim_jax.WindProfile`: the quadratic in height through
+            knots at the bottom, middle and top of the descent) or ``"none"`` (still air, or the
+            data's recorded wind as it is).
         starts, iterations, seed: Levenberg-Marquardt starts and steps.
 
     Warns:

@@ -16,6 +16,7 @@ from typing import ClassVar
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from .._types import Array, Float
 from ._dynamics import body_to_ned
@@ -262,6 +263,61 @@ class AntennaOffset(AbstractEffect):
 
 
 #: The candidate effects by label (the parameter prefix), in the order they are reported.
+
+class WindProfile(AbstractEffect):
+    """A horizontal wind that varies smoothly with height: the quadratic through three knots.
+
+    ``north(h)`` and ``east(h)`` are the quadratics through ``(h_i, north_i)`` and
+    ``(h_i, east_i)`` at the three knot heights ``heights`` [m above the ``Z = 0`` datum]
+    (``h = -Z``), held at the end knots' values outside ``[h_0, h_2]``; they are added to the
+    recorded wind. It is what :func:`parasim_jax.fit_descent` estimates with
+    ``wind="profile"`` when a flight has no wind record (knots at the bottom, middle and top
+    of the descent): a low-order profile, smooth in height (a quadratic has no kinks for the
+    adaptive solver), with no prior, so its knots carry standard errors like any parameter.
+    Not in :data:`EFFECT_LIBRARY` (a profile is a wind model, not a candidate missing effect).
+
+    Attributes:
+        heights: the three knot heights [m], increasing; not estimated.
+        north_0..north_2, east_0..east_2: the wind at the knots [m/s] (added to the recorded wind).
+    """
+
+    heights: Float[Array, "3"] = eqx.field(default=(0.0, 500.0, 1000.0), converter=lambda x: jnp.asarray(x, dtype=float))
+    north_0: Float[Array, ""] = _scalar()
+    north_1: Float[Array, ""] = _scalar()
+    north_2: Float[Array, ""] = _scalar()
+    east_0: Float[Array, ""] = _scalar()
+    east_1: Float[Array, ""] = _scalar()
+    east_2: Float[Array, ""] = _scalar()
+    parameters: ClassVar[dict] = {
+        f"{c}_{i}": ("m/s", -15.0, 15.0, f"wind toward {c} at knot {i}") for c in ("north", "east") for i in range(3)
+    }
+
+    def __check_init__(self):
+        h = self.heights
+        if jnp.shape(h) != (3,):
+            raise ValueError(f"WindProfile.heights must be 3 knot heights [m], got shape {jnp.shape(h)}")
+        try:
+            hv = np.asarray(h)
+        except Exception:  # traced: checked where concrete
+            return
+        if not (np.all(np.isfinite(hv)) and hv[0] < hv[1] < hv[2]):
+            raise ValueError(f"WindProfile.heights must be finite and increasing, got {hv}")
+
+    def _at(self, h, v0, v1, v2):
+        h0, h1, h2 = self.heights[0], self.heights[1], self.heights[2]
+        x = jnp.clip(h, h0, h2)
+        l0 = (x - h1) * (x - h2) / ((h0 - h1) * (h0 - h2))
+        l1 = (x - h0) * (x - h2) / ((h1 - h0) * (h1 - h2))
+        l2 = (x - h0) * (x - h1) / ((h2 - h0) * (h2 - h1))
+        return v0 * l0 + v1 * l1 + v2 * l2
+
+    def modify_wind(self, t, state, wind_ned):
+        h = -state[11]
+        n = self._at(h, self.north_0, self.north_1, self.north_2)
+        e = self._at(h, self.east_0, self.east_1, self.east_2)
+        return wind_ned + jnp.stack([n, e, jnp.zeros_like(n)]).astype(wind_ned.dtype)
+
+
 EFFECT_LIBRARY: dict[str, type[AbstractEffect]] = {
     "wind_bias": WindBias,
     "wind_scale": WindScale,
