@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import equinox as eqx
 import jax.numpy as jnp
+import pytest
 
 import parasim_jax as ps
 from parasim_jax.data import make_synthetic_flight, noise_floor
