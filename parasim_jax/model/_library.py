@@ -262,7 +262,162 @@ class AntennaOffset(AbstractEffect):
         return out
 
 
-#: The candidate effects by label (the parameter prefix), in the order they are reported.
+class UpdraftLayer(AbstractEffect):
+    """A vertical wind confined to a height layer: ``strength x s(h)`` upward (positive = rising air).
+
+    Physics: a thermal, a lee-wave band, a sinking layer under an inversion -- vertical air
+    motion that the parachute meets only over part of its descent. ``h = -Z`` is the height
+    above the ``Z = 0`` datum [m]; the layer spans ``centre -/+ thickness / 2`` with logistic
+    edges of width ``edge_width`` ``d`` [m] (not estimated, default 10 m)::
+
+        s(h) = sigma((h - h_lo) / d) - sigma((h - h_hi) / d),   h_lo/hi = centre -/+ thickness / 2
+
+    (``sigma`` the logistic function): ``s`` rises from 10 % to 90 % over ``2 ln 9 d`` (44 m
+    at the default) around each nominal edge, is 1/2 there when ``thickness >> d``, and its
+    integral over height is exactly ``thickness`` whatever ``d``. The profile is smooth, so
+    the adaptive solver meets no kink and every parameter has a derivative everywhere. A
+    layer thinner than about ``4 d`` never reaches full strength (peak ``s`` = 0.46 at
+    ``thickness = 2 d``).
+
+    Signature: in near-steady descent the ground descent rate is reduced by ``strength``
+    (the air-relative descent is unchanged) while the parachute is inside the layer and not
+    elsewhere, with transitions at the layer's edges (lagging by the vertical velocity time
+    constant ``(m + A33) V / (2 m g)``, 0.74 s for the G-12, i.e. 5-7 m of height); the
+    height error ramps up through the
+    layer and then stays constant. A layer covering the whole descent is the uniform
+    :class:`Updraft`, which a drag-coefficient change mimics; a layer is told from them by
+    its edges. A layer of rising air also looks much like a drag coefficient that changes
+    with height there (e.g. :class:`ReynoldsDrag` over a short stretch), only without its
+    density dependence.
+
+    At ``strength = 0`` (the "no effect" default) the effect is exactly nothing, and the
+    data then carry no information on ``centre`` and ``thickness`` (their derivatives are
+    exactly 0): a search that starts there must start ``centre`` (and ``thickness``) at
+    several values across the descent's height range.
+
+    Attributes:
+        strength: upward air velocity inside the layer [m/s].
+        centre: the layer's mid-height above the datum [m].
+        thickness: the layer's depth between its half-strength edges [m].
+        edge_width: the logistic scale of the edges [m]; not estimated.
+    """
+
+    strength: Float[Array, ""] = _scalar()
+    centre: Float[Array, ""] = _scalar(1000.0)
+    thickness: Float[Array, ""] = _scalar(300.0)
+    edge_width: Float[Array, ""] = _scalar(10.0)
+    parameters: ClassVar[dict] = {
+        "strength": ("m/s", -3.0, 3.0, "upward air velocity inside the layer"),
+        "centre": ("m", 0.0, 3000.0, "height of the layer's middle above the datum"),
+        "thickness": ("m", 20.0, 1500.0, "depth of the layer between its half-strength edges"),
+    }
+
+    def profile(self, height: Array) -> Array:
+        """The layer's shape ``s(h)`` (dimensionless, 0 outside, ~1 inside) at ``height`` [m] above the datum."""
+        half = 0.5 * self.thickness
+        d = self.edge_width
+        return jax.nn.sigmoid((height - self.centre + half) / d) - jax.nn.sigmoid((height - self.centre - half) / d)
+
+    def modify_wind(self, t, state, wind_ned):
+        up = self.strength * self.profile(-state[11])
+        return wind_ned + jnp.stack([jnp.zeros_like(up), jnp.zeros_like(up), -up]).astype(wind_ned.dtype)
+
+
+class Coning(AbstractEffect):
+    """A periodic horizontal force: coning, circling or a sustained swing at period ``T``.
+
+    ``F_NED = qbar S_ref (a_n cos wt + b_n sin wt,  a_e cos wt + b_e sin wt,  0)``, ``w = 2 pi / T``,
+    rotated into body axes and acting at the canopy (``R_CB``), with ``t`` the simulation time.
+
+    Physics: a canopy that cones or circles tilts its lift vector round the vertical, and a
+    system that keeps swinging along one line (payload oscillation, a pumping canopy)
+    pushes back and forth along it. Writing ``F_n + i F_e = c+ e^{iwt} + c- e^{-iwt}``, the
+    pair ``c+ = ((a_n + b_e) + i (a_e - b_n)) / 2`` is a force rotating from north to east
+    (clockwise seen from above) and ``c- = ((a_n - b_e) + i (a_e + b_n)) / 2`` one rotating
+    the other way: ``a_n = b_e, b_n = -a_e`` is a pure circling (north and east forces in
+    quadrature), ``b_n = b_e = 0`` a swing along ``(a_n, a_e)`` (in phase), and any ellipse in
+    between is a sum of the two. The force is the canopy's aerodynamic lift, so like
+    :class:`Glide` it acts at the canopy and also tilts the system a little (a moment
+    ``R_CB x F``); horizontal in NED, whatever the attitude, so the four coefficients do not
+    depend on the fitted heading. The ``period`` [s] is not estimated (default 12 s): set it
+    from the residual spectrum (``eqx.tree_at(lambda e: e.period, effect, T)``), like
+    :class:`Breathing`'s.
+
+    Signature: a horizontal ground-velocity oscillation at period ``T``, each component of
+    amplitude about ``|C| V / C_d / sqrt(1 + (w tau)^2)`` (``|C| = hypot(a, b)``, ``tau = (m +
+    A11) V / (m g)`` the horizontal velocity time constant, 1.2 s for the G-12; see
+    :meth:`velocity_amplitude`) lagging the force by ``atan(w tau)``, and a position loop of
+    ``T / (2 pi)`` times that. That first-order estimate leaves out the model's own pendulum
+    mode (period about 8 s for the G-12, damped), so it holds for ``T`` well above it: in
+    still air the G-12's simulated amplitude is up to 1.5 % below it at ``T = 40`` s, 3.5 % at
+    30 s, 6 % at 25 s and 27 % at 15 s. The descent rate changes only to second order. It is
+    confused with a periodic wind error (gusts at that period give the same ground-velocity
+    signature) and, for a record shorter than about a period, with a wind bias or shear; a
+    vertical oscillation belongs to :class:`Breathing`.
+
+    Attributes:
+        north_cos, north_sin, east_cos, east_sin: ``a_n, b_n, a_e, b_e`` (force / (qbar S_ref)).
+        period: ``T`` [s]; not estimated.
+    """
+
+    north_cos: Float[Array, ""] = _scalar()
+    north_sin: Float[Array, ""] = _scalar()
+    east_cos: Float[Array, ""] = _scalar()
+    east_sin: Float[Array, ""] = _scalar()
+    period: Float[Array, ""] = _scalar(12.0)
+    parameters: ClassVar[dict] = {
+        "north_cos": ("-", -0.2, 0.2, "northward force coefficient, cosine part"),
+        "north_sin": ("-", -0.2, 0.2, "northward force coefficient, sine part"),
+        "east_cos": ("-", -0.2, 0.2, "eastward force coefficient, cosine part"),
+        "east_sin": ("-", -0.2, 0.2, "eastward force coefficient, sine part"),
+    }
+
+    def __check_init__(self):
+        try:
+            T = float(self.period)
+        except Exception:  # traced: not checked
+            return
+        if not (np.isfinite(T) and T > 0):
+            raise ValueError(f"Coning.period must be a positive number of seconds, got {T}")
+
+    def coefficients_ned(self, t) -> Array:
+        """The NED force coefficient ``F_NED / (qbar S_ref)`` at time ``t`` [s], shape ``(3,)``."""
+        w = 2.0 * jnp.pi * t / self.period
+        c, s = jnp.cos(w), jnp.sin(w)
+        n = self.north_cos * c + self.north_sin * s
+        return jnp.stack([n, self.east_cos * c + self.east_sin * s, jnp.zeros_like(n)])
+
+    def circling(self) -> tuple[Array, Array]:
+        """``(|c+|, |c-|)``: the force coefficients rotating north-to-east (clockwise seen from
+        above) and east-to-north; equal for a swing along a line, one of them 0 for a circling."""
+        cw = 0.5 * jnp.hypot(self.north_cos + self.east_sin, self.east_cos - self.north_sin)
+        ccw = 0.5 * jnp.hypot(self.north_cos - self.east_sin, self.east_cos + self.north_sin)
+        return cw, ccw
+
+    def velocity_amplitude(self, speed, drag_coefficient, time_constant=0.0) -> tuple[Array, Array]:
+        """First-order ``(north, east)`` amplitudes [m/s] of the horizontal velocity oscillation.
+
+        The horizontal force ``C qbar S_ref`` against the horizontal drag of an air-relative
+        drift ``dv`` (``qbar S_ref C_d dv / V``) gives ``(m + A11) d(dv)/dt = qbar S_ref (C -
+        C_d dv / V)``: a first-order lag with gain ``V / C_d`` and time constant ``tau = (m +
+        A11) V / (m g)``, so ``|dv| = hypot(a, b) V / C_d / sqrt(1 + (w tau)^2)``. It leaves
+        out the pendulum mode, so it overestimates the amplitude where ``T`` nears the
+        pendulum period (see the class docstring).
+
+        Args:
+            speed: the descent speed ``V`` [m/s].
+            drag_coefficient: ``C_d`` at the trim angle of attack.
+            time_constant: ``tau`` [s] (default 0: the quasi-steady amplitude, ``T >> tau``).
+        """
+        w = 2.0 * jnp.pi / self.period
+        gain = speed / drag_coefficient / jnp.sqrt(1.0 + (w * time_constant) ** 2)
+        return gain * jnp.hypot(self.north_cos, self.north_sin), gain * jnp.hypot(self.east_cos, self.east_sin)
+
+    def force_moment(self, t, state, fc, system):
+        F_ned = fc.qbar * system.S_ref * self.coefficients_ned(t).astype(state.dtype)
+        F = fc.dcm[0] * F_ned[0] + fc.dcm[1] * F_ned[1]  # dcm^T F_ned (F_ned has no down component)
+        return F, jnp.cross(system.R_CB, F)
+
 
 class WindProfile(AbstractEffect):
     """A horizontal wind that varies smoothly with height: the quadratic through three knots.
@@ -318,6 +473,7 @@ class WindProfile(AbstractEffect):
         return wind_ned + jnp.stack([n, e, jnp.zeros_like(n)]).astype(wind_ned.dtype)
 
 
+#: The candidate effects by label (the parameter prefix), in the order they are reported.
 EFFECT_LIBRARY: dict[str, type[AbstractEffect]] = {
     "wind_bias": WindBias,
     "wind_scale": WindScale,
@@ -330,6 +486,8 @@ EFFECT_LIBRARY: dict[str, type[AbstractEffect]] = {
     "reynolds_drag": ReynoldsDrag,
     "gps_lag": MeasurementLag,
     "antenna_offset": AntennaOffset,
+    "updraft_layer": UpdraftLayer,
+    "coning": Coning,
 }
 
 
