@@ -20,7 +20,7 @@ from typing import Mapping, Sequence
 
 import numpy as np
 
-from ._stats import acf, ccf, chi2_sf, ljung_box, noise_sigma, norm_isf
+from ._stats import acf, ccf, ccf_max_p, ljung_box, ljung_box_p, noise_sigma, norm_isf
 
 #: Regressors the residuals are cross-correlated with (besides the wind inputs).
 REGRESSOR_DESCRIPTIONS = {
@@ -46,7 +46,9 @@ class ChannelStats:
         theil: Theil's inequality coefficient ``rms(e) / (rms(y) + rms(y_hat))`` (0 perfect, 1 worst).
         sigma: robust noise standard deviation from the residual's first differences.
         ljung_box, ljung_box_dof, whiteness_p: the Ljung-Box statistic over lags 1..L and
-            its chi-squared p-value.
+            its p-value for white Gaussian noise of ``n_samples`` samples, calibrated by Monte
+            Carlo (:func:`~parasim_jax.diagnose._stats.ljung_box_p`; the chi-squared
+            approximation rejected a white 121-sample series 4.6x too often at 0.01/6).
         max_acf: largest ``|r_k|``, k = 1..L; ``acf_outside``: lags outside the 99 % band.
         white: passes the whiteness test at the analysis's corrected level.
         n_samples: the channel's samples the statistics use (its own, on multi-rate data).
@@ -82,9 +84,12 @@ class ResidualAnalysis:
             that channel's own N (all equal to ``band`` on single-rate data).
         ccf: ``{channel: {regressor: (2L_c + 1,)}}`` for lags -L_c..L_c.
         max_lag: the largest L_c; ``n_samples``: ``{channel: N_c}``.
-        xcorr: ``{channel: {regressor: {"max_abs", "lag", "p", "correlated"}}}``, where ``p``
-            is the Bonferroni p-value over lags of the largest ``|r_k|`` and ``correlated``
-            means ``p`` is below the corrected level.
+        xcorr: ``{channel: {regressor: {"max_abs", "lag", "p", "correlated"}}}``, where
+            ``max_abs`` and ``lag`` are the largest ``|r_k|`` and its lag, ``p`` is the p-value
+            of the largest lag-standardised correlation for a white residual (exact per lag,
+            Hunter-Worsley bound over the 2L+1 correlated lags,
+            :func:`~parasim_jax.diagnose._stats.ccf_max_p`; conservative, by less than 2x for
+            a smooth regressor), and ``correlated`` means ``p`` is below the corrected level.
         level: the family-wise significance level (0.01), split by Bonferroni over channels
             (whiteness) and over channels x regressors (cross-correlation).
         white, uncorrelated: every channel passes; ``passes``: both.
@@ -221,7 +226,7 @@ def analyse_residuals(
         bj = z99 / math.sqrt(nj)
         r = acf(ej, L)
         Q, dof = ljung_box(r, nj)
-        p_white = chi2_sf(Q, dof)
+        p_white = ljung_box_p(Q, nj, dof)
         stats[c] = ChannelStats(
             rmse=rms(ej), bias=float(np.mean(ej)), fit_percent=fit, theil=theil, sigma=noise_sigma(ej),
             ljung_box=Q, ljung_box_dof=dof, whiteness_p=p_white, max_acf=float(np.max(np.abs(r[1:]))),
@@ -236,9 +241,9 @@ def analyse_residuals(
                 raise ValueError(f"regressor {u!r} is not finite at the samples of channel {c!r}")
             rc = ccf(ej, uj, L)
             i = int(np.argmax(np.abs(rc)))
-            z = abs(rc[i]) * math.sqrt(nj)
-            # two-sided p of the largest of 2L+1 correlations, Bonferroni over the lags
-            p = min(1.0, (2 * L + 1) * math.erfc(z / math.sqrt(2)))
+            # p of the largest standardised correlation over the 2L+1 lags (exact per lag,
+            # Hunter-Worsley bound over the lags; _stats.ccf_max_p)
+            p, _ = ccf_max_p(ej, uj, L)
             ccfs[c][u] = rc
             xcorr[c][u] = {"max_abs": float(abs(rc[i])), "lag": i - L, "p": p, "correlated": bool(p < level_xc)}
     return ResidualAnalysis(

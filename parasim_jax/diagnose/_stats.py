@@ -86,3 +86,183 @@ def ljung_box(r: np.ndarray, n: int) -> tuple[float, int]:
     L = r.size - 1
     k = np.arange(1, L + 1)
     return float(n * (n + 2) * np.sum(r[1:] ** 2 / (n - k))), L
+
+
+# --- Ljung-Box p-value calibrated by Monte Carlo ------------------------------------------------
+#
+# The chi-squared approximation of the Ljung-Box statistic is poor in the tail for the record
+# lengths of a descent (n ~ 100-600 samples with L = 20 lags): measured over 200 000 white
+# Gaussian series of n = 121, L = 20, P(Q > chi2_{20}(1 - a)) is 1.4 a at a = 0.05, 2.3 a at
+# a = 0.01 and 4.6 a at a = 0.01/6 (n = 600: 1.10 a, 1.31 a, 1.69 a). Q has the right mean but
+# a larger variance (51 instead of 40 at n = 121) and a heavier tail (sums of products of
+# normals); matching two or three moments with a scaled chi-squared still rejects 1.6-2.3x too
+# often at 0.01/6. The null distribution of Q for white Gaussian noise depends only on (n, L)
+# (Q is invariant to the noise's mean and scale), so it is simulated once per (n, L) and cached.
+
+#: White Gaussian series simulated per (n, L) for the Ljung-Box null (fewer for long records:
+#: ``max(20 000, min(100 000, 2.4e8 / (n L)))``).
+LB_N_SIM = 100_000
+_LB_NULL: dict = {}
+
+
+def _lb_null(n: int, L: int):
+    key = (int(n), int(L))
+    if key not in _LB_NULL:
+        n_sim = int(max(20_000, min(LB_N_SIM, 2.4e8 // (n * L))))
+        rng = np.random.default_rng([20261216, n, L])
+        k = np.arange(1, L + 1)
+        w = (n * (n + 2) / (n - k)).astype(np.float64)
+        chunk = max(1, 2_000_000 // n)
+        out = []
+        for i in range(0, n_sim, chunk):
+            X = rng.standard_normal((min(chunk, n_sim - i), n), dtype=np.float32)
+            X -= X.mean(axis=1, keepdims=True)
+            den = np.einsum("ij,ij->i", X, X)
+            q = np.zeros(X.shape[0])
+            for j, kk in enumerate(k):
+                r = np.einsum("ij,ij->i", X[:, : n - kk], X[:, kk:]) / den
+                q += w[j] * r.astype(np.float64) ** 2
+            out.append(q)
+        q = np.sort(np.concatenate(out))
+        K = max(50, n_sim // 100)  # exponential tail fitted to the top 1 %
+        u = float(q[n_sim - K])
+        beta = float(np.mean(q[n_sim - K:] - u))
+        _LB_NULL[key] = (q, K, u, beta)
+    return _LB_NULL[key]
+
+
+def ljung_box_p(Q: float, n: int, L: int) -> float:
+    """p-value ``P(Q_white >= Q)`` of a Ljung-Box statistic over ``L`` lags of ``n`` samples,
+    for white Gaussian noise, by Monte Carlo (cached per ``(n, L)``; the first call for a new
+    ``(n, L)`` takes about a second).
+
+    ``p = (1 + #{Q_sim >= Q}) / (N + 1)`` while at least 1 % of the ``N`` simulated series
+    (``N`` = 100 000 at n = 121, L = 20) reach ``Q``; beyond, an exponential tail fitted to the
+    top 1 % (peaks over threshold), so that very small p-values stay finite and ordered (they
+    are approximate; decisions at the usual levels, >= 1e-3, use the empirical part or the first
+    e-fold of the tail). Replaces the chi-squared approximation, which rejects a white series of
+    121 samples 4.6 times too often at 0.01/6 (see the comment above).
+    """
+    if not np.isfinite(Q):
+        return 0.0
+    q, K, u, beta = _lb_null(n, L)
+    N = q.size
+    cnt = N - int(np.searchsorted(q, Q, side="left"))
+    if cnt >= K:
+        return (1 + cnt) / (N + 1)
+    return K / (N + 1) * math.exp(-(Q - u) / beta) if beta > 0 else 1.0 / (N + 1)
+
+
+# --- cross-correlation: the largest of 2L + 1 correlated lags ----------------------------------
+#
+# Bonferroni over the 2L + 1 lags is very conservative for the regressors of a descent: height,
+# time and a random-walk wind are smooth, so the correlations at neighbouring lags are almost
+# the same number. Measured (white residual, n = 121, L = 20, 3000 series): Bonferroni rejects
+# 0.03 a (height), 0.2 a (random-walk wind), 0.5 a (white regressor) at a = 0.05. Here each lag
+# is standardised exactly (for a white Gaussian residual and a fixed regressor, the correlation
+# with the lag's centred regressor vector is the cosine of a uniformly random direction:
+# ``P(|c| > c0) = I_{1-c0^2}((n-2)/2, 1/2)``), and the union over lags is bounded by the
+# Hunter-Worsley inequality ``P(U A_k) <= sum P(A_k) - sum_{(i,j) in T} P(A_i A_j)`` over the
+# maximum spanning tree T of the lag correlations, with the pairs bivariate normal at the
+# lags' correlation. An upper bound: the test stays conservative, but by less than 2x for a
+# smooth regressor instead of 5-40x.
+
+
+def _pair_escape_jnp(z, rho):
+    import jax.numpy as jnp
+    from jax.scipy.special import ndtr
+
+    r = jnp.clip(jnp.abs(rho), 0.0, 1.0 - 1e-15)
+    s = jnp.sqrt(1.0 - r * r)
+    smax = jnp.where(r > 0, jnp.minimum(10.0, (z * (1 - r) + 8 * s) / jnp.maximum(r, 1e-300)), 10.0)
+    x = z + smax[:, None] * jnp.linspace(0.0, 1.0, 400)[None, :]
+    phi = jnp.exp(-0.5 * x * x) / jnp.sqrt(2 * jnp.pi)
+    inner = ndtr((z - r[:, None] * x) / s[:, None]) - ndtr((-z - r[:, None] * x) / s[:, None])
+    f = phi * inner
+    h = smax / 399.0
+    return 2 * h * (jnp.sum(f, axis=1) - 0.5 * (f[:, 0] + f[:, -1])) / (2 * ndtr(-z))
+
+
+_JIT: dict = {}
+
+
+def _jitted(name):
+    """The jax special functions this module needs, compiled once (op-by-op dispatch of
+    ``betainc`` and ``ndtr`` costs milliseconds a call)."""
+    if name not in _JIT:
+        import jax
+        from jax.scipy.special import betainc, ndtri
+
+        _JIT.update(betainc=jax.jit(betainc), ndtri=jax.jit(ndtri), escape=jax.jit(_pair_escape_jnp))
+    return _JIT[name]
+
+
+def _pair_escape(z: float, rho: np.ndarray) -> np.ndarray:
+    """``P(|Z1| > z, |Z2| <= z) / P(|Z1| > z)`` for standard bivariate normals of correlation
+    ``rho`` (trapezoid rule on 400 nodes over the range where the integrand lives)."""
+    return np.minimum(1.0, np.asarray(_jitted("escape")(float(z), np.asarray(rho, dtype=float))))
+
+
+def _max_spanning_tree(W: np.ndarray) -> list[tuple[int, int]]:
+    """Edges of the maximum spanning tree of the symmetric weight matrix ``W`` (Prim)."""
+    m = W.shape[0]
+    inside = np.zeros(m, dtype=bool)
+    inside[0] = True
+    best = W[0].copy()
+    parent = np.zeros(m, dtype=int)
+    edges = []
+    for _ in range(m - 1):
+        cand = np.where(inside, -np.inf, best)
+        j = int(np.argmax(cand))
+        edges.append((int(parent[j]), j))
+        inside[j] = True
+        upd = (W[j] > best) & ~inside
+        best[upd] = W[j][upd]
+        parent[upd] = j
+    return edges
+
+
+def ccf_max_p(e: np.ndarray, u: np.ndarray, max_lag: int) -> tuple[float, int]:
+    """p-value of the largest standardised cross-correlation of a residual ``e`` with a
+    regressor ``u`` over lags ``-max_lag .. max_lag``, for a white Gaussian residual
+    independent of ``u`` (``u`` fixed), and the lag of that largest correlation.
+
+    Exact per lag; the union over lags by the Hunter-Worsley bound over the maximum spanning
+    tree of the lag correlations (see the comment above). Returns ``(1.0, 0)`` for a constant
+    ``e`` or ``u``.
+    """
+    e = np.asarray(e, dtype=float)
+    u = np.asarray(u, dtype=float)
+    n = e.size
+    ec = e - e.mean()
+    uc = u - u.mean()
+    ne = float(np.linalg.norm(ec))
+    if ne == 0 or float(np.linalg.norm(uc)) == 0:
+        return 1.0, 0
+    lags = np.arange(-max_lag, max_lag + 1)
+    M = np.zeros((lags.size, n))
+    for i, k in enumerate(lags):
+        if k >= 0:
+            M[i, k:] = uc[: n - k]
+        else:
+            M[i, : n + k] = uc[-k:]
+    M -= M.mean(axis=1, keepdims=True)
+    nrm = np.linalg.norm(M, axis=1)
+    ok = nrm > 1e-12 * float(np.max(nrm))
+    M, nrm, lags = M[ok], nrm[ok], lags[ok]
+    Mh = M / nrm[:, None]
+    c = Mh @ ec / ne  # cosines: the exact standardised correlations
+    i = int(np.argmax(np.abs(c)))
+    c0 = min(float(abs(c[i])), 1.0)
+    P = float(_jitted("betainc")((n - 2) / 2.0, 0.5, max(1.0 - c0 * c0, 0.0)))
+    if P <= 0.0:
+        return 0.0, int(lags[i])
+    if lags.size == 1 or P >= 1.0:
+        return min(1.0, P), int(lags[i])
+    z = -float(_jitted("ndtri")(P / 2))
+    R = np.abs(Mh @ Mh.T)
+    edges = _max_spanning_tree(R)
+    rho = np.array([R[a, b] for a, b in edges])
+    # the Gaussian pair probabilities at the marginal's equivalent normal quantile, relative to it
+    esc = _pair_escape(z, rho) * P
+    return float(min(1.0, P + float(np.sum(esc)))), int(lags[i])
