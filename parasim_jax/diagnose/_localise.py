@@ -68,7 +68,10 @@ def _decimals(se: float) -> int:
 
 
 def _p_words(p: float, from_tail: bool) -> str:
-    return f"p ~ {p:.1g}, tail fit" if from_tail else f"p = {p:.2g}"
+    """``"p = 0.003"``; ``"p ~ 2e-06, tail fit"`` beyond the Monte Carlo's resolution."""
+    if not from_tail:
+        return f"p = {p:.2g}"
+    return "p < 1e-12, tail fit" if p < 1e-12 else f"p ~ {p:.1g}, tail fit"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -112,7 +115,7 @@ class Segment:
         if c == "time":
             return f"between {lo:.1f} and {hi:.1f} s"
         if c == "airspeed":
-            return f"at airspeeds between {lo:.1f} and {hi:.1f} m/s"
+            return f"at airspeeds between {lo:.2f} and {hi:.2f} m/s"
         if c == "heading":
             return f"at headings between {lo:.0f} and {hi:.0f} deg"
         return f"at {c} between {lo:.3g} and {hi:.3g}"
@@ -332,7 +335,13 @@ def localise(
             order = rows[np.argsort(v[rows], kind="stable")]
             z = e[order, j] / sig[j]
             t_obs, i = _scan(z[None, :], k)
-            a, b = _pairs(m, k)[0][i[0]], _pairs(m, k)[1][i[0]]
+            a, b = int(_pairs(m, k)[0][i[0]]), int(_pairs(m, k)[1][i[0]])
+            # a run touching an end and its complement give the same |T|: report the shorter one,
+            # the part that departs from the majority
+            if a == 0 and m - b < b:
+                a, b = b, m
+            elif b == m and a < m - a:
+                a, b = 0, a
             p, from_tail = _p_value(float(t_obs[0]), m, k, n_sim, seed)
             inside = e[order[a:b], j]
             outside = np.concatenate([e[order[:a], j], e[order[b:], j]])
