@@ -38,6 +38,27 @@ def diagnoses():
     return out
 
 
+def assert_verdict_matches_json(diag):
+    """The verdict and diagnosis.json say the same: what is claimed, with the numbers beside
+    it; nothing refitted is called significant without a refit that is no worse than nominal."""
+    d = json.loads(json.dumps(diag.to_dict()))
+    claimed = [c["label"] for c in d["candidates"] if c["claimable"]]
+    assert d["found"] == [s["added"] for s in d["selection"][1:]]
+    if d["found"]:
+        assert d["found"][0] in claimed
+        assert f"Most likely missing: {d['found'][0]}" in d["verdict"]
+    else:
+        assert "No effect is claimed" in d["verdict"]
+    for c in d["candidates"]:
+        if c["significant"]:
+            assert c["refitted"] and c["lr_p"] < d["level"] / len(d["candidates"])
+        if c["refitted"]:
+            assert c["chi2"] <= d["nominal"]["chi2"] * (1 + 1e-9) + 1e-9 or c["refit_failed"]
+            assert c["cost_reduction"] >= 0
+    # no negative "lowers by -x %"
+    assert "by -" not in d["verdict"]
+
+
 # -- statistics against independent expectations ---------------------------------------------
 
 
@@ -133,12 +154,13 @@ def test_hidden_effect_is_found_and_explains_the_data(diagnoses, name):
     # the nominal model does not fit
     assert not diag.nominal.residuals.passes
     # found: ranked first, or named together with the candidates the data cannot tell apart
-    assert name in diag.found, (diag.found, diag.verdict)
+    assert name in diag.found or name in diag.indistinguishable, (diag.found, diag.verdict)
     assert diag.found[0] == name or name in diag.indistinguishable
     if diag.found[0] != name:
         assert "cannot tell" in diag.verdict and name in diag.verdict
     r = diag.candidates[name]
-    assert r.significant and r.refit is not None
+    assert r.significant and r.claimable and r.refit is not None, r.reasons
+    assert_verdict_matches_json(diag)
     # adding it: white, uncorrelated residuals and a cost within 10 % of the noise floor
     assert r.refit.residuals.passes, r.refit.residuals.failures()
     floor = noise_floor(truth, diag.search.pem_weights, len(diag.nominal.residuals.t))
@@ -171,8 +193,9 @@ def test_glide_magnitude_is_estimated(diagnoses):
 def test_control_reports_nothing(diagnoses):
     diag, truth = diagnoses["control"]
     assert diag.nominal.residuals.passes, diag.nominal.residuals.failures()
-    assert diag.found == [] and not any(r.significant for r in diag.candidates.values())
-    assert "No candidate effect is significant" in diag.verdict
+    assert diag.found == [] and not any(r.claimable for r in diag.candidates.values())
+    assert "No effect is claimed" in diag.verdict
+    assert_verdict_matches_json(diag)
 
 
 @pytest.mark.slow  # four full diagnoses (the session fixture); wind_shear runs in the default suite through find_the_missing_effect.ipynb
@@ -209,7 +232,7 @@ def test_attitude_and_rate_channels_make_cm_identifiable():
 
 
 def test_diagnose_cli_refuses_bad_options(tmp_path, capsys):
-    from parasim_jax.diagnose._cli import main
+    from parasim_jax.cli.diagnose import main
 
     with pytest.raises(SystemExit) as e:
         main(["--help"])
@@ -224,7 +247,7 @@ def test_diagnose_cli_refuses_bad_options(tmp_path, capsys):
 
 @pytest.mark.slow  # four full diagnoses (the session fixture); wind_shear runs in the default suite through find_the_missing_effect.ipynb
 def test_diagnose_cli(diagnoses, tmp_path, capsys):
-    from parasim_jax.diagnose._cli import main
+    from parasim_jax.cli.diagnose import main
 
     with pytest.raises(SystemExit) as e:
         main(["--help"])

@@ -103,3 +103,64 @@ def load_model(parser: argparse.ArgumentParser, args, data):
     if not chk["plausible"]:
         print(f"WARNING: {chk['message']}" + ("" if args.system is not None else " (give --system FILE)"), file=sys.stderr)
     return system, atmosphere, chk
+
+def _snake(name: str) -> str:
+    import re
+
+    return re.sub(r"(?<!^)(?=[A-Z])", "_", name).lower()
+
+
+def load_effects_file(path) -> dict:
+    """The user-written effects of a Python file, for ``--effects FILE.py``.
+
+    The file is run as a Python module (it is the user's own code: pass only files you
+    trust). If it defines ``EFFECTS = {label: effect instance}`` that dict is used; otherwise
+    every :class:`~parasim_jax.AbstractEffect` subclass defined in the file with a non-empty
+    ``parameters`` table, at its defaults ("no effect"), labelled by its class name in
+    snake case (``MyGust`` -> ``my_gust``).
+
+    Raises:
+        ValueError: the file is missing, is not Python, fails to run (the error names the
+            file and line), or defines no estimable effect.
+    """
+    import importlib.util
+    import traceback
+    from pathlib import Path
+
+    from ..model._effects import AbstractEffect
+
+    path = Path(path)
+    if not path.is_file():
+        raise ValueError(f"{path}: no such file")
+    if path.suffix != ".py":
+        raise ValueError(f"{path}: expected a Python file (.py) defining AbstractEffect subclasses")
+    name = f"parasim_user_effects_{abs(hash(str(path.resolve())))}"
+    spec = importlib.util.spec_from_file_location(name, path)
+    module = importlib.util.module_from_spec(spec)
+    try:
+        spec.loader.exec_module(module)
+    except Exception as e:  # the user's code: report where it failed, not a traceback
+        tb = [f for f in traceback.extract_tb(e.__traceback__) if Path(f.filename) == path]
+        where = f" (line {tb[-1].lineno})" if tb else (f" (line {e.lineno})" if getattr(e, "lineno", None) else "")
+        raise ValueError(f"{path}{where}: {type(e).__name__}: {e}") from None
+    effects = getattr(module, "EFFECTS", None)
+    if effects is not None:
+        if not isinstance(effects, dict) or not all(isinstance(k, str) and isinstance(v, AbstractEffect)
+                                                    for k, v in effects.items()):
+            raise ValueError(f"{path}: EFFECTS must be a dict {{label: AbstractEffect instance}}")
+        found = dict(effects)
+    else:
+        found = {}
+        for obj in vars(module).values():
+            if (isinstance(obj, type) and issubclass(obj, AbstractEffect) and obj.__module__ == name
+                    and getattr(obj, "parameters", None)):
+                try:
+                    found[_snake(obj.__name__)] = obj()
+                except Exception as e:
+                    raise ValueError(f"{path}: {obj.__name__}() at its defaults fails: {e}") from None
+    empty = [k for k, v in found.items() if not getattr(v, "parameters", None)]
+    if empty:
+        raise ValueError(f"{path}: effect(s) {', '.join(empty)} declare no estimable `parameters`")
+    if not found:
+        raise ValueError(f"{path}: defines no AbstractEffect subclass with a `parameters` table (or an EFFECTS dict)")
+    return found

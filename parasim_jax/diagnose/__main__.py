@@ -1,7 +1,7 @@
-"""``python -m parasim_jax.diagnose`` (see :mod:`parasim_jax.diagnose._cli`)."""
+"""``python -m parasim_jax.diagnose`` (see :mod:`parasim_jax.cli.diagnose`)."""
 
 import sys
 
-from ._cli import main
+from ..cli.diagnose import main
 
 sys.exit(main())

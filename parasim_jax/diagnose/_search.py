@@ -171,8 +171,17 @@ class CandidateResult:
             ``lr``/``lr_p`` (likelihood ratio against the equally polished nominal model),
             ``cost_reduction`` (fraction of the nominal PEM cost) and ``estimates``
             (``{name: (value, se_crlb, se_hac)}``).
-        significant: its p-value (the refit's LR if refit, else the score's) is below the
-            family-wise level divided by the number of candidates (Bonferroni).
+        significant: the refit's likelihood ratio is significant at the family-wise level
+            divided by the number of candidates (Bonferroni); False when not refitted (the
+            score alone never makes a claim: ``score_p`` is reported beside it).
+        wald, wald_p: the Wald statistic of the estimate against "no effect" with the
+            coloured-residual (Newey-West) covariance, and its p-value.
+        on_bound: the effect's parameters whose estimate sits on a bound of its box.
+        refit_failed: the refit's simulation failed or it ended worse than the nominal fit.
+        explained: the share of the nominal misfit above the noise the refit removes.
+        claimable: all of :func:`judge`'s conditions hold (significant, clear of "no
+            effect", not on a bound, refit sound); ``reasons``: the ones that did not, in words.
+        reference: the model the refit is compared with (``"nominal"``).
     """
 
     label: str
@@ -191,6 +200,14 @@ class CandidateResult:
     cost_reduction: float | None = None
     estimates: dict | None = None
     significant: bool = False
+    wald: float | None = None
+    wald_p: float | None = None
+    on_bound: tuple = ()
+    refit_failed: bool = False
+    claimable: bool = False
+    reasons: list = dataclasses.field(default_factory=list)
+    reference: str = "nominal"
+    explained: float = 0.0
 
     @property
     def score_z(self) -> float:
@@ -205,11 +222,15 @@ class CandidateResult:
             "score": self.score, "score_dof": self.score_dof, "score_p": self.score_p, "score_z": self.score_z,
             "distinguishability": self.distinguishability, "mimicked_by": list(self.mimicked_by),
             "predicted_reduction": self.predicted_reduction, "relative_se": self.relative_se,
-            "significant": self.significant,
+            "significant": self.significant, "claimable": self.claimable, "refitted": self.refit is not None,
+            "reasons_not_claimed": list(self.reasons) if self.refit is not None else ["not refitted"],
         }
         if self.refit is not None:
             d.update({
                 "lr": self.lr, "lr_p": self.lr_p, "cost_reduction": self.cost_reduction,
+                "cost_reduction_definition": "(chi2_nominal - chi2_refit) / chi2_nominal, the LR test's chi2",
+                "wald": self.wald, "wald_p": self.wald_p, "explained": self.explained, "on_bound": list(self.on_bound),
+                "refit_failed": self.refit_failed, "chi2": self.refit.chi2,
                 "aic": self.refit.aic, "bic": self.refit.bic, "pem_cost": self.refit.pem_cost,
                 "residuals_pass_after": self.refit.residuals.passes,
                 "estimates": {k: {"value": v[0], "se_crlb": v[1], "se_hac": v[2]} for k, v in self.estimates.items()},
@@ -263,6 +284,10 @@ class Diagnosis:
     search: "CandidateModels" = dataclasses.field(repr=False, default=None)
     periodic: dict = dataclasses.field(default_factory=dict)
     best_identifiability: Identifiability | None = None
+    selection: list = dataclasses.field(default_factory=list)
+    localisation: object = None
+    air_profile: object = None
+    tuned_periods: dict = dataclasses.field(default_factory=dict)
 
     @property
     def best(self) -> str | None:
@@ -270,7 +295,13 @@ class Diagnosis:
 
     @property
     def best_model(self) -> str:
-        return "nominal" if not self.found else f"nominal + {self.found[0]}"
+        return " + ".join(["nominal", *self.found])
+
+    @property
+    def best_fit(self) -> ModelFit:
+        """The fit of the best model: the last forward-selection step (the nominal fit when
+        nothing was claimed)."""
+        return self.selection[-1].fit if self.selection else self.nominal
 
     def effective_cd(self) -> dict:
         """C_d,eff = theta_1 + theta_2 C_d*(0) of the best model (the nominal one plus the best
@@ -296,7 +327,7 @@ class Diagnosis:
         if self.search is None:
             return []
         s = self.search
-        fit = self.candidates[self.found[0]].refit if self.found else self.nominal
+        fit = self.best_fit
         idx = s.free_indices(fit.effects)
         z = (np.asarray(fit.theta, dtype=float) - s.lower) / s.span
         return [s.names[i] for i in idx if z[i] < tol or z[i] > 1 - tol]
@@ -314,6 +345,10 @@ class Diagnosis:
             "at_bound": self.at_bound(),
             "residual_periods": self.periodic,
             "found": self.found,
+            "claims": "found lists the effects claimed, in the order the forward selection added them",
+            "best_model": self.best_model,
+            "tuned_periods_s": self.tuned_periods,
+            "selection": [st.to_dict(self.search.n_residuals if self.search else 1) for st in self.selection],
             "indistinguishable": self.indistinguishable,
             "ranking": self.ranking,
             "nominal": {**self.nominal.to_dict(names), "residuals": self.nominal.residuals.to_dict()},
@@ -568,6 +603,27 @@ class CandidateModels:
         return identifiability(J[:, idx], rho, len(self.data.t), [self.names[i] for i in idx],
                                [self.space.units[i] for i in idx], np.asarray(theta)[idx], self.span[idx])
 
+    def extra_starts(self, label: str, z: np.ndarray) -> list[np.ndarray]:
+        """Further normalised starts of ``label``'s refit from ``z``.
+
+        An effect whose parameters are not all identifiable at "no effect" (a layer's centre
+        and thickness while its strength is 0) may define ``refit_starts(heights)``: given
+        the data's heights above the datum [m] it returns ``[{field: value}, ...]``; each is
+        ``z`` with those fields set (clipped to the box). None otherwise."""
+        effect = self.candidates[label]
+        if not hasattr(effect, "refit_starts"):
+            return []
+        h = -np.asarray(self.data.channels["Z"], dtype=float) if "Z" in self.data.channels else np.empty(0)
+        h = h[np.isfinite(h)]
+        out = []
+        for values in effect.refit_starts(h) if h.size else []:
+            zz = np.array(z, dtype=float)
+            for field, v in values.items():
+                i = self.space.index(f"{label}.{field}")
+                zz[i] = float(np.clip((float(v) - self.lower[i]) / self.span[i], 0.0, 1.0))
+            out.append(zz)
+        return out
+
     def refit_start(self, theta) -> np.ndarray:
         """The normalised start of a refit from the estimate ``theta``: its model factors
         theta_1..7, pulled 2 % inside their box (a factor on a bound cannot leave it in the
@@ -642,7 +698,10 @@ class CandidateModels:
             g = float(beta @ (X.T @ rho))
             predicted = max(2 * tstep * g - tstep**2 * float(beta @ (X.T @ (X @ beta))), 0.0)
             norms = np.linalg.norm(Jb, axis=0)
-            dist = float(np.min(np.where(norms > 0, np.linalg.norm(X, axis=0) / np.where(norms > 0, norms, 1), 0.0)))
+            # over the parameters the data see at "effect off" (a layer's centre has no
+            # sensitivity while its strength is 0: it says nothing about mimicry)
+            seen = norms > 1e-12 * max(float(np.max(norms)), 1e-300)
+            dist = (float(np.min(np.linalg.norm(X, axis=0)[seen] / norms[seen])) if np.any(seen) else 0.0)
             # which base parameters reproduce the effect's first sensitivity best
             col = Jb[:, int(np.argmax(norms))]
             coef = np.linalg.lstsq(base * self.span[: self.n_base], col, rcond=1e-10)[0]
@@ -685,6 +744,7 @@ def diagnose(
     hint: bool = True,
     progress: bool = True,
     search: CandidateModels | None = None,
+    max_effects: int = 3,
 ) -> Diagnosis:
     """Diagnose what the model is missing for ``data``: residual analysis, identifiability,
     a score test of every candidate effect, refits of the top ones, a ranking in plain words,
@@ -717,6 +777,7 @@ def diagnose(
         hint: compute the equation-error force hint (needs X..Zdot and the wind inputs).
         progress: progress bars.
         search: reuse a :class:`CandidateModels` (same data) instead of building one.
+        max_effects: the most effects the forward selection adds (0: rank only, claim nothing).
 
     Returns:
         :class:`Diagnosis`.
@@ -732,6 +793,8 @@ def diagnose(
         raise KeyError(f"--add: unknown effect(s) {unknown}; candidates are {list(search.groups)}")
     if top < 1:
         raise ValueError(f"top must be >= 1, got {top}")
+    if max_effects < 0:
+        raise ValueError(f"max_effects must be >= 0, got {max_effects}")
     timings["setup"] = time.perf_counter() - t0
 
     # 1. the nominal fit
@@ -755,6 +818,7 @@ def diagnose(
         raise ValueError("the nominal model's simulation fails at the starting estimate; check the data and theta")
     search.set_noise(yhat0[0])
     timings["nominal_fit"] = time.perf_counter() - t0
+    periods = tune_periods(search, yhat0[0], level)
 
     # 2. score tests and identifiability at the nominal estimate
     t0 = time.perf_counter()
@@ -769,8 +833,8 @@ def diagnose(
     m = len(results)
     by_score = sorted(results, key=lambda k: -results[k].predicted_reduction)
 
-    # 3. refit the candidates and the nominal model from the same point, in batches. The
-    #    score test is local (a glide, for one, barely shows at "effect off" when the fitted
+    # 3. polish the nominal model, then refit the candidates from its optimum. The score
+    #    test is local (a glide, for one, barely shows at "effect off" when the fitted
     #    heading is arbitrary), so by default every candidate whose score is significant and
     #    that the base parameters cannot mimic is refitted, and at least the `top` by score.
     t0 = time.perf_counter()
@@ -778,50 +842,40 @@ def diagnose(
         chosen = by_score[:top] + [k for k in by_score[top:] if results[k].score_p < level / m
                                    and results[k].distinguishability >= min_distinguishability
                                    and results[k].relative_se < 1.0]
+        # an effect that is not testable at "effect off" (it declares refit starts: a layer
+        # whose centre is unidentifiable while its strength is 0) is always refitted
+        chosen += [k for k in by_score if k not in chosen and hasattr(search.candidates[k], "refit_starts")]
     else:
         chosen = by_score[:top]
-    # A parameter the nominal fit pushed onto a bound (compensating for the missing effect)
-    # cannot leave it in the sine coordinates of the box, so every refit starts 2 % inside.
-    # Every refit starts from the current estimate's model factors (theta_1..7, pulled 2 %
+    # The polish starts from the current estimate's model factors (theta_1..7, pulled 2 %
     # inside the box: a factor the nominal fit pushed onto a bound cannot leave it in the
-    # sine coordinates) with the initial states re-initialised from the data's first sample.
-    # The current estimate's initial states have been bent to mimic the missing effect (its
-    # heading and position offsets), and from there some effects (a glide) are not found.
+    # sine coordinates of the box) with the initial states re-initialised from the data's
+    # first sample: the current estimate's initial states have been bent to mimic the
+    # missing effect, and from there some effects (a glide) are not found.
     z_est = search.z(theta0)
     z_est[:nb] = np.clip(z_est[:nb], 0.02, 0.98)
     z_start = search.refit_start(theta0)
     starts = [z_start] + ([z_est] if also_from_estimate else [])
-    labels = [()] + [(lab,) for lab in chosen]
-    fits = search.fit([(lab, z, {}) for lab in labels for z in starts], progress=progress, desc="refits")
-    best = [min(fits[i * len(starts):(i + 1) * len(starts)], key=lambda f: f.chi2) for i in range(len(labels))]
-    nominal = best[0]
+    polished = search.fit([((), z, {}) for z in starts], progress=progress, desc="nominal polish")
     first = search.summarise([()], theta0[None])[0]
-    if first.chi2 < nominal.chi2:  # the polish did not improve on the starting estimate
-        nominal = first
-    for lab, f in zip(chosen, best[1:]):
-        r = results[lab]
-        r.refit = f
-        r.lr = max(nominal.chi2 - f.chi2, 0.0)
-        r.lr_p = chi2_sf(r.lr, len(r.parameters))
-        r.cost_reduction = 1.0 - f.pem_cost / nominal.pem_cost
-        idf = search.identifiability(f.theta, (lab,))
-        r.estimates = {n: (float(f.theta[search.space.index(n)]), float(idf.se_crlb[idf.names.index(n)]),
-                           float(idf.se_hac[idf.names.index(n)])) for n in r.parameters}
-    for r in results.values():
-        p = r.lr_p if r.refit is not None else r.score_p
-        r.significant = bool(p < level / m)
+    nominal = min(polished + [first], key=lambda f: f.chi2)
+    refit_candidates(search, results, chosen, nominal, [z_start], level=level, m=m, progress=progress)
     timings["refits"] = time.perf_counter() - t0
 
-    # 4. ranking and verdict
+    # 4. forward selection: the best claimable effect, then the best addition to it, ...
+    t0 = time.perf_counter()
+    selection = forward_selection(search, results, nominal, level=level, m=m, max_effects=max_effects,
+                                  progress=progress)
     refitted = sorted([k for k in results if results[k].refit is not None], key=lambda k: results[k].refit.aic)
     ranking = refitted + [k for k in by_score if k not in refitted]
-    significant = [k for k in refitted if results[k].significant]
-    found, alike = [], []
-    if significant:
-        best = significant[0]
-        alike = [k for k in significant[1:] if results[k].refit.aic - results[best].refit.aic < aic_margin]
-        found = [best] + alike
+    found = [s.added for s in selection if s.added is not None]
+    alike = []
+    if found:
+        a0 = results[found[0]].refit.aic
+        alike = [k for k in refitted if k != found[0] and k not in found and results[k].claimable
+                 and results[k].refit.aic - a0 < aic_margin]
     results = {k: results[k] for k in ranking}
+    timings["selection"] = time.perf_counter() - t0
 
     # 5. the library-independent hint
     t0 = time.perf_counter()
@@ -835,19 +889,242 @@ def diagnose(
         steps = [tuple(add[: i + 1]) for i in range(len(add))]
         ladder = [nominal] + search.fit([(s, z_start, {}) for s in steps], progress=progress, desc="ladder")
     timings["ladder"] = time.perf_counter() - t0
-    timings["total"] = sum(timings.values())
 
     diag = Diagnosis(
         dataset=data.name if hasattr(data, "name") else "data", channels=search.channels, names=search.names,
         sigma=dict(zip(search.channels, map(float, search.sigma))), nominal=nominal, identifiability=ident,
         candidates=results, ranking=ranking, found=found, indistinguishable=alike, verdict="", hint=force,
-        ladder=ladder, timings=timings, level=level, aic_margin=aic_margin, search=search,
+        ladder=ladder, timings=timings, level=level, aic_margin=aic_margin, search=search, selection=selection,
+        tuned_periods=periods,
     )
-    diag.periodic = _periodic_residuals(search, results[found[0]].refit if found else nominal, level)
+    t0 = time.perf_counter()
+    best_fit = diag.best_fit
+    diag.periodic = _periodic_residuals(search, best_fit, level)
     if found:
-        diag.best_identifiability = search.identifiability(results[found[0]].refit.theta, effects=(found[0],))
+        diag.best_identifiability = search.identifiability(best_fit.theta, effects=tuple(found))
+    timings["periodicity"] = time.perf_counter() - t0
+    timings["total"] = sum(v for k, v in timings.items() if k != "total")
     diag.verdict = verdict(diag)
     return diag
+
+
+#: The least share of a model's misfit above the noise an added effect must explain to be claimed.
+MIN_EXPLAINED = 0.5
+
+#: Relative tolerance on chi-squared below which a nested refit counts as "no worse" than
+#: the model it extends (round-off of the same cost evaluated twice).
+NESTED_RTOL = 1e-9
+
+
+def judge(search: "CandidateModels", r: CandidateResult, fit: ModelFit, reference: ModelFit,
+          effects: tuple[str, ...], *, level: float, m: int) -> CandidateResult:
+    """Fill ``r``'s evidence from the refit ``fit`` of ``reference`` + ``r.label`` (nested).
+
+    One sigma (the search's), one likelihood (``chi2``) and one definition: the likelihood
+    ratio ``LR = chi2_ref - chi2_fit``, the reported cost reduction ``LR / chi2_ref``, and
+    the AIC/BIC differences all come from the same two chi-squared values. The effect is
+    *claimable* when (a) the refit succeeded and is no worse than the model it extends, (b)
+    the LR is significant at ``level / m`` (Bonferroni over the candidates), (c) its
+    estimate is clear of "no effect": the Wald statistic with the coloured-residual
+    (Newey-West) covariance is significant at the same level, and (d) no estimate of it sits
+    on a bound of its box (the size would then be set by the box, not by the data), and (e)
+    it explains at least :data:`MIN_EXPLAINED` of the reference model's misfit above the
+    noise (``LR / (chi2_ref - (N - p_ref))``, N the samples, p_ref its free parameters): an
+    effect that takes a small bite out of a large misfit is reported as "partly explains",
+    never as the missing physics. ``r.reasons`` says which of these failed, in words.
+    """
+    k = len(r.parameters)
+    r.refit = fit
+    ok = int(fit.status) == 0 and math.isfinite(fit.chi2)
+    r.refit_failed = bool(not ok or fit.chi2 > reference.chi2 * (1 + NESTED_RTOL) + 1e-12)
+    r.lr = max(reference.chi2 - fit.chi2, 0.0) if ok else 0.0
+    r.lr_p = chi2_sf(r.lr, k)
+    r.cost_reduction = r.lr / reference.chi2 if reference.chi2 > 0 else 0.0
+    excess = reference.chi2 - (search.n_residuals - reference.n_params)
+    r.explained = float(min(r.lr / excess, 1.0)) if excess > 0 and r.lr > 0 else (1.0 if r.lr > 0 else 0.0)
+    r.reference = " + ".join(("nominal",) + tuple(reference.effects))
+    idf = search.identifiability(fit.theta, effects)
+    ix = [idf.names.index(n) for n in r.parameters]
+    est = np.array([float(fit.theta[search.space.index(n)]) for n in r.parameters])
+    off = np.array([float(search.theta(search.z_off)[search.space.index(n)]) for n in r.parameters])
+    r.estimates = {n: (float(v), float(idf.se_crlb[i]), float(idf.se_hac[i])) for n, v, i in zip(r.parameters, est, ix)}
+    cov = idf.cov_hac if idf.cov_hac is not None else None
+    if cov is not None and ok:
+        C = np.asarray(cov)[np.ix_(ix, ix)]
+        d = est - off
+        Ci = np.linalg.pinv(C, rcond=1e-12)
+        r.wald = float(d @ Ci @ d)
+        r.wald_p = chi2_sf(r.wald, max(int(np.linalg.matrix_rank(C, tol=1e-12 * max(np.max(np.abs(C)), 1e-300))), 1))
+    else:
+        r.wald, r.wald_p = None, 1.0
+    z = search.z(fit.theta)
+    r.on_bound = tuple(n for n in r.parameters if z[search.space.index(n)] < 1e-3 or z[search.space.index(n)] > 1 - 1e-3)
+    lvl = level / m
+    r.significant = bool(ok and not r.refit_failed and r.lr_p < lvl)
+    reasons = []
+    if not ok:
+        reasons.append("its refit's simulation failed")
+    elif r.refit_failed:
+        reasons.append(f"its refit ended worse than {r.reference} (chi2 {fit.chi2:.1f} > {reference.chi2:.1f}), "
+                       "which a nested model cannot: the search did not converge")
+    if ok and not r.significant and not r.refit_failed:
+        reasons.append(("its refit does not lower the cost" if r.lr <= 0 else
+                        f"its refit lowers the cost by only {_pct(r.cost_reduction)} (p = {r.lr_p:.2g}, "
+                        f"level {lvl:.2g})"))
+    if ok and r.significant and not (r.wald_p < lvl):
+        reasons.append(f"its estimate is not clear of 'no effect' at the coloured-residual SE "
+                       f"(Wald p = {r.wald_p:.2g}, level {lvl:.2g})")
+    if r.significant and r.explained < MIN_EXPLAINED:
+        reasons.append(f"it explains only {100 * r.explained:.0f} % of the misfit above the noise (chi2 "
+                       f"{reference.chi2:.1f} -> {fit.chi2:.1f}; about {search.n_residuals - reference.n_params} at "
+                       "the noise level): it helps, but something else is missing")
+    if r.on_bound:
+        reasons.append("its estimate sits on a bound of its box (" + ", ".join(
+            f"{n} = {r.estimates[n][0]:.4g}" for n in r.on_bound) + "), so the data set its size only to the box")
+    r.reasons = reasons
+    r.claimable = bool(not reasons)
+    return r
+
+
+def _pct(x: float) -> str:
+    """A fraction as a percentage in words-friendly precision (never negative: callers pass >= 0)."""
+    x = 100 * max(float(x), 0.0)
+    return f"{x:.2g} %" if x < 1 else f"{x:.1f} %"
+
+
+def refit_candidates(search: "CandidateModels", results: dict, chosen: Sequence[str], nominal: ModelFit,
+                     starts: Sequence[np.ndarray], *, level: float, m: int, progress: bool = False) -> None:
+    """Refit each ``chosen`` candidate (nominal + it) and judge it against ``nominal``.
+
+    Every candidate starts from the nominal optimum itself with the effect off (so a nested
+    refit can never end worse than the nominal fit: the LM accepts only steps that lower
+    the cost) and from each of ``starts`` (other basins), plus the effect's own extra starts
+    (:meth:`CandidateModels.extra_starts`, e.g. a layer's centre across the heights); the
+    best by chi-squared is kept.
+    """
+    z_nom = search.z(nominal.theta)
+    jobs = []
+    for lab in chosen:
+        for z in [z_nom, *starts, *search.extra_starts(lab, z_nom)]:
+            jobs.append((lab, z))
+    fits = search.fit([((lab,), z, {}) for lab, z in jobs], progress=progress, desc="refits")
+    best: dict = {}
+    for (lab, _), f in zip(jobs, fits):
+        if lab not in best or f.chi2 < best[lab].chi2:
+            best[lab] = f
+    for lab in chosen:
+        judge(search, results[lab], best[lab], nominal, (lab,), level=level, m=m)
+
+
+@dataclasses.dataclass
+class SelectionStep:
+    """One step of the forward selection: ``added`` to the model ``effects[:-1]``.
+
+    ``fit`` is the model with ``effects``; ``lr``, ``lr_p``, ``wald_p``, ``cost_reduction``
+    compare it with the previous step's model (see :func:`judge`); ``tried`` lists the
+    ``{label: reasons}`` of the additions that were not claimable at this step.
+    """
+
+    effects: tuple[str, ...]
+    added: str | None
+    fit: ModelFit
+    lr: float = 0.0
+    lr_p: float = 1.0
+    wald_p: float = 1.0
+    cost_reduction: float = 0.0
+    estimates: dict = dataclasses.field(default_factory=dict)
+    tried: dict = dataclasses.field(default_factory=dict)
+    explained: float = 0.0
+
+    def to_dict(self, n_residuals: int) -> dict:
+        return {"effects": list(self.effects), "added": self.added, "chi2": self.fit.chi2,
+                "chi2_per_sample": self.fit.chi2 / n_residuals, "aic": self.fit.aic, "bic": self.fit.bic,
+                "pem_cost": self.fit.pem_cost, "lr": self.lr, "lr_p": self.lr_p, "wald_p": self.wald_p,
+                "cost_reduction": self.cost_reduction, "explained": self.explained,
+                "residuals_pass": self.fit.residuals.passes,
+                "estimates": {k: {"value": v[0], "se_crlb": v[1], "se_hac": v[2]} for k, v in self.estimates.items()},
+                "not_added": self.tried}
+
+
+def forward_selection(search: "CandidateModels", results: dict, nominal: ModelFit, *, level: float, m: int,
+                      max_effects: int = 3, progress: bool = False) -> list[SelectionStep]:
+    """Forward selection over the refitted candidates: start from the claimable one with the
+    lowest AIC, then refit each other candidate whose own refit was significant on top of the
+    current model (from its optimum, so never worse) and add the best claimable one (judged
+    against the current model by :func:`judge`), until none is, ``max_effects`` are in, or
+    the current model's residuals pass the tests.
+
+    Returns the steps, the first being the nominal model (``added`` None); empty additions
+    leave just that step.
+    """
+    steps = [SelectionStep(effects=(), added=None, fit=nominal)]
+    claimable = sorted([k for k, r in results.items() if r.refit is not None and r.claimable],
+                       key=lambda k: results[k].refit.aic)
+    steps[0].tried = {k: r.reasons for k, r in results.items() if r.refit is not None and not r.claimable}
+    if not claimable or max_effects < 1:
+        return steps
+    k0 = claimable[0]
+    r0 = results[k0]
+    steps.append(SelectionStep(effects=(k0,), added=k0, fit=r0.refit, lr=r0.lr, lr_p=r0.lr_p, wald_p=r0.wald_p,
+                               cost_reduction=r0.cost_reduction, estimates=r0.estimates, explained=r0.explained))
+    pool = [k for k, r in results.items() if r.refit is not None and r.significant and k != k0]
+    # stop once the model's residuals pass: nothing more is missing that these data can see
+    while len(steps) - 1 < max_effects and pool and not steps[-1].fit.residuals.passes:
+        cur = steps[-1]
+        z_cur = search.z(cur.fit.theta)
+        models = [(cur.effects + (k,), z_cur, {}) for k in pool]
+        fits = search.fit(models, progress=progress, desc=f"selection step {len(steps)}")
+        trial = {}
+        for k, f in zip(pool, fits):
+            base = results[k]
+            tr = CandidateResult(label=k, description=base.description, parameters=base.parameters, score=base.score,
+                                 score_dof=base.score_dof, score_p=base.score_p,
+                                 distinguishability=base.distinguishability, mimicked_by=base.mimicked_by)
+            trial[k] = judge(search, tr, f, cur.fit, cur.effects + (k,), level=level, m=m)
+        ok = sorted([k for k in trial if trial[k].claimable], key=lambda k: trial[k].refit.aic)
+        cur.tried.update({k: t.reasons for k, t in trial.items() if not t.claimable})
+        if not ok:
+            break
+        k = ok[0]
+        t = trial[k]
+        steps.append(SelectionStep(effects=cur.effects + (k,), added=k, fit=t.refit, lr=t.lr, lr_p=t.lr_p,
+                                   wald_p=t.wald_p, cost_reduction=t.cost_reduction, estimates=t.estimates,
+                                   explained=t.explained))
+        pool.remove(k)
+    return steps
+
+
+def tune_periods(search: "CandidateModels", yhat: np.ndarray, level: float) -> dict:
+    """Set the ``period`` of every periodic candidate (an effect with a ``period`` field, e.g.
+    a canopy breathing or coning) from the residual spectrum of the fit ``yhat``: the
+    period of the strongest significant peak (p <= level / channels) among the channels the
+    effect names in ``period_channels`` (default all fitted channels). A candidate keeps its
+    own period when no such peak exists. Returns ``{label: period_s}`` of those set."""
+    from ._periodic import spectral_peak
+
+    periodic = {lab: e for lab, e in search.candidates.items() if hasattr(e, "period")}
+    if not periodic:
+        return {}
+    e = search.measured() - yhat
+    t = np.asarray(search.data.t, dtype=float)
+    peaks = {}
+    for j, ch in enumerate(search.channels):
+        ok = np.isfinite(e[:, j])
+        pk = spectral_peak(t[ok], e[ok, j])
+        if pk is not None and pk["p_value"] <= level / len(search.channels):
+            peaks[ch] = pk
+    out = {}
+    for lab, eff in periodic.items():
+        chans = getattr(type(eff), "period_channels", search.channels)
+        cands = [peaks[ch] for ch in chans if ch in peaks]
+        if not cands:
+            continue
+        period = float(max(cands, key=lambda pk: pk["power"])["period_s"])
+        value = jnp.asarray(period, dtype=jnp.asarray(eff.period).dtype)
+        search.cost = eqx.tree_at(lambda c: c.effects[lab].period, search.cost, value)
+        search.candidates[lab] = eqx.tree_at(lambda x: x.period, eff, value)
+        out[lab] = period
+    return out
 
 
 def _periodic_residuals(search: "CandidateModels", fit: "ModelFit", level: float) -> dict:
@@ -920,57 +1197,94 @@ def _hint(search: CandidateModels, fit: ModelFit) -> ForceHint | None:
     return force_hint(t, vel, accel, features)
 
 
+def _estimates_text(estimates: dict) -> str:
+    return ", ".join(f"{n} = {v[0]:.4g} +- {v[2]:.2g}" for n, v in estimates.items())
+
+
+def _fails_text(fit: ModelFit, k: int = 3) -> str:
+    fails = fit.residuals.failures()
+    return f"{len(fails)} residual test(s) fail, e.g. " + "; ".join(fails[:k])
+
+
 def verdict(diag: Diagnosis) -> str:
-    """The diagnosis in plain words."""
+    """The diagnosis in plain words: every claim with the numbers that make it, every
+    refusal to claim with its reason (the same fields as :meth:`Diagnosis.to_dict`)."""
     c = diag.candidates
     nom = diag.nominal
+    n_res = diag.search.n_residuals if diag.search is not None else max(len(nom.residuals.t) * len(diag.channels), 1)
+    lvl = diag.level / max(len(c), 1)
     lines = []
     if nom.residuals.passes:
-        lines.append("The nominal model's residuals pass the whiteness and cross-correlation tests "
-                     f"(level {diag.level:g}).")
+        lines.append(f"The nominal model fits to the noise: its residuals pass the whiteness and cross-correlation "
+                     f"tests (level {diag.level:g}); chi2/N = {nom.chi2 / n_res:.2f} (about 1 at the noise level).")
     else:
-        fails = nom.residuals.failures()
-        lines.append(f"The nominal model does not fit: {len(fails)} residual test(s) fail, e.g. "
-                     + "; ".join(fails[:3]) + ".")
-    if not diag.found:
-        p = min((r.lr_p if r.refit is not None else r.score_p) for r in c.values())
-        lines.append(f"No candidate effect is significant (smallest p = {p:.2g}, Bonferroni level "
-                     f"{diag.level / len(c):.2g}); nothing in the library explains the residuals better than noise.")
-    else:
-        best = c[diag.found[0]]
-        est = ", ".join(f"{n} = {v[0]:.4g} +- {v[2]:.2g}" for n, v in best.estimates.items())
-        lines.append(
-            f"Most likely missing: {best.label} -- {best.description} Evidence: score statistic {best.score:.1f} "
-            f"({best.score_dof} dof, p = {best.score_p:.2g}); adding it lowers the cost by "
-            f"{100 * best.cost_reduction:.1f} % (likelihood ratio {best.lr:.1f}, p = {best.lr_p:.2g}; "
-            f"AIC {best.refit.aic - nom.aic:+.1f}, BIC {best.refit.bic - nom.bic:+.1f}); estimate {est}; "
-            + ("the residuals then pass the tests." if best.refit.residuals.passes
-               else "the residuals still fail some tests, so something else may be missing too.")
-        )
+        lines.append(f"The nominal model does not fit: chi2/N = {nom.chi2 / n_res:.2f} (about 1 at the noise level); "
+                     + _fails_text(nom) + ".")
+    if diag.found:
+        for i, st in enumerate(diag.selection[1:], 1):
+            prev = diag.selection[i - 1]
+            r = c[st.added]
+            head = "Most likely missing" if i == 1 else "Also missing"
+            lines.append(
+                f"{head}: {st.added} -- {r.description} Adding it to {' + '.join(('nominal',) + prev.effects)} lowers "
+                f"chi2 from {prev.fit.chi2:.1f} to {st.fit.chi2:.1f} (by {_pct(st.cost_reduction)}, "
+                f"{100 * st.explained:.0f} % of the misfit above the noise; likelihood ratio "
+                f"{st.lr:.1f}, p = {st.lr_p:.2g}, level {lvl:.2g}; AIC {st.fit.aic - prev.fit.aic:+.1f}, "
+                f"BIC {st.fit.bic - prev.fit.bic:+.1f}); estimate {_estimates_text(st.estimates)}, clear of "
+                f"'no effect' (Wald p = {st.wald_p:.2g} with coloured-residual SEs).")
+        best = diag.best_fit
+        lines.append(f"With {diag.best_model}: chi2/N = {best.chi2 / n_res:.2f}; "
+                     + ("the residuals pass the tests." if best.residuals.passes
+                        else _fails_text(best) + ", so something else may be missing too."))
         if diag.indistinguishable:
-            others = ", ".join(f"{k} (AIC {c[k].refit.aic - best.refit.aic:+.1f})" for k in diag.indistinguishable)
-            lines.append(f"These data cannot tell {best.label} apart from {others}: they explain the residuals "
+            b = c[diag.found[0]]
+            others = ", ".join(f"{k} (AIC {c[k].refit.aic - b.refit.aic:+.1f})" for k in diag.indistinguishable)
+            lines.append(f"These data cannot tell {b.label} apart from {others}: alone, each explains the residuals "
                          f"about equally well (AIC within {diag.aic_margin:g}). Consider them together; data that "
                          "separate them (another flight, attitude channels) would decide.")
+    else:
+        refitted = [r for r in c.values() if r.refit is not None]
+        why = "; ".join(f"{r.label}: {', and '.join(r.reasons)}" for r in
+                        sorted(refitted, key=lambda r: -r.lr)[:4] if r.reasons)
+        rest = len(c) - len(refitted)
+        tail = (f" The other {rest} candidate(s) were not refitted (their score tests were not significant or the "
+                "base parameters mimic them)." if rest else "")
+        if nom.residuals.passes:
+            lines.append("No effect is claimed, and none is needed: " + (why + "." if why else "") + tail)
+        else:
+            lines.append("Nothing in the library explains the misfit. No effect is claimed: " + (why + "." if why else "")
+                         + tail)
+    loc = getattr(diag, "localisation", None)
+    if loc is not None and not diag.best_fit.residuals.passes:
+        sent = loc.sentences()
+        if sent:
+            lines.append("Where the " + ("best" if diag.found else "nominal") + " model fails: " + " ".join(sent))
+    prof = getattr(diag, "air_profile", None)
+    if prof is not None:
+        sent = prof.sentences()
+        if sent:
+            lines.append("Library-free air-velocity profile (a smoothing spline in height fitted with the parameters): "
+                         + " ".join(sent))
     weak = [r for r in c.values() if r.distinguishability < 0.2 and r.mimicked_by]
     if weak:
-        lines.append("Cannot be separated from the base parameters with these channels: "
+        lines.append("Cannot be separated from the base parameters with these channels (confounded, so never "
+                     "claimed from these data): "
                      + "; ".join(f"{r.label} (mimicked by {' and '.join(r.mimicked_by)}, "
                                  f"{100 * r.distinguishability:.0f} % distinguishable)" for r in weak) + ".")
     if diag.hint is not None and any(diag.hint.significant.values()):
         lines.append("Library-independent hint (equation-error force): " + " | ".join(
             s for s, ax in zip(diag.hint.sentences(), ("north", "east", "down")) if diag.hint.significant[ax]))
-    periodic = {c: pk for c, pk in diag.periodic.items() if pk and pk.get("significant")}
+    periodic = {ch: pk for ch, pk in diag.periodic.items() if pk and pk.get("significant")}
     if periodic:
         from ._periodic import p_text
 
-        head = (f"After adding {diag.found[0]}, the residuals still oscillate" if diag.found
+        head = (f"With {diag.best_model}, the residuals still oscillate" if diag.found
                 else "The nominal model's residuals oscillate")
         lines.append(head + ": " + "; ".join(
-            f"{c} with a period of {pk['period_s']:.1f} s and an amplitude of {pk['amplitude']:.2g} "
-            f"{'m/s' if c.endswith('dot') else 'm'} ({p_text(pk)})" for c, pk in periodic.items())
+            f"{ch} with a period of {pk['period_s']:.1f} s and an amplitude of {pk['amplitude']:.2g} "
+            f"{'m/s' if ch.endswith('dot') else 'm'} ({p_text(pk)})" for ch, pk in periodic.items())
             + ". A periodic motion of that period (a canopy circling, coning or swinging, or a wind that changes with "
-            "height) may be what is missing: write it as an AbstractEffect and test it with diagnose.")
+            "height) may be what is missing.")
     cd = diag.effective_cd()
     if cd.get("value") is not None:
         se = "" if cd.get("se") is None else f" +- {cd['se']:.2g} (1 SE, coloured residuals)"

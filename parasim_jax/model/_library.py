@@ -187,6 +187,8 @@ class Breathing(AbstractEffect):
     sin: Float[Array, ""] = _scalar()
     cos: Float[Array, ""] = _scalar()
     period: Float[Array, ""] = _scalar(4.0)
+    #: channels whose residual spectrum sets the period in :func:`parasim_jax.diagnose`
+    period_channels: ClassVar[tuple] = ("Z", "Zdot")
     parameters: ClassVar[dict] = {
         "sin": ("-", -0.2, 0.2, "drag-coefficient amplitude, sine part"),
         "cos": ("-", -0.2, 0.2, "drag-coefficient amplitude, cosine part"),
@@ -318,6 +320,15 @@ class UpdraftLayer(AbstractEffect):
         d = self.edge_width
         return jax.nn.sigmoid((height - self.centre + half) / d) - jax.nn.sigmoid((height - self.centre - half) / d)
 
+    @staticmethod
+    def refit_starts(heights) -> list[dict]:
+        """Starts of a refit from "no effect" (where the centre and thickness are not
+        identifiable): centres at the 20, 40, 60 and 80 % quantiles of the data's heights
+        [m], each a quarter of the height range thick (used by :func:`parasim_jax.diagnose`)."""
+        h = np.asarray(heights, dtype=float)
+        span = float(np.max(h) - np.min(h))
+        return [{"centre": float(np.quantile(h, q)), "thickness": max(span / 4, 20.0)} for q in (0.2, 0.4, 0.6, 0.8)]
+
     def modify_wind(self, t, state, wind_ned):
         up = self.strength * self.profile(-state[11])
         return wind_ned + jnp.stack([jnp.zeros_like(up), jnp.zeros_like(up), -up]).astype(wind_ned.dtype)
@@ -365,6 +376,8 @@ class Coning(AbstractEffect):
     east_cos: Float[Array, ""] = _scalar()
     east_sin: Float[Array, ""] = _scalar()
     period: Float[Array, ""] = _scalar(12.0)
+    #: channels whose residual spectrum sets the period in :func:`parasim_jax.diagnose`
+    period_channels: ClassVar[tuple] = ("X", "Y", "Xdot", "Ydot")
     parameters: ClassVar[dict] = {
         "north_cos": ("-", -0.2, 0.2, "northward force coefficient, cosine part"),
         "north_sin": ("-", -0.2, 0.2, "northward force coefficient, sine part"),

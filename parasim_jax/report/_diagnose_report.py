@@ -24,7 +24,7 @@ def _after(diag):
     if diag.ladder:
         return diag.ladder[-1]
     if diag.found:
-        return diag.candidates[diag.found[0]].refit
+        return diag.best_fit
     return None
 
 
@@ -112,7 +112,8 @@ def plot_ranking(diag, path=None):
     fig, axes = plt.subplots(1, 2, figsize=(11, 0.35 * len(labels) + 1.5), sharey=True)
     y = np.arange(len(labels))[::-1]
     score = [max(c[k].score, 1e-3) for k in labels]
-    col = ["tab:green" if k in diag.found else ("tab:orange" if c[k].significant else "0.6") for k in labels]
+    col = ["tab:green" if k in diag.found else ("tab:olive" if c[k].claimable else
+                                                ("tab:orange" if c[k].significant else "0.6")) for k in labels]
     axes[0].barh(y, score, color=col)
     axes[0].set_xscale("log")
     axes[0].set_xlabel("score statistic at 'effect off' (log)")
@@ -121,7 +122,8 @@ def plot_ranking(diag, path=None):
     axes[1].barh(y, [-v for v in crit], color=col)
     axes[1].set_xscale("symlog")
     axes[1].set_xlabel("AIC drop after the refit (symlog; 0 = not refitted or no gain)")
-    fig.suptitle(f"{diag.dataset}: candidate effects (green: found, orange: significant)")
+    fig.suptitle(f"{diag.dataset}: candidate effects (green: claimed, olive: claimable alone, "
+                 "orange: lowers the cost significantly but not claimable)")
     fig.tight_layout()
     return _save(fig, path)
 
@@ -229,16 +231,20 @@ def diagnosis_markdown(diag, truth_summary=None) -> str:
         lines += ["", "Multi-rate data: each channel's statistics use its own samples ("
                   + ", ".join(f"{c} {n}" for c, n in counts.items()) + ")."]
     lines += ["", "## Candidate effects", "",
-              "| rank | effect | score | dof | score p | distinguishable | refit cost drop | LR p | ΔAIC | ΔBIC | estimates (± SE) |",
-              "|---|---|---|---|---|---|---|---|---|---|---|"]
+              "χ² drop, LR p, ΔAIC and ΔBIC compare each refit with the nominal fit (one σ, one χ²); "
+              "an effect is claimed only if its LR is significant, its estimate is clear of 'no effect' "
+              "(Wald, coloured-residual SE) and not on a bound.", "",
+              "| rank | effect | score | dof | score p | distinguishable | χ² drop | LR p | ΔAIC | ΔBIC | estimates (± SE) | why not claimed |",
+              "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for i, k in enumerate(d.ranking, 1):
         r = d.candidates[k]
         if r.refit is not None:
             est = "; ".join(f"{n} = {v[0]:.4g} ± {v[2]:.2g}" for n, v in r.estimates.items())
-            extra = (f"{100 * r.cost_reduction:.1f} % | {r.lr_p:.2g} | {r.refit.aic - d.nominal.aic:+.1f} | "
-                     f"{r.refit.bic - d.nominal.bic:+.1f} | {est}")
+            why = "claimable" if r.claimable else "; ".join(r.reasons)
+            extra = (f"{100 * r.cost_reduction:.2g} % | {r.lr_p:.2g} | {r.refit.aic - d.nominal.aic:+.1f} | "
+                     f"{r.refit.bic - d.nominal.bic:+.1f} | {est} | {why}")
         else:
-            extra = "not refitted | | | | "
+            extra = "not refitted | | | | | "
         mark = " **(found)**" if k in d.found else ""
         lines.append(f"| {i} | {k}{mark} | {r.score:.1f} | {r.score_dof} | {r.score_p:.2g} | "
                      f"{100 * r.distinguishability:.0f} % | {extra} |")
@@ -254,6 +260,22 @@ def diagnosis_markdown(diag, truth_summary=None) -> str:
         lines += [f"- {s}" for s in d.hint.sentences()]
         lines.append(f"- equivalent horizontal wind error: ({d.hint.equivalent_wind[0]:+.2f}, "
                      f"{d.hint.equivalent_wind[1]:+.2f}) m/s (north, east)")
+    if len(d.selection) > 0:
+        n_res = d.search.n_residuals if d.search is not None else 1
+        lines += ["", "## Forward selection", "",
+                  "Each step adds the claimable effect with the lowest AIC to the model above it, refitted from "
+                  "that model's optimum.", "",
+                  "| step | model | χ² | χ²/N | AIC | BIC | LR p (vs step above) | residual tests |",
+                  "|---|---|---|---|---|---|---|---|"]
+        for i, st in enumerate(d.selection):
+            lab = " + ".join(("nominal",) + tuple(st.effects))
+            lrp = "" if st.added is None else f"{st.lr_p:.2g}"
+            lines.append(f"| {i} | {lab} | {st.fit.chi2:.1f} | {st.fit.chi2 / n_res:.3f} | {st.fit.aic:.1f} | "
+                         f"{st.fit.bic:.1f} | {lrp} | {'pass' if st.fit.residuals.passes else 'fail'} |")
+        last = d.selection[-1]
+        if last.tried:
+            lines += ["", "Not added at the last step:", ""]
+            lines += [f"- {k}: {'; '.join(v)}" for k, v in last.tried.items()]
     if d.ladder:
         lines += ["", "## Cost ladder", "", "| model | PEM cost | χ² | AIC | BIC | residual tests |", "|---|---|---|---|---|---|"]
         for f in d.ladder:
@@ -273,41 +295,88 @@ def diagnosis_markdown(diag, truth_summary=None) -> str:
     return "\n".join(lines)
 
 
-def write_diagnosis_run(diag, out_dir, truth=None) -> dict:
-    """Write ``diagnosis.json`` (also as ``summary.json``), ``report.md``, ``ranking.csv``
-    and ``figures/*.png``. Returns the JSON dict."""
+#: The files a diagnosis run writes (a reused folder is cleared of them first).
+RUN_FILES = ("diagnosis.json", "summary.json", "ranking.csv", "report.md",
+             *(f"figures/{f}.png" for f in ("residuals", "whiteness", "cross_correlation", "ranking", "identifiability",
+                                             "ladder", "force_hint", "localisation", "air_profile")))
+
+
+def write_diagnosis_run(diag, out_dir, truth=None, status: str = "complete") -> dict:
+    """Write a diagnosis run folder: the numbers first -- ``diagnosis.json`` (also as
+    ``summary.json``) and ``ranking.csv`` -- then ``figures/*.png`` and ``report.md``. Every
+    file is written under a temporary name and renamed; the files of an earlier run in the
+    same folder are removed first; a figure that fails is listed under ``figures_failed``
+    (the numbers are kept). Returns the JSON dict (with ``status``)."""
+    import io
+
+    from .._io import atomic_write_text, clear_run_folder
+
     out = Path(out_dir)
     (out / "figures").mkdir(parents=True, exist_ok=True)
+    clear_run_folder(out, RUN_FILES)
     from ..data import read_truth
 
     truth_dict = read_truth(truth) if isinstance(truth, (str, Path)) else truth
     s = diag.to_dict()
+    s["status"] = status
     ts = truth_check(diag, truth_dict) if truth_dict is not None else None
     if ts is not None:
         s["truth"] = ts
     s = clean_json(s)
-    for name in ("diagnosis.json", "summary.json"):
-        (out / name).write_text(json.dumps(s, indent=2) + "\n")
-    with open(out / "ranking.csv", "w", newline="") as f:
-        w = csv.writer(f)
-        w.writerow(["rank", "effect", "score", "score_dof", "score_p", "distinguishability", "refitted",
-                    "cost_reduction", "lr", "lr_p", "delta_aic", "delta_bic", "significant", "found"])
-        for i, k in enumerate(diag.ranking, 1):
-            r = diag.candidates[k]
-            ref = r.refit is not None
-            w.writerow([i, k, r.score, r.score_dof, r.score_p, r.distinguishability, ref,
-                        r.cost_reduction if ref else "", r.lr if ref else "", r.lr_p if ref else "",
-                        r.refit.aic - diag.nominal.aic if ref else "", r.refit.bic - diag.nominal.bic if ref else "",
-                        r.significant, k in diag.found])
+
+    def write_json():
+        for name in ("diagnosis.json", "summary.json"):
+            atomic_write_text(out / name, json.dumps(s, indent=2) + "\n")
+
+    write_json()
+    buf = io.StringIO()
+    w = csv.writer(buf)
+    w.writerow(["rank", "effect", "score", "score_dof", "score_p", "distinguishability", "refitted",
+                "cost_reduction", "lr", "lr_p", "wald_p", "delta_aic", "delta_bic", "significant", "claimable",
+                "found", "reasons_not_claimed"])
+    for i, k in enumerate(diag.ranking, 1):
+        r = diag.candidates[k]
+        ref = r.refit is not None
+        w.writerow([i, k, r.score, r.score_dof, r.score_p, r.distinguishability, ref,
+                    r.cost_reduction if ref else "", r.lr if ref else "", r.lr_p if ref else "",
+                    r.wald_p if ref else "",
+                    r.refit.aic - diag.nominal.aic if ref else "", r.refit.bic - diag.nominal.bic if ref else "",
+                    r.significant, r.claimable, k in diag.found, "; ".join(r.reasons) if ref else "not refitted"])
+    atomic_write_text(out / "ranking.csv", buf.getvalue())
     fig = out / "figures"
-    plot_residuals(diag, fig / "residuals.png")
-    plot_whiteness(diag, fig / "whiteness.png")
-    plot_xcorr(diag, fig / "cross_correlation.png")
-    plot_ranking(diag, fig / "ranking.png")
-    plot_identifiability(diag, fig / "identifiability.png")
+    plots = {"residuals": plot_residuals, "whiteness": plot_whiteness, "cross_correlation": plot_xcorr,
+             "ranking": plot_ranking, "identifiability": plot_identifiability}
     if diag.ladder:
-        plot_ladder(diag, fig / "ladder.png")
+        plots["ladder"] = plot_ladder
     if diag.hint is not None:
-        plot_hint(diag, fig / "force_hint.png")
-    (out / "report.md").write_text(diagnosis_markdown(diag, ts))
+        plots["force_hint"] = plot_hint
+    if getattr(diag, "localisation", None) is not None:
+        plots["localisation"] = plot_localisation_of
+    if getattr(diag, "air_profile", None) is not None:
+        plots["air_profile"] = lambda d, path: d.air_profile.figure(path)
+    failed = {}
+    for name, fn in plots.items():
+        try:
+            f = fn(diag, fig / f".{name}.tmp.png")
+            (fig / f".{name}.tmp.png").replace(fig / f"{name}.png")
+            plt.close(f)
+        except Exception as e:  # noqa: BLE001 -- a figure never loses the numbers
+            failed[name] = f"{type(e).__name__}: {e}"
+            (fig / f".{name}.tmp.png").unlink(missing_ok=True)
+    if failed:
+        s["figures_failed"] = failed
+        write_json()
+    atomic_write_text(out / "report.md", diagnosis_markdown(diag, ts) + (
+        "\n## Figures that failed\n\n" + "\n".join(f"- {k}: {v}" for k, v in failed.items()) + "\n" if failed else ""))
     return s
+
+
+def plot_localisation_of(diag, path=None):
+    """Residuals of the best model against height and time, with the localised segments."""
+    from ._localise_figure import plot_localisation
+
+    fit = diag.best_fit
+    s = diag.search
+    coords = s.regressors(fit.theta, s.predict(fit.theta[None])[2][0])
+    return plot_localisation(fit.residuals.residuals, diag.channels, coords, diag.localisation,
+                             np.asarray(s.sigma), path=path)

@@ -1,0 +1,164 @@
+"""Find what the model is missing: ``python -m parasim_jax.diagnose``.
+
+With no options it diagnoses the bundled hidden-effect dataset
+``data/hidden_effects/wind_shear.csv``: it fits the nominal model, analyses its residuals
+(statistics, whiteness, cross-correlation with the wind and candidate regressors), its
+identifiability, score-tests every effect of the library, refits the promising ones, ranks
+them and says in plain words which effect is most likely missing; ``--add EFFECT``
+(repeatable) switches effects on one after another and writes the cost ladder with the
+residuals before and after. The run folder (default ``runs/<UTC timestamp>-diagnose``)
+holds ``diagnosis.json`` (also as ``summary.json``), ``report.md``, ``ranking.csv`` and
+``figures/*.png``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import textwrap
+from datetime import datetime, timezone
+from pathlib import Path
+
+from ..model._library import EFFECT_LIBRARY
+from ._common import add_model_options, load_effects_file, load_model
+from ..run import _HelpFormatter, _channels, _number, comma_list, load_data_and_truth
+
+DEFAULT_DATA = Path(__file__).resolve().parents[2] / "data" / "hidden_effects" / "wind_shear.csv"
+_effects = comma_list(tuple(EFFECT_LIBRARY), "effect")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="python -m parasim_jax.diagnose",
+        description=textwrap.fill(
+            "Diagnose what the parachute model is missing for a flight-test dataset: fit the nominal model, test "
+            "its residuals, measure which parameters the data identify, test every candidate physical effect of "
+            "the library (a score test at 'effect off', then refits of the promising ones with likelihood ratio, "
+            "AIC and BIC), and report the most likely missing effect in plain words, with a library-independent "
+            "hint from the equation-error force. --add switches effects on and writes the cost ladder.", width=88),
+        epilog=textwrap.fill(
+            "Effects: " + ", ".join(EFFECT_LIBRARY) + ". Exit status: 0 on success; 2 for bad options or a bad "
+            "data/truth/estimate file.", width=88),
+        formatter_class=_HelpFormatter, allow_abbrev=False,
+    )
+    p.add_argument("--data", type=Path, default=DEFAULT_DATA, metavar="PATH",
+                   help="flight-test dataset: <stem>.csv with its <stem>.json sidecar")
+    p.add_argument("--truth", type=Path, default=None, metavar="PATH",
+                   help="synthetic truth file, for the report's comparison with the hidden effect "
+                        "(default: <stem>.truth.json next to the data, if it exists)")
+    p.add_argument("--output", type=Path, default=None, metavar="DIR",
+                   help="run folder (default: runs/<YYYYmmdd-HHMMSSZ>-diagnose, UTC)")
+    add_model_options(p)
+    p.add_argument("--add", action="append", default=[], metavar="EFFECT",
+                   help="switch this effect on (repeatable; in order) and write the cost ladder")
+    p.add_argument("--effects", type=Path, action="append", default=[], metavar="FILE.py",
+                   help="also test the AbstractEffect subclasses written in this Python file (repeatable; the "
+                        "file is run as Python: pass only your own files). Labels: its EFFECTS dict, else the "
+                        "class names in snake case")
+    p.add_argument("--max-effects", type=_number(int, minimum=0), default=3, metavar="N",
+                   help="the most effects the forward selection claims (0: rank only)")
+    p.add_argument("--candidates", type=_effects, default=",".join(EFFECT_LIBRARY), metavar="E1,E2",
+                   help="the candidate effects to test")
+    p.add_argument("--estimate", type=Path, default=None, metavar="JSON",
+                   help="current estimate of the base parameters: a JSON object {name: value} (default: "
+                        "fit the nominal model by Levenberg-Marquardt)")
+    p.add_argument("--top", type=_number(int, minimum=1), default=3, metavar="N",
+                   help="candidates refitted whatever their score (the first N by score)")
+    p.add_argument("--only-top", action="store_true",
+                   help="refit only the --top candidates (default: also every other significant, "
+                        "distinguishable one)")
+    p.add_argument("--profile", action="append", default=[], metavar="PARAM",
+                   help="also compute the profile likelihood of this base parameter (repeatable)")
+    p.add_argument("--channels", type=_channels, default="X,Y,Z,Xdot,Ydot,Zdot", metavar="X,Y,...",
+                   help="measured channels fitted")
+    p.add_argument("--starts", type=_number(int, minimum=1), default=4, metavar="N",
+                   help="starts of the nominal fit (the nominal model and random theta_1..7)")
+    p.add_argument("--iterations", type=_number(int, minimum=1), default=40, metavar="N",
+                   help="Levenberg-Marquardt steps per fit")
+    p.add_argument("--seed", type=_number(int, minimum=0), default=0, metavar="N", help="seed of the random starts")
+    p.add_argument("--quiet", action="store_true", help="no progress bars")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    from .._io import check_output_dir
+
+    out_dir = args.output or Path("runs") / f"{datetime.now(timezone.utc).strftime('%Y%m%d-%H%M%SZ')}-diagnose"
+    try:
+        check_output_dir(out_dir)
+    except ValueError as e:
+        parser.error(f"--output: {e}")
+    data, truth_path = load_data_and_truth(parser, args.data, args.truth)
+    missing = [c for c in args.channels if c not in data.channels]
+    if missing:
+        parser.error(f"--channels: the data has no channel(s) {', '.join(missing)}")
+    system, atmosphere, system_check = load_model(parser, args, data)
+    from ..model._library import effect_library
+
+    candidates = effect_library(args.candidates)
+    for f in args.effects:
+        try:
+            user = load_effects_file(f)
+        except ValueError as e:
+            parser.error(f"--effects: {e}")
+        clash = [k for k in user if k in candidates]
+        if clash:
+            parser.error(f"--effects: {f}: label(s) {', '.join(clash)} already taken (library or another file)")
+        candidates.update(user)
+    not_candidates = [a for a in args.add if a not in candidates]
+    if not_candidates:
+        parser.error(f"--add: {', '.join(not_candidates)} not among the candidates ({', '.join(candidates)})")
+    from ..estimate._parameters import paper_parameters
+    from ..estimate._study import first_samples
+
+    try:
+        base_names = paper_parameters(first_samples(data)).names
+    except Exception:  # noqa: BLE001 -- the diagnosis itself reports what is missing
+        base_names = None
+    bad = [n for n in args.profile if base_names is not None and n not in base_names]
+    if bad:
+        parser.error(f"--profile: {', '.join(map(repr, bad))} not base parameter(s) ({', '.join(base_names)})")
+    theta = None
+    if args.estimate is not None:
+        try:
+            theta = json.loads(Path(args.estimate).read_text())
+        except (OSError, json.JSONDecodeError) as e:
+            parser.error(f"--estimate: cannot read {args.estimate}: {e}")
+        if not isinstance(theta, dict) or not all(isinstance(v, (int, float)) for v in theta.values()):
+            parser.error("--estimate: expected a JSON object {parameter name: number}")
+    from ..diagnose._search import diagnose
+    from ..report._diagnose_report import write_diagnosis_run
+
+    try:
+        diag = diagnose(data, candidates, theta=theta, channels=tuple(args.channels),
+                        top=args.top, refit_all_significant=not args.only_top, add=args.add,
+                        n_starts=args.starts, iterations=args.iterations, seed=args.seed, progress=not args.quiet,
+                        system=system, atmosphere=atmosphere, max_effects=args.max_effects)
+    except (ValueError, KeyError) as e:
+        parser.error(f"the diagnosis cannot run on {args.data}: {e}")
+    profiles = []
+    for name in args.profile:
+        if name not in diag.search.base.names:
+            parser.error(f"--profile: {name!r} is not a base parameter ({', '.join(diag.search.base.names)})")
+        p = diag.search.base[name]
+        import numpy as np
+
+        profiles.append(diag.search.profile(diag.nominal.theta, name, np.linspace(p.lower, p.upper, 8)))
+    s = write_diagnosis_run(diag, out_dir, truth=truth_path)
+    if profiles:
+        s["profiles"] = profiles
+        for nm in ("diagnosis.json", "summary.json"):
+            (Path(out_dir) / nm).write_text(json.dumps(s, indent=2) + "\n")
+    print(f"wrote {Path(out_dir).resolve()}")
+    print(diag.verdict)
+    if "truth" in s:
+        t = s["truth"]
+        print(f"truth: hidden {', '.join(t['hidden_effects']) or 'nothing'}; found: {t['found_hidden']}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
