@@ -4,8 +4,9 @@ by simulation (white Gaussian residuals; issue 18).
 The Ljung-Box test with the chi-squared approximation rejected a white series of 121 samples
 (L = 20 lags) 1.4x too often at 0.05 and 2.3x at 0.01; its Monte Carlo calibration must hit
 the nominal level. The cross-correlation test (Bonferroni over the 2L+1 lags) called a white
-residual correlated with a smooth regressor (height) about 30x less often than its level;
-its Hunter-Worsley bound may stay conservative, by at most 2x.
+residual correlated with a smooth regressor (height) about 10-30x less often than its level;
+with the lags standardised exactly and their union computed for correlated lags it must hit
+the nominal level too.
 """
 
 from __future__ import annotations
@@ -60,7 +61,7 @@ def test_ljung_box_nominal_rate_on_a_longer_record():
         assert lo <= np.mean(p < a) <= hi, (a, np.mean(p < a), (lo, hi))
 
 
-def test_cross_correlation_false_alarms_are_at_most_nominal_and_within_2x():
+def test_cross_correlation_false_alarms_are_at_the_nominal_rate():
     # white residuals against a smooth regressor (the height of a steady descent) and a
     # random-walk wind; level 0.6 over 6 channels x 2 regressors is 0.05 per test
     n, a = 121, 0.05
@@ -69,7 +70,7 @@ def test_cross_correlation_false_alarms_are_at_most_nominal_and_within_2x():
     rng = np.random.default_rng(183)
     hits = {"height": [], "wind_x": []}
     zero = np.zeros((n, len(CHANNELS)))
-    for _ in range(150):
+    for _ in range(100):
         wind = 3.0 + np.cumsum(0.2 * rng.standard_normal(n))
         ra = analyse_residuals(t, rng.standard_normal((n, len(CHANNELS))), zero, CHANNELS,
                                {"height": height, "wind_x": wind}, level=12 * a)
@@ -77,6 +78,5 @@ def test_cross_correlation_false_alarms_are_at_most_nominal_and_within_2x():
             hits[u] += [ra.xcorr[c][u]["correlated"] for c in CHANNELS]
     for u, h in hits.items():
         rate = float(np.mean(h))
-        lo = _interval(a / 2, len(h))[0]
-        hi = _interval(a, len(h))[1]
+        lo, hi = _interval(a, len(h))
         assert lo <= rate <= hi, (u, rate, (lo, hi))

@@ -86,10 +86,11 @@ class ResidualAnalysis:
         max_lag: the largest L_c; ``n_samples``: ``{channel: N_c}``.
         xcorr: ``{channel: {regressor: {"max_abs", "lag", "p", "correlated"}}}``, where
             ``max_abs`` and ``lag`` are the largest ``|r_k|`` and its lag, ``p`` is the p-value
-            of the largest lag-standardised correlation for a white residual (exact per lag,
-            Hunter-Worsley bound over the 2L+1 correlated lags,
-            :func:`~parasim_jax.diagnose._stats.ccf_max_p`; conservative, by less than 2x for
-            a smooth regressor), and ``correlated`` means ``p`` is below the corrected level.
+            of the largest lag-standardised correlation for a white residual (exact per lag;
+            the union over the 2L+1 correlated lags by importance sampling for Gaussian lags,
+            :func:`~parasim_jax.diagnose._stats.ccf_max_p`; Bonferroni over the lags was 7-30x
+            conservative for a smooth regressor), and ``correlated`` means ``p`` is below the
+            corrected level.
         level: the family-wise significance level (0.01), split by Bonferroni over channels
             (whiteness) and over channels x regressors (cross-correlation).
         white, uncorrelated: every channel passes; ``passes``: both.
@@ -241,8 +242,8 @@ def analyse_residuals(
                 raise ValueError(f"regressor {u!r} is not finite at the samples of channel {c!r}")
             rc = ccf(ej, uj, L)
             i = int(np.argmax(np.abs(rc)))
-            # p of the largest standardised correlation over the 2L+1 lags (exact per lag,
-            # Hunter-Worsley bound over the lags; _stats.ccf_max_p)
+            # p of the largest standardised correlation over the 2L+1 lags (exact per lag, the
+            # union over the correlated lags by importance sampling; _stats.ccf_max_p)
             p, _ = ccf_max_p(ej, uj, L)
             ccfs[c][u] = rc
             xcorr[c][u] = {"max_abs": float(abs(rc[i])), "lag": i - L, "p": p, "correlated": bool(p < level_xc)}

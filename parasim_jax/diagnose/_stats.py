@@ -157,69 +157,60 @@ def ljung_box_p(Q: float, n: int, L: int) -> float:
 #
 # Bonferroni over the 2L + 1 lags is very conservative for the regressors of a descent: height,
 # time and a random-walk wind are smooth, so the correlations at neighbouring lags are almost
-# the same number. Measured (white residual, n = 121, L = 20, 3000 series): Bonferroni rejects
-# 0.03 a (height), 0.2 a (random-walk wind), 0.5 a (white regressor) at a = 0.05. Here each lag
-# is standardised exactly (for a white Gaussian residual and a fixed regressor, the correlation
-# with the lag's centred regressor vector is the cosine of a uniformly random direction:
-# ``P(|c| > c0) = I_{1-c0^2}((n-2)/2, 1/2)``), and the union over lags is bounded by the
-# Hunter-Worsley inequality ``P(U A_k) <= sum P(A_k) - sum_{(i,j) in T} P(A_i A_j)`` over the
-# maximum spanning tree T of the lag correlations, with the pairs bivariate normal at the
-# lags' correlation. An upper bound: the test stays conservative, but by less than 2x for a
-# smooth regressor instead of 5-40x.
+# the same number. Measured (white residual, n = 121, L = 20, 1000 series each, level 0.05):
+# Bonferroni rejects 0.08 a (height ramp), 0.14 a (random-walk wind), 0.5 a (white regressor),
+# 0.1 a (a periodic heading). Here each lag is standardised exactly (for a white Gaussian
+# residual and a fixed regressor, the correlation with the lag's centred regressor vector is
+# the cosine of a uniformly random direction: ``P(|c| > c0) = I_{1-c0^2}((n-2)/2, 1/2)``), and
+# the probability that any of the lags exceeds is computed for Gaussian lags with the lags'
+# correlation matrix R at the marginal's equivalent normal quantile z, by importance sampling
+# from the union (Naiman & Priebe 2001; "ALOE", Owen, Maximov & Chertkov 2019): draw a lag k
+# uniformly, Z_k beyond +-z, the other lags from their conditional normal given Z_k; then
+# ``P(U A_k) = sum_k P(A_k) * E[1 / #{j: |Z_j| > z}]``, unbiased, with a relative error below
+# ``sqrt(m / n_draws)`` however correlated the lags are (1000 draws, fixed seed: reproducible).
+
+#: Importance-sampling draws of :func:`ccf_max_p`.
+CCF_DRAWS = 1000
 
 
-def _pair_escape_jnp(z, rho):
-    import jax.numpy as jnp
-    from jax.scipy.special import ndtr
+def _jitted(name):
+    """The jax special functions this module needs, compiled once (op-by-op dispatch of
+    ``betainc`` costs milliseconds a call)."""
+    if name not in _JIT:
+        import jax
+        from jax.scipy.special import betainc, ndtri
 
-    r = jnp.clip(jnp.abs(rho), 0.0, 1.0 - 1e-15)
-    s = jnp.sqrt(1.0 - r * r)
-    smax = jnp.where(r > 0, jnp.minimum(10.0, (z * (1 - r) + 8 * s) / jnp.maximum(r, 1e-300)), 10.0)
-    x = z + smax[:, None] * jnp.linspace(0.0, 1.0, 400)[None, :]
-    phi = jnp.exp(-0.5 * x * x) / jnp.sqrt(2 * jnp.pi)
-    inner = ndtr((z - r[:, None] * x) / s[:, None]) - ndtr((-z - r[:, None] * x) / s[:, None])
-    f = phi * inner
-    h = smax / 399.0
-    return 2 * h * (jnp.sum(f, axis=1) - 0.5 * (f[:, 0] + f[:, -1])) / (2 * ndtr(-z))
+        _JIT.update(betainc=jax.jit(betainc), ndtri=jax.jit(ndtri))
+    return _JIT[name]
 
 
 _JIT: dict = {}
 
 
-def _jitted(name):
-    """The jax special functions this module needs, compiled once (op-by-op dispatch of
-    ``betainc`` and ``ndtr`` costs milliseconds a call)."""
-    if name not in _JIT:
-        import jax
-        from jax.scipy.special import betainc, ndtri
-
-        _JIT.update(betainc=jax.jit(betainc), ndtri=jax.jit(ndtri), escape=jax.jit(_pair_escape_jnp))
-    return _JIT[name]
-
-
-def _pair_escape(z: float, rho: np.ndarray) -> np.ndarray:
-    """``P(|Z1| > z, |Z2| <= z) / P(|Z1| > z)`` for standard bivariate normals of correlation
-    ``rho`` (trapezoid rule on 400 nodes over the range where the integrand lives)."""
-    return np.minimum(1.0, np.asarray(_jitted("escape")(float(z), np.asarray(rho, dtype=float))))
-
-
-def _max_spanning_tree(W: np.ndarray) -> list[tuple[int, int]]:
-    """Edges of the maximum spanning tree of the symmetric weight matrix ``W`` (Prim)."""
-    m = W.shape[0]
-    inside = np.zeros(m, dtype=bool)
-    inside[0] = True
-    best = W[0].copy()
-    parent = np.zeros(m, dtype=int)
-    edges = []
-    for _ in range(m - 1):
-        cand = np.where(inside, -np.inf, best)
-        j = int(np.argmax(cand))
-        edges.append((int(parent[j]), j))
-        inside[j] = True
-        upd = (W[j] > best) & ~inside
-        best[upd] = W[j][upd]
-        parent[upd] = j
-    return edges
+def union_p(R: np.ndarray, z: float, draws: int = CCF_DRAWS, seed: int = 0) -> float:
+    """``P(max_k |Z_k| > z)`` for ``Z ~ N(0, R)``, ``R`` a correlation matrix (m, m), by
+    importance sampling from the union (see the comment above); relative error below
+    ``sqrt(m / draws)``."""
+    m = R.shape[0]
+    p1 = math.erfc(z / math.sqrt(2))  # P(|Z_k| > z)
+    if m == 1 or p1 == 0.0:
+        return min(1.0, m * p1)
+    try:  # R of a smooth regressor is near singular: a 1e-9 jitter (a relative change of 1e-9)
+        Lf = np.linalg.cholesky(R + 1e-9 * np.eye(m))
+    except np.linalg.LinAlgError:
+        w, V = np.linalg.eigh(0.5 * (R + R.T))
+        Lf = V * np.sqrt(np.clip(w, 0.0, None))
+    rng = np.random.default_rng(seed)
+    k = rng.integers(0, m, draws)
+    # |Z_k| beyond z: the normal tail by inverse CDF (the survival's log keeps precision far out)
+    u = rng.random(draws)
+    x = -np.asarray(_jitted("ndtri")(u * 0.5 * p1))
+    zk = np.where(rng.random(draws) < 0.5, x, -x)
+    Z0 = rng.standard_normal((draws, m)) @ Lf.T
+    Z = Z0 + R[k] * (zk - Z0[np.arange(draws), k])[:, None]
+    hits = np.sum(np.abs(Z) > z, axis=1)
+    hits[hits == 0] = 1  # Z_k = +-x > z exceeds by construction (guard against rounding)
+    return float(min(1.0, m * p1 * np.mean(1.0 / hits)))
 
 
 def ccf_max_p(e: np.ndarray, u: np.ndarray, max_lag: int) -> tuple[float, int]:
@@ -227,9 +218,9 @@ def ccf_max_p(e: np.ndarray, u: np.ndarray, max_lag: int) -> tuple[float, int]:
     regressor ``u`` over lags ``-max_lag .. max_lag``, for a white Gaussian residual
     independent of ``u`` (``u`` fixed), and the lag of that largest correlation.
 
-    Exact per lag; the union over lags by the Hunter-Worsley bound over the maximum spanning
-    tree of the lag correlations (see the comment above). Returns ``(1.0, 0)`` for a constant
-    ``e`` or ``u``.
+    Exact per lag; the union over the correlated lags for Gaussian lags with their correlation
+    matrix (:func:`union_p`; see the comment above). Returns ``(1.0, 0)`` for a constant ``e``
+    or ``u``.
     """
     e = np.asarray(e, dtype=float)
     u = np.asarray(u, dtype=float)
@@ -260,9 +251,4 @@ def ccf_max_p(e: np.ndarray, u: np.ndarray, max_lag: int) -> tuple[float, int]:
     if lags.size == 1 or P >= 1.0:
         return min(1.0, P), int(lags[i])
     z = -float(_jitted("ndtri")(P / 2))
-    R = np.abs(Mh @ Mh.T)
-    edges = _max_spanning_tree(R)
-    rho = np.array([R[a, b] for a, b in edges])
-    # the Gaussian pair probabilities at the marginal's equivalent normal quantile, relative to it
-    esc = _pair_escape(z, rho) * P
-    return float(min(1.0, P + float(np.sum(esc)))), int(lags[i])
+    return union_p(Mh @ Mh.T, z), int(lags[i])
