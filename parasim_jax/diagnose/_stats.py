@@ -187,14 +187,10 @@ def _jitted(name):
 _JIT: dict = {}
 
 
-def union_p(R: np.ndarray, z: float, draws: int = CCF_DRAWS, seed: int = 0) -> float:
-    """``P(max_k |Z_k| > z)`` for ``Z ~ N(0, R)``, ``R`` a correlation matrix (m, m), by
-    importance sampling from the union (see the comment above); relative error below
-    ``sqrt(m / draws)``."""
+def _union_draws(R: np.ndarray, draws: int, seed: int):
+    """The random parts of :func:`union_p` that do not depend on ``z``: the lag of each draw,
+    the uniforms of its tail value and sign, and ``Z0 ~ N(0, R)``."""
     m = R.shape[0]
-    p1 = math.erfc(z / math.sqrt(2))  # P(|Z_k| > z)
-    if m == 1 or p1 == 0.0:
-        return min(1.0, m * p1)
     try:  # R of a smooth regressor is near singular: a 1e-9 jitter (a relative change of 1e-9)
         Lf = np.linalg.cholesky(R + 1e-9 * np.eye(m))
     except np.linalg.LinAlgError:
@@ -202,15 +198,60 @@ def union_p(R: np.ndarray, z: float, draws: int = CCF_DRAWS, seed: int = 0) -> f
         Lf = V * np.sqrt(np.clip(w, 0.0, None))
     rng = np.random.default_rng(seed)
     k = rng.integers(0, m, draws)
-    # |Z_k| beyond z: the normal tail by inverse CDF (the survival's log keeps precision far out)
     u = rng.random(draws)
-    x = -np.asarray(_jitted("ndtri")(u * 0.5 * p1))
-    zk = np.where(rng.random(draws) < 0.5, x, -x)
+    sign = np.where(rng.random(draws) < 0.5, 1.0, -1.0)
     Z0 = rng.standard_normal((draws, m)) @ Lf.T
-    Z = Z0 + R[k] * (zk - Z0[np.arange(draws), k])[:, None]
+    return k, u, sign, Z0, R[k], Z0[np.arange(draws), k]
+
+
+def union_p(R: np.ndarray, z: float, draws: int = CCF_DRAWS, seed: int = 0, _draws=None) -> float:
+    """``P(max_k |Z_k| > z)`` for ``Z ~ N(0, R)``, ``R`` a correlation matrix (m, m), by
+    importance sampling from the union (see the comment above); relative error below
+    ``sqrt(m / draws)``. ``_draws``: the cached :func:`_union_draws` of ``R``."""
+    m = R.shape[0]
+    p1 = math.erfc(z / math.sqrt(2))  # P(|Z_k| > z)
+    if m == 1 or p1 == 0.0:
+        return min(1.0, m * p1)
+    k, u, sign, Z0, Rk, Z0k = _union_draws(R, draws, seed) if _draws is None else _draws
+    # |Z_k| beyond z: the normal tail by inverse CDF
+    zk = sign * -np.asarray(_jitted("ndtri")(u * 0.5 * p1))
+    Z = Z0 + Rk * (zk - Z0k)[:, None]
     hits = np.sum(np.abs(Z) > z, axis=1)
     hits[hits == 0] = 1  # Z_k = +-x > z exceeds by construction (guard against rounding)
     return float(min(1.0, m * p1 * np.mean(1.0 / hits)))
+
+
+#: Per regressor (its centred samples' bytes and the lags): the lag vectors and the draws of
+#: the union, which do not depend on the residual (a diagnosis tests each regressor against
+#: 6 channels and several fits). At most 512 entries.
+_CCF_CACHE: dict = {}
+
+
+def _ccf_lags(uc: np.ndarray, max_lag: int):
+    import hashlib
+
+    key = (hashlib.sha1(uc.tobytes()).hexdigest(), uc.size, int(max_lag))
+    hit = _CCF_CACHE.get(key)
+    if hit is not None:
+        return hit
+    n = uc.size
+    lags = np.arange(-max_lag, max_lag + 1)
+    M = np.zeros((lags.size, n))
+    for i, k in enumerate(lags):
+        if k >= 0:
+            M[i, k:] = uc[: n - k]
+        else:
+            M[i, : n + k] = uc[-k:]
+    M -= M.mean(axis=1, keepdims=True)
+    nrm = np.linalg.norm(M, axis=1)
+    ok = nrm > 1e-12 * float(np.max(nrm))
+    Mh = M[ok] / nrm[ok][:, None]
+    R = Mh @ Mh.T
+    out = (Mh, lags[ok], R, _union_draws(R, CCF_DRAWS, 0) if int(np.sum(ok)) > 1 else None)
+    if len(_CCF_CACHE) >= 512:
+        _CCF_CACHE.pop(next(iter(_CCF_CACHE)))
+    _CCF_CACHE[key] = out
+    return out
 
 
 def ccf_max_p(e: np.ndarray, u: np.ndarray, max_lag: int) -> tuple[float, int]:
@@ -230,18 +271,7 @@ def ccf_max_p(e: np.ndarray, u: np.ndarray, max_lag: int) -> tuple[float, int]:
     ne = float(np.linalg.norm(ec))
     if ne == 0 or float(np.linalg.norm(uc)) == 0:
         return 1.0, 0
-    lags = np.arange(-max_lag, max_lag + 1)
-    M = np.zeros((lags.size, n))
-    for i, k in enumerate(lags):
-        if k >= 0:
-            M[i, k:] = uc[: n - k]
-        else:
-            M[i, : n + k] = uc[-k:]
-    M -= M.mean(axis=1, keepdims=True)
-    nrm = np.linalg.norm(M, axis=1)
-    ok = nrm > 1e-12 * float(np.max(nrm))
-    M, nrm, lags = M[ok], nrm[ok], lags[ok]
-    Mh = M / nrm[:, None]
+    Mh, lags, R, draws = _ccf_lags(uc, max_lag)
     c = Mh @ ec / ne  # cosines: the exact standardised correlations
     i = int(np.argmax(np.abs(c)))
     c0 = min(float(abs(c[i])), 1.0)
@@ -251,4 +281,4 @@ def ccf_max_p(e: np.ndarray, u: np.ndarray, max_lag: int) -> tuple[float, int]:
     if lags.size == 1 or P >= 1.0:
         return min(1.0, P), int(lags[i])
     z = -float(_jitted("ndtri")(P / 2))
-    return union_p(Mh @ Mh.T, z), int(lags[i])
+    return union_p(R, z, _draws=draws), int(lags[i])
