@@ -6,6 +6,7 @@ site_dir: build/site
 # the hook's own source is not a page
 exclude_docs: |
   *.py
+  __pycache__/
 
 theme:
   name: material
