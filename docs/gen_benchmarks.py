@@ -4,6 +4,9 @@
 (sorted by name) replaces it as a section, its headings one level down, with links to
 its images pointing at copies served from ``benchmarks/results/``. The notebooks in
 ``notebooks/*.ipynb`` are served as ``notebooks/NAME.ipynb`` so that pages can link them.
+The docstrings use Sphinx roles (``:func:`simulate```), which mkdocstrings' Google-style
+parser leaves as text: the rendered ``:func:<code>x</code>`` becomes ``<code>x</code>``
+(``~a.b.c`` shown as ``c``, as Sphinx does).
 Files that are missing at build time are simply not there: nothing here fails on them.
 """
 
@@ -16,6 +19,7 @@ MARKER = "<!-- benchmark results -->"
 ROOT = Path(__file__).resolve().parent.parent
 RESULTS = ROOT / "benchmarks" / "results"
 NOTEBOOKS = ROOT / "notebooks"
+_ROLE = re.compile(r":(?:func|class|meth|attr|data|mod|exc|obj|const):<code>(~?)([^<]*)</code>")
 _LINK = re.compile(r"(!?\[[^\]]*\]\()([^)\s:#]+)(\))")
 
 
@@ -54,3 +58,7 @@ def on_page_markdown(markdown, page, config, files):
     if page.file.src_uri == "benchmarks.md" and MARKER in markdown:
         return markdown.replace(MARKER, results_markdown())
     return markdown
+
+
+def on_page_content(html, page, config, files):
+    return _ROLE.sub(lambda m: f"<code>{m[2].rsplit('.', 1)[-1] if m[1] else m[2]}</code>", html)
