@@ -36,8 +36,8 @@ def on_files(files, config):
 
 
 def results_markdown() -> str:
-    """The results files as one block of markdown (a pure function, for the test)."""
-    parts = []
+    """The results files as one block of markdown (a pure function of the files)."""
+    parts, seen = [], set()
     for path in _served(RESULTS, "*.md"):
         text = path.read_text(encoding="utf-8")
         lines = []
@@ -50,6 +50,9 @@ def results_markdown() -> str:
             lines.append(_LINK.sub(lambda m: f"{m[1]}benchmarks/results/{m[2]}{m[3]}", line))
         source = f"*From `benchmarks/results/{path.name}`.*"
         head, _, rest = "\n".join(lines).partition("\n")
+        if head.startswith("## ") and head in seen:  # two files with one title: tell them apart
+            head = f"{head} ({path.stem})"
+        seen.add(head)
         parts.append(f"{head}\n\n{source}\n{rest}")
     return "\n\n".join(parts) if parts else "*No results files found in `benchmarks/results/`.*"
 
