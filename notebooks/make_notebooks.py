@@ -332,7 +332,7 @@ print(data.summary())
 ## 1-4. Fit, test, rank
 
 `diagnose` fits the nominal model (Levenberg-Marquardt from four starts), estimates the noise of
-each channel from the residuals' differences, runs every test, score-tests all eleven library
+each channel from the residuals' differences, runs every test, score-tests all thirteen library
 effects at "effect off", refits the top three by score and ranks them (`refit_all_significant=False`
 keeps this notebook quick; the CLI's default also refits every other significant, distinguishable
 candidate). About a minute on two CPU cores, half of it compiling. We let it add the effect it will find; in a real session you would read the

@@ -192,10 +192,14 @@ from .logs import IngestOptions as IngestOptions, Ingested as Ingested, read_log
 from .logs import ingest as ingest_log, write_ingest as write_ingest
 
 from .diagnose import (
+    AirProfile as AirProfile,
     CandidateModels as CandidateModels,
     Diagnosis as Diagnosis,
+    Localisation as Localisation,
+    air_profile as air_profile,
     analyse_residuals as analyse_residuals,
     diagnose as diagnose,
+    localise as localise,
 )
 
 __version__ = "0.1.0"

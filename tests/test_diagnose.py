@@ -43,7 +43,9 @@ def assert_verdict_matches_json(diag):
     it; nothing refitted is called significant without a refit that is no worse than nominal."""
     d = json.loads(json.dumps(diag.to_dict()))
     claimed = [c["label"] for c in d["candidates"] if c["claimable"]]
-    assert d["found"] == [s["added"] for s in d["selection"][1:]]
+    added = [s["added"] for s in d["selection"][1:]]
+    assert d["found"] == added or (d["found"] == [] and d["partial"] == added)
+    assert (d["explained"] >= d["min_explained"]) == bool(d["found"])
     if d["found"]:
         assert d["found"][0] in claimed
         assert f"Most likely missing: {d['found'][0]}" in d["verdict"]

@@ -177,12 +177,47 @@ class Localisation:
         out = [s.words()[0].upper() + s.words()[1:] + "." for s in sig]
         return out + list(self.notes)
 
+    def summary(self, k: int = 3) -> list[str]:
+        """At most ``k`` sentences for a verdict: per channel its strongest significant finding
+        (velocity channels first: a velocity offset is the physical quantity; a position
+        offset is its integral), written in the coordinate where it is strongest, with the
+        range of the same samples in time or height beside it; then one note if the same
+        samples form the finding in several coordinates. Empty when nothing is significant."""
+        sig = self.significant()
+        if not sig:
+            return []
+        best: dict = {}
+        for s in sig:  # strongest first
+            best.setdefault(s.channel, s)
+        order = sorted(best.values(), key=lambda s: (not s.channel.endswith("dot"), -s.statistic))[:k]
+        out, alike = [], False
+        for s in order:
+            text = s.words()
+            same = [o for o in sig if o.channel == s.channel and o.coordinate != s.coordinate
+                    and _same_rows(o, s)]
+            alike = alike or bool(same)
+            other = next((o for o in same if o.coordinate in ("time", "height")), None)
+            if other is not None:
+                head, _, tail = text.rpartition(" (")
+                text = f"{head} (the same samples as {other._range_words()}; {tail}"
+            out.append(text[0].upper() + text[1:] + ".")
+        if alike:
+            out.append("In one steady descent height, time, airspeed and heading order the samples alike, so the "
+                       "same range shows in each; another flight (or a different descent profile) would tell "
+                       "them apart.")
+        return out
+
     def to_dict(self) -> dict:
         """JSON-safe summary."""
         return {"level": float(self.level), "n_tests": int(self.n_tests), "n_sim": int(self.n_sim),
                 "min_samples": self.min_samples, "findings": [s.to_dict() for s in self.findings],
                 "significant": [s.to_dict() for s in self.significant()], "notes": list(self.notes),
                 "sentences": self.sentences()}
+
+
+def _same_rows(a: Segment, b: Segment, share: float = 0.8) -> bool:
+    ra, rb = set(a.rows), set(b.rows)
+    return bool(ra and rb) and len(ra & rb) >= share * max(len(ra), len(rb))
 
 
 def default_min_samples(m: int) -> int:

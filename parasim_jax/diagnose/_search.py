@@ -288,6 +288,8 @@ class Diagnosis:
     localisation: object = None
     air_profile: object = None
     tuned_periods: dict = dataclasses.field(default_factory=dict)
+    partial: list = dataclasses.field(default_factory=list)
+    explained: float = 0.0
 
     @property
     def best(self) -> str | None:
@@ -299,9 +301,9 @@ class Diagnosis:
 
     @property
     def best_fit(self) -> ModelFit:
-        """The fit of the best model: the last forward-selection step (the nominal fit when
-        nothing was claimed)."""
-        return self.selection[-1].fit if self.selection else self.nominal
+        """The fit of the best model: the last forward-selection step when its effects are
+        claimed (:attr:`found`), else the nominal fit."""
+        return self.selection[-1].fit if self.found else self.nominal
 
     def effective_cd(self) -> dict:
         """C_d,eff = theta_1 + theta_2 C_d*(0) of the best model (the nominal one plus the best
@@ -344,8 +346,14 @@ class Diagnosis:
             "effective_cd": self.effective_cd(),
             "at_bound": self.at_bound(),
             "residual_periods": self.periodic,
+            "localisation": None if self.localisation is None else self.localisation.to_dict(),
+            "air_profile": None if self.air_profile is None else self.air_profile.to_dict(),
             "found": self.found,
-            "claims": "found lists the effects claimed, in the order the forward selection added them",
+            "claims": ("found lists the effects claimed, in the order the forward selection added them; partial the "
+                       "effects it added that together explain less than MIN_EXPLAINED of the misfit above the noise"),
+            "partial": self.partial,
+            "explained": self.explained,
+            "min_explained": MIN_EXPLAINED,
             "best_model": self.best_model,
             "tuned_periods_s": self.tuned_periods,
             "selection": [st.to_dict(self.search.n_residuals if self.search else 1) for st in self.selection],
@@ -869,6 +877,11 @@ def diagnose(
     refitted = sorted([k for k in results if results[k].refit is not None], key=lambda k: results[k].refit.aic)
     ranking = refitted + [k for k in by_score if k not in refitted]
     found = [s.added for s in selection if s.added is not None]
+    excess = nominal.chi2 - (search.n_residuals - nominal.n_params)
+    explained = (float(min((nominal.chi2 - selection[-1].fit.chi2) / excess, 1.0)) if excess > 0 else 1.0)
+    partial = []
+    if found and explained < MIN_EXPLAINED:  # a partial explanation, not the missing physics
+        partial, found = found, []
     alike = []
     if found:
         a0 = results[found[0]].refit.aic
@@ -895,21 +908,25 @@ def diagnose(
         sigma=dict(zip(search.channels, map(float, search.sigma))), nominal=nominal, identifiability=ident,
         candidates=results, ranking=ranking, found=found, indistinguishable=alike, verdict="", hint=force,
         ladder=ladder, timings=timings, level=level, aic_margin=aic_margin, search=search, selection=selection,
-        tuned_periods=periods,
+        tuned_periods=periods, partial=partial, explained=explained if (found or partial) else 0.0,
     )
     t0 = time.perf_counter()
     best_fit = diag.best_fit
     diag.periodic = _periodic_residuals(search, best_fit, level)
     if found:
         diag.best_identifiability = search.identifiability(best_fit.theta, effects=tuple(found))
-    timings["periodicity"] = time.perf_counter() - t0
+    diag.localisation = localise_fit(search, best_fit, level)
+    timings["periodicity_and_localisation"] = time.perf_counter() - t0
     timings["total"] = sum(v for k, v in timings.items() if k != "total")
     diag.verdict = verdict(diag)
     return diag
 
 
-#: The least share of a model's misfit above the noise an added effect must explain to be claimed.
-MIN_EXPLAINED = 0.5
+#: The least share of the model's misfit above the noise one forward-selection step must remove.
+MIN_STEP_EXPLAINED = 0.25
+#: The least share of the nominal misfit above the noise the selected effects together must
+#: explain to be claimed as the missing physics (else they are reported as a partial explanation).
+MIN_EXPLAINED = 0.8
 
 #: Relative tolerance on chi-squared below which a nested refit counts as "no worse" than
 #: the model it extends (round-off of the same cost evaluated twice).
@@ -928,10 +945,11 @@ def judge(search: "CandidateModels", r: CandidateResult, fit: ModelFit, referenc
     estimate is clear of "no effect": the Wald statistic with the coloured-residual
     (Newey-West) covariance is significant at the same level, and (d) no estimate of it sits
     on a bound of its box (the size would then be set by the box, not by the data), and (e)
-    it explains at least :data:`MIN_EXPLAINED` of the reference model's misfit above the
-    noise (``LR / (chi2_ref - (N - p_ref))``, N the samples, p_ref its free parameters): an
-    effect that takes a small bite out of a large misfit is reported as "partly explains",
-    never as the missing physics. ``r.reasons`` says which of these failed, in words.
+    it explains at least :data:`MIN_STEP_EXPLAINED` of the reference model's misfit above the
+    noise (``LR / (chi2_ref - (N - p_ref))``, N the samples, p_ref its free parameters).
+    ``r.reasons`` says which of these failed, in words. (The effects the forward selection
+    adds are claimed only if together they explain :data:`MIN_EXPLAINED` of the nominal
+    misfit: see :func:`diagnose`.)
     """
     k = len(r.parameters)
     r.refit = fit
@@ -974,7 +992,7 @@ def judge(search: "CandidateModels", r: CandidateResult, fit: ModelFit, referenc
     if ok and r.significant and not (r.wald_p < lvl):
         reasons.append(f"its estimate is not clear of 'no effect' at the coloured-residual SE "
                        f"(Wald p = {r.wald_p:.2g}, level {lvl:.2g})")
-    if r.significant and r.explained < MIN_EXPLAINED:
+    if r.significant and r.explained < MIN_STEP_EXPLAINED:
         reasons.append(f"it explains only {100 * r.explained:.0f} % of the misfit above the noise (chi2 "
                        f"{reference.chi2:.1f} -> {fit.chi2:.1f}; about {search.n_residuals - reference.n_params} at "
                        "the noise level): it helps, but something else is missing")
@@ -1127,6 +1145,17 @@ def tune_periods(search: "CandidateModels", yhat: np.ndarray, level: float) -> d
     return out
 
 
+def localise_fit(search: "CandidateModels", fit: ModelFit, level: float):
+    """Where ``fit``'s residuals depart from the noise: :func:`~parasim_jax.diagnose._localise.localise`
+    against height, time, airspeed and heading along the fitted trajectory."""
+    from ._localise import localise
+
+    _, _, states = search.predict(np.asarray(fit.theta)[None])
+    reg = search.regressors(fit.theta, states[0])
+    coords = {k: reg[k] for k in ("height", "time", "airspeed", "heading") if k in reg}
+    return localise(fit.residuals.residuals, search.sigma, search.channels, coords, mask=search.mask, level=level)
+
+
 def _periodic_residuals(search: "CandidateModels", fit: "ModelFit", level: float) -> dict:
     from ._periodic import spectral_peak
 
@@ -1249,14 +1278,27 @@ def verdict(diag: Diagnosis) -> str:
         rest = len(c) - len(refitted)
         tail = (f" The other {rest} candidate(s) were not refitted (their score tests were not significant or the "
                 "base parameters mimic them)." if rest else "")
-        if nom.residuals.passes:
+        if diag.partial:
+            last = diag.selection[-1]
+            lines.append(
+                "Nothing in the library explains the misfit. The best combination the search found, "
+                f"{' + '.join(('nominal',) + tuple(diag.partial))}, explains only {100 * diag.explained:.0f} % of the "
+                f"misfit above the noise (chi2 {nom.chi2:.1f} -> {last.fit.chi2:.1f}; about "
+                f"{n_res - nom.n_params} at the noise level; {MIN_EXPLAINED:.0%} needed to claim it): a partial "
+                "explanation, not the missing physics, so no effect is claimed."
+                + (f" Not added: {why}." if why else ""))
+        elif nom.residuals.passes:
             lines.append("No effect is claimed, and none is needed: " + (why + "." if why else "") + tail)
         else:
             lines.append("Nothing in the library explains the misfit. No effect is claimed: " + (why + "." if why else "")
                          + tail)
+        if not nom.residuals.passes:
+            lines.append("Library-free next steps: ps.air_profile(data) estimates a smoothing-spline air-velocity "
+                         "correction against height with the parameters (with SE bands, plain words and a ready-to-"
+                         "paste AbstractEffect template); the localisation below says where to look.")
     loc = getattr(diag, "localisation", None)
     if loc is not None and not diag.best_fit.residuals.passes:
-        sent = loc.sentences()
+        sent = loc.summary()
         if sent:
             lines.append("Where the " + ("best" if diag.found else "nominal") + " model fails: " + " ".join(sent))
     prof = getattr(diag, "air_profile", None)
@@ -1265,7 +1307,8 @@ def verdict(diag: Diagnosis) -> str:
         if sent:
             lines.append("Library-free air-velocity profile (a smoothing spline in height fitted with the parameters): "
                          + " ".join(sent))
-    weak = [r for r in c.values() if r.distinguishability < 0.2 and r.mimicked_by]
+    weak = [r for r in c.values() if r.distinguishability < 0.2 and r.mimicked_by and not r.claimable
+            and r.label not in diag.found]
     if weak:
         lines.append("Cannot be separated from the base parameters with these channels (confounded, so never "
                      "claimed from these data): "
@@ -1284,7 +1327,11 @@ def verdict(diag: Diagnosis) -> str:
             f"{ch} with a period of {pk['period_s']:.1f} s and an amplitude of {pk['amplitude']:.2g} "
             f"{'m/s' if ch.endswith('dot') else 'm'} ({p_text(pk)})" for ch, pk in periodic.items())
             + ". A periodic motion of that period (a canopy circling, coning or swinging, or a wind that changes with "
-            "height) may be what is missing.")
+            "height) may be what is missing"
+            + (f" (the library's {', '.join(sorted(diag.tuned_periods))} took the strongest period: "
+               + "; ".join(f"{k}: {'claimed' if k in diag.found else ('; '.join(c[k].reasons) or 'not claimed') if c[k].refit is not None else 'not refitted'}"
+                           for k in sorted(diag.tuned_periods) if k in c) + ")" if diag.tuned_periods else "")
+            + "; otherwise write it as an AbstractEffect and test it with diagnose (--effects FILE.py).")
     cd = diag.effective_cd()
     if cd.get("value") is not None:
         se = "" if cd.get("se") is None else f" +- {cd['se']:.2g} (1 SE, coloured residuals)"

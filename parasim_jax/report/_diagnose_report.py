@@ -359,7 +359,8 @@ def write_diagnosis_run(diag, out_dir, truth=None, status: str = "complete") -> 
         try:
             f = fn(diag, fig / f".{name}.tmp.png")
             (fig / f".{name}.tmp.png").replace(fig / f"{name}.png")
-            plt.close(f)
+            if isinstance(f, plt.Figure):
+                plt.close(f)
         except Exception as e:  # noqa: BLE001 -- a figure never loses the numbers
             failed[name] = f"{type(e).__name__}: {e}"
             (fig / f".{name}.tmp.png").unlink(missing_ok=True)
