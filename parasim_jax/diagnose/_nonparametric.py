@@ -32,6 +32,17 @@ with six channels n/10 exceeds any sensible profile dof (the rule would never bi
 A linear profile is in the penalty's null space, so a wind that changes linearly with height
 (a shear) costs nothing in roughness: REML then goes to the largest penalty on its grid and
 the profile is a straight line in height with 2 dof per component.
+
+:func:`force_profile` is the same machinery (:func:`_fit_profile`, :func:`_bands`) with a
+piecewise-linear correction FORCE in TIME instead: NED components (north, east, down), each
+knot value the force divided by the system mass [m/s^2], applied at B through the effect's
+``force_moment`` hook; :class:`ForceProfile` has the same bands, sentences (with the
+quasi-steady equivalent wind change), ``to_dict``, figure (time on the horizontal axis) and
+template. A knot spacing much wider than the event it must show rings: the best
+piecewise-linear fit of a short pulse has opposite-signed lobes at the neighbouring knots,
+which the bands can call significant (10 knots over the 120 s gust flight: lobes of a
+third of the pulse's force at 35-42 and 79-86 s); choose ``knots`` so that the spacing is
+no wider than the shortest change of interest.
 """
 
 from __future__ import annotations
@@ -214,14 +225,14 @@ def _reduced_model(rho, J, n_base, span_base, v_hat):
     return X @ v_hat - rM, X, Q.shape[1]
 
 
-def _penalty(lam, S, n_v):
-    return lam * S + np.eye(n_v) / PRIOR_SD**2
+def _penalty(lam, S, n_v, prior_sd=PRIOR_SD):
+    return lam * S + np.eye(n_v) / prior_sd**2
 
 
-def _reml_criterion(lam, y, X, S, n_eff):
+def _reml_criterion(lam, y, X, S, n_eff, prior_sd=PRIOR_SD):
     """``(n - r_b) log D + log|X'X + P| - log|P|`` (scale profiled out; Wood 2011 eq. 4)."""
     A = X.T @ X
-    P = _penalty(lam, S, A.shape[0])
+    P = _penalty(lam, S, A.shape[0], prior_sd)
     H = A + P
     v = np.linalg.solve(H, X.T @ y)
     res = y - X @ v
@@ -235,11 +246,11 @@ def _lambda_scale(X, S) -> float:
     return scale if scale > 0 else 1.0
 
 
-def _select_lambda(y, X, S, n_eff, scale) -> tuple[float, bool]:
+def _select_lambda(y, X, S, n_eff, scale, prior_sd=PRIOR_SD) -> tuple[float, bool]:
     """REML's lambda over :data:`_REML_GRID` x ``scale`` (refined by a parabola in log lambda).
 
     Returns ``(lambda, at_top_of_grid)``."""
-    crit = np.array([_reml_criterion(scale * 10.0**g, y, X, S, n_eff) for g in _REML_GRID])
+    crit = np.array([_reml_criterion(scale * 10.0**g, y, X, S, n_eff, prior_sd) for g in _REML_GRID])
     i = int(np.argmin(crit))
     g = _REML_GRID[i]
     if 0 < i < len(_REML_GRID) - 1:
@@ -254,8 +265,87 @@ def _select_lambda(y, X, S, n_eff, scale) -> tuple[float, bool]:
 # -- the result ---------------------------------------------------------------------------------
 
 
+class _ProfileBase:
+    """What :class:`AirProfile` and :class:`ForceProfile` share: the bands and functionals of a
+    piecewise-linear profile on a reporting grid ``_grid`` (heights or times)."""
+
+    @property
+    def pointwise_z(self) -> float:
+        """The pointwise band's multiplier (1.96 at :data:`LEVEL` = 0.05)."""
+        return norm_isf(LEVEL / 2)
+
+    def excludes_zero(self, simultaneous: bool = False) -> np.ndarray:
+        """``(n_grid, n_components)`` bool: the band (pointwise 95 %, or the simultaneous
+        one) excludes zero there."""
+        z = self.critical_value if simultaneous else self.pointwise_z
+        return np.abs(self.profile) > z * self.se
+
+    def _functional(self, c: int, weights_h: np.ndarray) -> tuple[float, float]:
+        """Value and SE of ``sum_h w_h profile_c(h)`` over the reporting grid."""
+        val, cov = self._functionals(weights_h)
+        return float(val[c]), math.sqrt(max(float(cov[c, c]), 0.0))
+
+    def _functionals(self, weights_h: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``sum_h w_h profile(h)`` for every component ``(n_c,)`` and its covariance ``(n_c, n_c)``."""
+        K = self.knots.size
+        a = weights_h @ _hat_basis(self._grid, self.knots)  # (K,)
+        nc = len(self.components)
+        Aa = np.kron(np.eye(nc), a[None, :])  # (n_c, K n_c), component-major
+        return self.knot_values.T @ a, Aa @ self.knot_covariance @ Aa.T
+
+    def _fit_dict(self) -> dict:
+        """The fit summary both ``to_dict`` share."""
+        return {
+            "smoothing": self.smoothing, "smoothing_rule": self.smoothing_rule,
+            "smoothing_at_limit": self.smoothing_at_limit, "effective_dof": self.effective_dof,
+            "band": "Bayesian (posterior SD of the penalised fit), Gauss-Newton, scaled by the residual variance",
+            "pointwise_z": self.pointwise_z, "simultaneous_critical_value": self.critical_value,
+            "cost_before": self.cost_before, "cost_after": self.cost_after,
+            "chi2_before": self.chi2_before, "chi2_after": self.chi2_after,
+            "noise_sigma": self.sigma, "cost_weights": self.cost_weights, "n_residuals": self.n_residuals,
+            "residual_variance": self.residual_variance,
+            "theta_nominal": self.theta_nominal, "theta": self.theta,
+            "findings": self.findings(), "sentences": self.sentences(),
+            "timings_s": self.timings, "stops": list(self.stops),
+        }
+
+    def _draw(self, ax, i, scale=1.0, vertical=False):
+        """Component ``i`` (times ``scale``) with its pointwise (dark) and simultaneous (light)
+        bands, zero and the knots; against the grid on the vertical axis if ``vertical``."""
+        p, s, x = scale * self.profile[:, i], scale * self.se[:, i], self._grid
+        fill = ax.fill_betweenx if vertical else ax.fill_between
+        z, cv = self.pointwise_z, self.critical_value
+        fill(x, p - cv * s, p + cv * s, color="tab:blue", alpha=0.15, lw=0, label=f"simultaneous {100 * (1 - LEVEL):.0f} %")
+        fill(x, p - z * s, p + z * s, color="tab:blue", alpha=0.3, lw=0, label=f"pointwise {100 * (1 - LEVEL):.0f} %")
+        kv = scale * self.knot_values[:, i]
+        if vertical:
+            ax.plot(p, x, color="tab:blue", lw=1.8, label="profile")
+            ax.plot(kv, self.knots, "o", color="tab:blue", ms=4)
+            ax.axvline(0.0, color="k", lw=0.8)
+        else:
+            ax.plot(x, p, color="tab:blue", lw=1.8, label="profile")
+            ax.plot(self.knots, kv, "o", color="tab:blue", ms=4)
+            ax.axhline(0.0, color="k", lw=0.8)
+        ax.grid(alpha=0.3)
+
+
+def _runs(m: np.ndarray) -> list[tuple[int, int]]:
+    """``(first, last)`` index of every run of True in ``m``."""
+    runs, j = [], 0
+    while j < m.size:
+        if m[j]:
+            k = j
+            while k + 1 < m.size and m[k + 1]:
+                k += 1
+            runs.append((j, k))
+            j = k + 1
+        else:
+            j += 1
+    return runs
+
+
 @dataclasses.dataclass
-class AirProfile:
+class AirProfile(_ProfileBase):
     """A fitted correction to the air velocity in height (see :func:`air_profile`).
 
     Attributes:
@@ -322,25 +412,9 @@ class AirProfile:
     timings: dict = dataclasses.field(default_factory=dict)
     stops: list = dataclasses.field(default_factory=list)
 
-    # -- derived quantities -------------------------------------------------------------------
     @property
-    def pointwise_z(self) -> float:
-        """The pointwise band's multiplier (1.96 at :data:`LEVEL` = 0.05)."""
-        return norm_isf(LEVEL / 2)
-
-    def excludes_zero(self, simultaneous: bool = False) -> np.ndarray:
-        """``(n_heights, n_components)`` bool: the band (pointwise 95 %, or the simultaneous
-        one) excludes zero there."""
-        z = self.critical_value if simultaneous else self.pointwise_z
-        return np.abs(self.profile) > z * self.se
-
-    def _functional(self, c: int, weights_h: np.ndarray) -> tuple[float, float]:
-        """Value and SE of ``sum_h w_h profile_c(h)`` over the reporting grid."""
-        K = self.knots.size
-        a = weights_h @ _hat_basis(self.heights, self.knots)  # (K,)
-        val = float(a @ self.knot_values[:, c])
-        C = self.knot_covariance[c * K:(c + 1) * K, c * K:(c + 1) * K]
-        return val, math.sqrt(max(float(a @ C @ a), 0.0))
+    def _grid(self) -> np.ndarray:
+        return self.heights
 
     def slope(self, component: str) -> tuple[float, float]:
         """The least-squares slope of the profile over the height range and its SE [m/s per km]."""
@@ -361,17 +435,7 @@ class AirProfile:
         out_mask = self.excludes_zero(simultaneous=True)
         z_trend = norm_isf(LEVEL / (2 * len(self.components)))
         for c, comp in enumerate(self.components):
-            m = out_mask[:, c]
-            runs, j = [], 0
-            while j < m.size:
-                if m[j]:
-                    k = j
-                    while k + 1 < m.size and m[k + 1]:
-                        k += 1
-                    runs.append((j, k))
-                    j = k + 1
-                else:
-                    j += 1
+            runs = _runs(out_mask[:, c])
             for a, b in runs:
                 w = np.zeros(self.heights.size)
                 w[a:b + 1] = 1.0 / (b - a + 1)
@@ -432,17 +496,7 @@ class AirProfile:
             "knots_m": self.knots.tolist(),
             "knot_values_m_s": {c: self.knot_values[:, i].tolist() for i, c in enumerate(self.components)},
             "knot_se_m_s": {c: self.knot_se[:, i].tolist() for i, c in enumerate(self.components)},
-            "smoothing": self.smoothing, "smoothing_rule": self.smoothing_rule,
-            "smoothing_at_limit": self.smoothing_at_limit, "effective_dof": self.effective_dof,
-            "band": "Bayesian (posterior SD of the penalised fit), Gauss-Newton, scaled by the residual variance",
-            "pointwise_z": self.pointwise_z, "simultaneous_critical_value": self.critical_value,
-            "cost_before": self.cost_before, "cost_after": self.cost_after,
-            "chi2_before": self.chi2_before, "chi2_after": self.chi2_after,
-            "noise_sigma": self.sigma, "cost_weights": self.cost_weights, "n_residuals": self.n_residuals,
-            "residual_variance": self.residual_variance,
-            "theta_nominal": self.theta_nominal, "theta": self.theta,
-            "findings": self.findings(), "sentences": self.sentences(),
-            "timings_s": self.timings, "stops": list(self.stops),
+            **self._fit_dict(),
         }
         json.dumps(d, allow_nan=True)  # fail here, not in the caller, if something is not plain
         return d
@@ -460,19 +514,10 @@ class AirProfile:
         n = len(self.components)
         fig = Figure(figsize=(3.2 * n + 0.6, 4.8), layout="constrained")
         axes = fig.subplots(1, n, sharey=True, squeeze=False)[0]
-        z = self.pointwise_z
         for i, (ax, comp) in enumerate(zip(axes, self.components)):
-            p, s, h = self.profile[:, i], self.se[:, i], self.heights
-            ax.fill_betweenx(h, p - self.critical_value * s, p + self.critical_value * s, color="tab:blue", alpha=0.15,
-                             lw=0, label=f"simultaneous {100 * (1 - LEVEL):.0f} %")
-            ax.fill_betweenx(h, p - z * s, p + z * s, color="tab:blue", alpha=0.3, lw=0,
-                             label=f"pointwise {100 * (1 - LEVEL):.0f} %")
-            ax.plot(p, h, color="tab:blue", lw=1.8, label="profile")
-            ax.plot(self.knot_values[:, i], self.knots, "o", color="tab:blue", ms=4)
-            ax.axvline(0.0, color="k", lw=0.8)
+            self._draw(ax, i, vertical=True)
             ax.set_xlabel(("rising air" if comp == "up" else f"{comp}: true - recorded") + " [m/s]")
             ax.set_title(comp)
-            ax.grid(alpha=0.3)
         axes[0].set_ylabel("height above datum [m]")
         axes[0].legend(fontsize="small", loc="best")
         fig.suptitle(f"{self.dataset}: air-velocity correction in height ({self.effective_dof:.1f} edf)")
@@ -543,13 +588,14 @@ class _Objective:
     z span``): whitened data residuals from two compiled programs (residuals; residuals and Jacobian), and the
     penalty rows ``R = [sqrt(lambda) D2; I / PRIOR_SD]`` (analytic) on the knot values."""
 
-    def __init__(self, cost, weights, lower, span, n_base, S_root, lam, n_samples):
+    def __init__(self, cost, weights, lower, span, n_base, S_root, lam, n_samples, prior_sd=PRIOR_SD):
         self.cost = eqx.tree_at(lambda c: c.weights, cost, jnp.asarray(weights))
         self.weights = np.asarray(weights, dtype=float)
         self.lower, self.span, self.nb = lower, span, n_base
         self.S_root = S_root
         self.nv = S_root.shape[1]
         self.n_samples = n_samples
+        self.prior_sd = float(prior_sd)
         self.set_lambda(lam)
         self.n_jacobians = 0
         self.n_residuals = 0
@@ -558,7 +604,7 @@ class _Objective:
 
     def set_lambda(self, lam):
         self.lam = float(lam)
-        self.R = np.concatenate([math.sqrt(self.lam) * self.S_root, np.eye(self.nv) / PRIOR_SD])
+        self.R = np.concatenate([math.sqrt(self.lam) * self.S_root, np.eye(self.nv) / self.prior_sd])
 
     def data(self, z):
         t0 = time.perf_counter()
@@ -755,8 +801,30 @@ def air_profile(
             space with effect parameters, a simulation that fails at the start.
     """
     t_start = time.perf_counter()
-    timings = {}
     comps = _check_components(components)
+    K = _check_fit_arguments(knots, smoothing, iterations, start)
+    if "Z" not in data.channels:
+        raise ValueError(f"air_profile needs a Z channel for the heights; the data has {sorted(data.channels)}")
+    zm = np.asarray(data.channels["Z"], dtype=float)
+    hm = -zm[~np.isnan(zm)]
+    if hm.size < 2 or not hm.max() > hm.min():
+        raise ValueError("the measured heights span no range: no profile in height")
+    knot_h = np.linspace(hm.min(), hm.max(), K)
+    effect = height_profile_effect(knot_h, comps)
+    fit = _fit_profile(data, effect, _LABEL, comps, K, system=system, atmosphere=atmosphere, space=space,
+                       smoothing=smoothing, iterations=iterations, channels=channels, start=start, prior_sd=PRIOR_SD,
+                       say=_sayer("air_profile", progress, t_start))
+    grid = np.linspace(knot_h[0], knot_h[-1], N_HEIGHTS)
+    prof, se, crit = _bands(grid, knot_h, fit["v"], fit["C"])
+    rule = (f"REML, lambda = {fit['lam']:.4g}" + (" (the top of its grid: a straight line in height)" if fit["at_limit"] else "")
+            if fit["auto"] else f"given, lambda = {fit['lam']:.4g}")
+    fit["timings"]["total"] = time.perf_counter() - t_start
+    return AirProfile(components=comps, heights=grid, profile=prof, se=se, knots=knot_h, critical_value=crit,
+                      smoothing_rule=rule, dataset=getattr(data, "name", "data") or "data", **_result_fields(fit))
+
+
+def _check_fit_arguments(knots, smoothing, iterations, start) -> int:
+    """Validate the arguments :func:`air_profile` and :func:`force_profile` share; the knots."""
     K = int(knots) if isinstance(knots, (int, np.integer)) else -1
     if K < 3:
         raise ValueError(f"knots must be an integer >= 3, got {knots!r}")
@@ -769,8 +837,58 @@ def air_profile(
         raise ValueError(f"iterations must be an integer >= 2, got {iterations!r}")
     if start not in ("auto", "nominal", "first_sample"):
         raise ValueError(f"start must be 'auto', 'nominal' or 'first_sample', got {start!r}")
-    if "Z" not in data.channels:
-        raise ValueError(f"air_profile needs a Z channel for the heights; the data has {sorted(data.channels)}")
+    return K
+
+
+def _sayer(name, progress, t_start):
+    def say(text):
+        if progress:
+            print(f"{name} [{time.perf_counter() - t_start:6.1f} s] {text}", flush=True)
+
+    return say
+
+
+def _result_fields(fit: dict) -> dict:
+    """The result fields every profile shares, from :func:`_fit_profile`'s record."""
+    nc, K = fit["v"].shape
+    C = fit["C"]
+    return dict(
+        knot_values=fit["v"].T.copy(), knot_se=np.sqrt(np.maximum(np.diag(C), 0.0)).reshape(nc, K).T.copy(),
+        knot_covariance=C, smoothing=float(fit["lam"]), smoothing_at_limit=fit["at_limit"], effective_dof=fit["edf"],
+        cost_before=fit["cost_before"], cost_after=fit["cost_after"], chi2_before=fit["chi2_before"],
+        chi2_after=fit["chi2_after"], sigma=fit["sigma"], cost_weights=fit["cost_weights"],
+        n_residuals=fit["n_residuals"], residual_variance=fit["phi"], theta_nominal=fit["theta_nominal"],
+        theta=fit["theta"], timings=fit["timings"], stops=fit["stops"],
+    )
+
+
+def _bands(grid, knots, v, C):
+    """The profile ``(n_grid, n_c)`` on ``grid``, its Bayesian SE, and the simultaneous band's
+    critical value (the ``1 - LEVEL`` quantile of ``max |B v| / se`` over 20 000 posterior draws)."""
+    nc, K = v.shape
+    nv = nc * K
+    B = _hat_basis(grid, knots)
+    prof = np.stack([B @ v[i] for i in range(nc)], axis=1)
+    se = np.stack([np.sqrt(np.maximum(np.einsum("hk,kl,hl->h", B, C[i * K:(i + 1) * K, i * K:(i + 1) * K], B), 0.0))
+                   for i in range(nc)], axis=1)
+    evals, evecs = np.linalg.eigh(C)
+    L = evecs * np.sqrt(np.maximum(evals, 0.0))
+    draws = np.random.default_rng(0).standard_normal((20000, nv)) @ L.T
+    dev = np.stack([draws[:, i * K:(i + 1) * K] @ B.T for i in range(nc)], axis=2) / np.maximum(se, 1e-300)[None]
+    crit = float(np.quantile(np.max(np.abs(dev).reshape(dev.shape[0], -1), axis=1), 1 - LEVEL))
+    return prof, se, crit
+
+
+def _fit_profile(data, effect, label, comps, K, *, system, atmosphere, space, smoothing, iterations, channels, start,
+                 prior_sd, say) -> dict:
+    """The nominal fit, the noise, the penalised fit (REML's lambda) and the Bayesian covariance
+    of a profile effect with ``K`` knot values per component (``comps``), as :func:`air_profile`
+    describes; shared by :func:`air_profile` and :func:`force_profile`.
+
+    Returns a record: ``v`` ``(n_c, K)`` the knot values, ``C`` their covariance, ``lam``,
+    ``auto``, ``at_limit``, ``edf``, ``phi``, costs, chi2s, ``sigma``, ``cost_weights``,
+    ``n_residuals``, ``theta_nominal``, ``theta``, ``timings``, ``stops``."""
+    timings = {}
     if channels is None:
         channels = tuple(c for c in PAPER_CHANNELS if c in data.channels)
     channels = tuple(channels)
@@ -783,21 +901,10 @@ def air_profile(
         from ..model._spec import data_atmosphere
 
         atmosphere = data_atmosphere(data)
-
-    def say(text):
-        if progress:
-            print(f"air_profile [{time.perf_counter() - t_start:6.1f} s] {text}", flush=True)
-
-    zm = np.asarray(data.channels["Z"], dtype=float)
-    hm = -zm[~np.isnan(zm)]
-    if hm.size < 2 or not hm.max() > hm.min():
-        raise ValueError("the measured heights span no range: no profile in height")
-    knot_h = np.linspace(hm.min(), hm.max(), K)
-    effect = height_profile_effect(knot_h, comps)
-    full = space.with_effects({_LABEL: effect})
+    full = space.with_effects({label: effect})
     nb, nc = len(space), len(comps)
     nv = K * nc
-    paper = make_pem_cost(data, full, effects={_LABEL: effect}, channels=channels, system=system, atmosphere=atmosphere)
+    paper = make_pem_cost(data, full, effects={label: effect}, channels=channels, system=system, atmosphere=atmosphere)
     w_paper = np.asarray(paper.weights)
     cost = dataclasses.replace(paper, space=_canonical(full))
     w0 = np.asarray(make_pem_cost(data, space, channels=channels, system=system, atmosphere=atmosphere,
@@ -820,7 +927,7 @@ def air_profile(
     # 1. the nominal fit, weights from the data's own noise, knot values at 0 ("no effect")
     t0 = time.perf_counter()
     z0 = np.clip(np.asarray(full.to_normalised(full.nominal), dtype=float), 0.0, 1.0)
-    obj = _Objective(cost, w0, lower, span, nb, S_root, 0.0, n_t)
+    obj = _Objective(cost, w0, lower, span, nb, S_root, 0.0, n_t, prior_sd)
     say("nominal fit (the first evaluations compile the programs)")
     z_nom, rd_nom, Jd_nom, msg, _ = _levenberg_marquardt(obj, z0, base_free, iterations, ftol=NOMINAL_FTOL)
     stops.append(f"nominal fit: {msg}")
@@ -834,19 +941,19 @@ def air_profile(
 
     # 3. the penalised fit, lambda by REML at every accepted step
     t0 = time.perf_counter()
-    auto = smoothing == "auto"
+    auto = isinstance(smoothing, str) and smoothing == "auto"
     state = {"at_limit": False, "changes": 0}
     if auto:
         yr, Xr, rb = reduced(rd_nom, Jd_nom, z_nom)
         state["scale"] = _lambda_scale(Xr, S)  # fixed for the whole fit, so the grid's top stays put
-        lam, state["at_limit"] = _select_lambda(yr, Xr, S, n_res - rb, state["scale"])
+        lam, state["at_limit"] = _select_lambda(yr, Xr, S, n_res - rb, state["scale"], prior_sd)
     else:
         lam = float(smoothing)
     obj.set_lambda(lam)
 
     def reselect(z, rd, Jd):
         yr, Xr, rb = reduced(rd, Jd, z)
-        new, at_limit = _select_lambda(yr, Xr, S, n_res - rb, state["scale"])
+        new, at_limit = _select_lambda(yr, Xr, S, n_res - rb, state["scale"], prior_sd)
         state["at_limit"] = at_limit
         if abs(math.log10(new / obj.lam)) <= math.log10(1.2) or state["changes"] >= 20:
             return False
@@ -888,44 +995,461 @@ def air_profile(
     timings["profile_fit"] = time.perf_counter() - t0
     timings["jacobians"] = obj.n_jacobians
     timings["simulations"] = obj.n_residuals
-    at_limit = bool(auto and state["at_limit"])
 
     # 4. the Bayesian covariance at the final fit
     _, Xr, rb = reduced(rd_fit, Jd_fit, z_fit)
     A = Xr.T @ Xr
-    Hinv = np.linalg.inv(A + _penalty(lam, S, nv))
+    Hinv = np.linalg.inv(A + _penalty(lam, S, nv, prior_sd))
     edf = float(np.trace(Hinv @ A))
     rho = rd_fit[present]
     phi = float(rho @ rho) / max(n_res - rb - edf, 1.0)
-    C = phi * Hinv
-    v = theta_fit[nb:].reshape(nc, K)  # component-major
-    grid = np.linspace(knot_h[0], knot_h[-1], N_HEIGHTS)
-    B = _hat_basis(grid, knot_h)
-    prof = np.stack([B @ v[i] for i in range(nc)], axis=1)
-    se = np.stack([np.sqrt(np.maximum(np.einsum("hk,kl,hl->h", B, C[i * K:(i + 1) * K, i * K:(i + 1) * K], B), 0.0))
-                   for i in range(nc)], axis=1)
-    # the simultaneous band: the (1 - LEVEL) quantile of max |B v| / se under the posterior
-    evals, evecs = np.linalg.eigh(C)
-    L = evecs * np.sqrt(np.maximum(evals, 0.0))
-    draws = np.random.default_rng(0).standard_normal((20000, nv)) @ L.T
-    dev = np.stack([draws[:, i * K:(i + 1) * K] @ B.T for i in range(nc)], axis=2) / np.maximum(se, 1e-300)[None]
-    crit = float(np.quantile(np.max(np.abs(dev).reshape(dev.shape[0], -1), axis=1), 1 - LEVEL))
 
     def chi2(e):
         return float(np.sum(np.where(mask, e / sigma, 0.0) ** 2))
 
-    rule = (f"REML, lambda = {lam:.4g}" + (" (the top of its grid: a straight line in height)" if at_limit else "")
-            if auto else f"given, lambda = {lam:.4g}")
-    timings["total"] = time.perf_counter() - t_start
     say(f"done: chi2 {chi2(e_nom):.1f} -> {chi2(e_fit):.1f}, {edf:.1f} edf")
-    return AirProfile(
-        components=comps, heights=grid, profile=prof, se=se, knots=knot_h, knot_values=v.T.copy(),
-        knot_se=np.sqrt(np.maximum(np.diag(C), 0.0)).reshape(nc, K).T.copy(), knot_covariance=C, smoothing=float(lam),
-        smoothing_rule=rule, smoothing_at_limit=at_limit, effective_dof=edf, critical_value=crit,
-        cost_before=pem(e_nom), cost_after=pem(e_fit), chi2_before=chi2(e_nom), chi2_after=chi2(e_fit),
-        sigma=dict(zip(channels, map(float, sigma))), cost_weights=dict(zip(channels, map(float, w_paper))),
-        n_residuals=n_res, residual_variance=phi,
+    return dict(
+        v=theta_fit[nb:].reshape(nc, K), C=phi * Hinv, lam=float(lam), auto=auto, at_limit=bool(auto and state["at_limit"]),
+        edf=edf, phi=phi, cost_before=pem(e_nom), cost_after=pem(e_fit), chi2_before=chi2(e_nom),
+        chi2_after=chi2(e_fit), sigma=dict(zip(channels, map(float, sigma))),
+        cost_weights=dict(zip(channels, map(float, w_paper))), n_residuals=n_res,
         theta_nominal=dict(zip(space.names, map(float, theta_nom[:nb]))),
-        theta=dict(zip(space.names, map(float, theta_fit[:nb]))),
-        dataset=getattr(data, "name", "data") or "data", timings=timings, stops=stops,
+        theta=dict(zip(space.names, map(float, theta_fit[:nb]))), timings=timings, stops=stops,
     )
+
+
+# -- the force correction against time ------------------------------------------------------------
+
+#: The components of a force profile, with their NED axis.
+FORCE_COMPONENTS = {"north": 0, "east": 1, "down": 2}
+#: Box of every knot value of a force profile [m/s^2] (the acceleration the force gives the
+#: system mass; half a g).
+FORCE_BOUNDS = 5.0
+#: Standard deviation [m/s^2] of the Gaussian prior (ridge) on every force knot value: 0.1 g,
+#: many times the SE the data give a horizontal knot (about 0.05 m/s^2 on the discovery
+#: flights), so it barely moves those, but it keeps a constant down force, which trades
+#: against the drag coefficient (data SE about 1 m/s^2), from wandering (with SD 5 m/s^2 it
+#: went to -4.5 m/s^2 on the gust flight).
+FORCE_PRIOR_SD = 1.0
+#: Points of the time grid on which a force profile and its bands are reported.
+N_TIMES = 121
+_FORCE_LABEL = "force_profile"
+_COMPASS = ("north", "north-east", "east", "south-east", "south", "south-west", "west", "north-west")
+
+
+def _check_force_components(components) -> tuple[str, ...]:
+    comps = tuple(components)
+    bad = [c for c in comps if c not in FORCE_COMPONENTS]
+    if not comps or bad or len(set(comps)) != len(comps):
+        raise ValueError(f"components must be distinct names from {tuple(FORCE_COMPONENTS)}, got {components!r}")
+    return comps
+
+
+@functools.lru_cache(maxsize=None)
+def _force_class(n_knots: int, components: tuple[str, ...]) -> type:
+    """The force-profile effect class of ``n_knots`` knots per component (cached, like
+    :func:`_profile_class`); knot values are estimation parameters ``<label>.<component>_<j>``."""
+    fields = tuple(f"{c}_{j}" for c in components for j in range(n_knots))
+
+    def force_moment(self, t, state, fc, system):
+        dt = state.dtype
+        t = jnp.asarray(t, dtype=dt)
+        knots = self.times.astype(dt)
+        a = [jnp.zeros_like(t), jnp.zeros_like(t), jnp.zeros_like(t)]
+        for c in components:
+            vals = jnp.stack([getattr(self, f"{c}_{j}") for j in range(n_knots)]).astype(dt)
+            a[FORCE_COMPONENTS[c]] = jnp.interp(t, knots, vals)
+        m = jnp.asarray(system.mass, dtype=dt)
+        # NED -> body: dcm^T F_ned; at B, so no moment about B
+        F = fc.dcm[0] * (m * a[0]) + fc.dcm[1] * (m * a[1]) + fc.dcm[2] * (m * a[2])
+        return F.astype(dt), jnp.zeros(3, dtype=dt)
+
+    def __check_init__(self):
+        if jnp.shape(self.times) != (n_knots,):
+            raise ValueError(f"times must be {n_knots} knot times [s], got shape {jnp.shape(self.times)}")
+
+    ns = {
+        "__module__": __name__,
+        "__qualname__": f"TimeForceProfile{n_knots}",
+        "__annotations__": {"times": jax.Array, **{f: jax.Array for f in fields}},
+        "times": eqx.field(converter=lambda x: jnp.asarray(x, dtype=float)),
+        **{f: _scalar() for f in fields},
+        "parameters": {f"{c}_{j}": ("m/s^2", -FORCE_BOUNDS, FORCE_BOUNDS,
+                                    f"{c} force per unit system mass at knot {j}")
+                       for c in components for j in range(n_knots)},
+        "components": components,
+        "n_knots": n_knots,
+        "force_moment": force_moment,
+        "__check_init__": __check_init__,
+        "__doc__": (
+            f"A piecewise-linear force in time in NED axes ({n_knots} knots; components {', '.join(components)}), "
+            "acting at B (no moment about B).\n\n"
+            "``times`` [s, simulation time] are the knots (increasing, not estimated); ``<component>_<j>`` "
+            "[m/s^2] the force at knot j divided by the system mass (the force is ``system.mass`` times it, "
+            "in N), rotated into body axes with the attitude. Interpolated linearly (``jnp.interp``) and held "
+            "at the end values outside the knots. Defaults (all 0) mean no effect."
+        ),
+    }
+    return type(f"TimeForceProfile{n_knots}", (AbstractEffect,), ns)
+
+
+def time_force_effect(times, components: Sequence[str] = ("north", "east", "down"), values=None) -> AbstractEffect:
+    """A piecewise-linear NED force in time, acting at B, as an :class:`AbstractEffect`.
+
+    Args:
+        times: knot times [s], strictly increasing, at least 3.
+        components: a subset of ``("north", "east", "down")``.
+        values: optional ``(n_knots, n_components)`` knot values [m/s^2: force / system mass]
+            (default 0: no effect).
+
+    Raises:
+        ValueError: bad times, components or values.
+    """
+    tk = np.asarray(times, dtype=float)
+    comps = _check_force_components(components)
+    if tk.ndim != 1 or tk.size < 3 or not np.all(np.isfinite(tk)) or not np.all(np.diff(tk) > 0):
+        raise ValueError(f"times must be at least 3 finite, strictly increasing knot times [s], got {tk}")
+    cls = _force_class(int(tk.size), comps)
+    kw = {}
+    if values is not None:
+        v = np.asarray(values, dtype=float)
+        if v.shape != (tk.size, len(comps)):
+            raise ValueError(f"values must have shape ({tk.size}, {len(comps)}), got {v.shape}")
+        kw = {f"{c}_{j}": float(v[j, i]) for i, c in enumerate(comps) for j in range(tk.size)}
+    return cls(times=tk, **kw)
+
+
+@dataclasses.dataclass
+class ForceProfile(_ProfileBase):
+    """A fitted correction force in time (see :func:`force_profile`).
+
+    The profile is an acceleration [m/s^2]: the NED force divided by the system mass
+    ``mass`` [kg]; :attr:`force` and :attr:`force_se` are it in N. The bands, the smoothing
+    and the cost fields are as in :class:`AirProfile` (with m/s^2 for m/s and time for height).
+
+    Attributes:
+        components: the profile's components (``north``, ``east``, ``down``: NED), in column order.
+        times: ``(n_times,)`` the reporting grid [s]; profile, se ``(n_times, n_components)`` [m/s^2].
+        knots: ``(K,)`` the knot times [s]; knot_values, knot_se ``(K, n_components)`` [m/s^2];
+            knot_covariance ``(K n_c, K n_c)`` [m^2/s^4] (component-major).
+        smoothing: lambda [1/(m/s^2)^2, chi-squared per squared second difference].
+        mass: the system mass [kg]; gravity [m/s^2]; descent_speed: the median measured descent
+            speed ``V`` [m/s] (``Zdot``, else the ``Z`` differences), used only for the
+            wind equivalents of the sentences.
+        Others: as :class:`AirProfile`.
+    """
+
+    components: tuple
+    times: np.ndarray
+    profile: np.ndarray
+    se: np.ndarray
+    knots: np.ndarray
+    knot_values: np.ndarray
+    knot_se: np.ndarray
+    knot_covariance: np.ndarray
+    smoothing: float
+    smoothing_rule: str
+    smoothing_at_limit: bool
+    effective_dof: float
+    critical_value: float
+    cost_before: float
+    cost_after: float
+    chi2_before: float
+    chi2_after: float
+    sigma: dict
+    cost_weights: dict
+    n_residuals: int
+    residual_variance: float
+    theta_nominal: dict
+    theta: dict
+    mass: float
+    gravity: float
+    descent_speed: float
+    dataset: str = "data"
+    timings: dict = dataclasses.field(default_factory=dict)
+    stops: list = dataclasses.field(default_factory=list)
+
+    @property
+    def _grid(self) -> np.ndarray:
+        return self.times
+
+    @property
+    def force(self) -> np.ndarray:
+        """``(n_times, n_components)`` the force [N] (mass times the profile)."""
+        return self.mass * self.profile
+
+    @property
+    def force_se(self) -> np.ndarray:
+        """``(n_times, n_components)`` its standard error [N]."""
+        return self.mass * self.se
+
+    def findings(self) -> list[dict]:
+        """What the profile shows beyond its noise, as records (the sentences' content).
+
+        A ``horizontal`` record is a run of times where the simultaneous band of the north or
+        the east component excludes zero (the band is simultaneous over every time and
+        component, so the union keeps its level); a ``vertical`` one a run where the down
+        component's does. Each holds the mean acceleration per component over the run
+        [m/s^2] with its SE; a horizontal one also the horizontal magnitude [m/s^2] and force
+        [N] of the mean (delta-method SEs), its bearing [deg from north, towards east] and
+        compass word, and the equivalent wind change ``|a_h| V / g`` [m/s]; a vertical one the
+        down force [N] and the equivalent rising air ``-a_down V / (2 g)`` [m/s].
+
+        The equivalents are quasi-steady: a wind change ``dw`` that the parachute drifts with
+        moves its ground velocity by ``dw``; a horizontal force ``m a`` does the same once the
+        drag of the air-relative drift ``dv`` (``m g dv / V`` at the trim descent, where drag
+        carries the weight) balances it, ``dv = a V / g``; a vertical force changes the trim
+        descent speed by ``-a_up V / (2 g)`` (drag goes as the square of the airspeed), as
+        rising air of that speed does. They hold for changes slower than the velocity time
+        constant (about 1 s for the G-12)."""
+        out = []
+        mask = self.excludes_zero(simultaneous=True)
+        idx = {c: i for i, c in enumerate(self.components)}
+        V, g = self.descent_speed, self.gravity
+        for kind, group in (("horizontal", ("north", "east")), ("vertical", ("down",))):
+            cols = [idx[c] for c in group if c in idx]
+            if not cols:
+                continue
+            for a, b in _runs(mask[:, cols].any(axis=1)):
+                w = np.zeros(self.times.size)
+                w[a:b + 1] = 1.0 / (b - a + 1)
+                val, cov = self._functionals(w)
+                se = np.sqrt(np.maximum(np.diag(cov), 0.0))
+                f = {"kind": kind, "from_s": float(self.times[a]), "to_s": float(self.times[b]),
+                     "mean_m_s2": {c: float(val[idx[c]]) for c in group if c in idx},
+                     "se_m_s2": {c: float(se[idx[c]]) for c in group if c in idx}}
+                if kind == "horizontal":
+                    hv = np.array([val[idx[c]] if c in idx else 0.0 for c in group])
+                    hc = np.zeros((2, 2))
+                    for p_, c1 in enumerate(group):
+                        for q_, c2 in enumerate(group):
+                            if c1 in idx and c2 in idx:
+                                hc[p_, q_] = cov[idx[c1], idx[c2]]
+                    mag = float(np.hypot(*hv))
+                    u = hv / max(mag, 1e-300)
+                    tang = np.array([-u[1], u[0]])
+                    mag_se = math.sqrt(max(float(u @ hc @ u), 0.0))
+                    bearing = math.degrees(math.atan2(hv[1], hv[0])) % 360.0
+                    f.update(horizontal_m_s2=mag, horizontal_se_m_s2=mag_se, force_N=self.mass * mag,
+                             force_se_N=self.mass * mag_se, bearing_deg=bearing,
+                             bearing_se_deg=math.degrees(math.sqrt(max(float(tang @ hc @ tang), 0.0)) / max(mag, 1e-300)),
+                             direction=_COMPASS[int(round(bearing / 45.0)) % 8],
+                             wind_equivalent_m_s=mag * V / g, wind_equivalent_se_m_s=mag_se * V / g)
+                else:
+                    d, dse = float(val[idx["down"]]), float(se[idx["down"]])
+                    f.update(down_force_N=self.mass * d, down_force_se_N=self.mass * dse,
+                             rising_air_equivalent_m_s=-d * V / (2 * g), rising_air_equivalent_se_m_s=dse * V / (2 * g))
+                out.append(f)
+        return out
+
+    def sentences(self) -> list[str]:
+        """The profile in plain words: only what its simultaneous band shows (see :meth:`findings`)."""
+        lines = [
+            f"Force profile in time ({', '.join(self.components)}; {self.knots.size} knots from {self.knots[0]:.0f} to "
+            f"{self.knots[-1]:.0f} s; {self.effective_dof:.1f} effective dof, smoothing {self.smoothing_rule}): "
+            f"chi2 {self.chi2_before:.1f} -> {self.chi2_after:.1f} over {self.n_residuals} residuals; PEM cost "
+            f"{self.cost_before:.4g} -> {self.cost_after:.4g}."
+        ]
+        found = self.findings()
+        if not found:
+            lines.append(f"{', '.join(self.components)}: within the simultaneous {100 * (1 - LEVEL):.0f} % band of zero "
+                         f"at every time from {self.times[0]:.0f} to {self.times[-1]:.0f} s (nothing found).")
+            return lines
+        V, m = self.descent_speed, self.mass
+        for f in found:
+            when = f"between {f['from_s']:.0f} and {f['to_s']:.0f} s"
+            parts = ", ".join(f"{c} {v:+.2f} +- {f['se_m_s2'][c]:.2f}" for c, v in f["mean_m_s2"].items())
+            if f["kind"] == "horizontal":
+                lines.append(
+                    f"{when} a force of {f['force_N']:.0f} +- {f['force_se_N']:.0f} N ({f['horizontal_m_s2']:.2f} +- "
+                    f"{f['horizontal_se_m_s2']:.2f} m/s^2 on the {m:.0f} kg system) pushes {f['direction']} (bearing "
+                    f"{f['bearing_deg']:.0f} +- {f['bearing_se_deg']:.0f} deg; mean {parts} m/s^2), as a wind change of "
+                    f"about {f['wind_equivalent_m_s']:.1f} +- {f['wind_equivalent_se_m_s']:.1f} m/s toward the "
+                    f"{f['direction']} would once the parachute drifts with it (a V / g, descent speed V = {V:.1f} m/s).")
+            else:
+                d = f["down_force_N"]
+                r = f["rising_air_equivalent_m_s"]
+                lines.append(
+                    f"{when} {'an upward' if d < 0 else 'a downward'} force of {abs(d):.0f} +- {f['down_force_se_N']:.0f} N "
+                    f"acts, as {'rising' if r > 0 else 'sinking'} air of about {abs(r):.2f} +- "
+                    f"{f['rising_air_equivalent_se_m_s']:.2f} m/s would (-a_down V / (2 g)).")
+        lines.append(f"Elsewhere within the simultaneous {100 * (1 - LEVEL):.0f} % band of zero.")
+        return lines
+
+    def to_dict(self) -> dict:
+        """JSON-safe (lists and plain floats)."""
+        d = {
+            "dataset": self.dataset, "components": list(self.components), "times_s": self.times.tolist(),
+            "profile_m_s2": {c: self.profile[:, i].tolist() for i, c in enumerate(self.components)},
+            "se_m_s2": {c: self.se[:, i].tolist() for i, c in enumerate(self.components)},
+            "knots_s": self.knots.tolist(),
+            "knot_values_m_s2": {c: self.knot_values[:, i].tolist() for i, c in enumerate(self.components)},
+            "knot_se_m_s2": {c: self.knot_se[:, i].tolist() for i, c in enumerate(self.components)},
+            "mass_kg": self.mass, "gravity_m_s2": self.gravity, "descent_speed_m_s": self.descent_speed,
+            **self._fit_dict(),
+        }
+        json.dumps(d, allow_nan=True)
+        return d
+
+    def figure(self, path=None):
+        """Each component's force [N] against time (time on the horizontal axis) with its
+        pointwise 95 % band (dark), the simultaneous band (light), zero and the knots. Built
+        without pyplot; saved to ``path`` if given.
+
+        Returns:
+            :class:`matplotlib.figure.Figure`.
+        """
+        from matplotlib.figure import Figure
+
+        n = len(self.components)
+        fig = Figure(figsize=(7.0, 2.4 * n + 0.6), layout="constrained")
+        axes = fig.subplots(n, 1, sharex=True, squeeze=False)[:, 0]
+        for i, (ax, comp) in enumerate(zip(axes, self.components)):
+            self._draw(ax, i, scale=self.mass)
+            ax.set_ylabel(f"{comp} force [N]")
+            ax.set_title(comp)
+        axes[-1].set_xlabel("time [s]")
+        axes[0].legend(fontsize="small", loc="best")
+        fig.suptitle(f"{self.dataset}: correction force in time ({self.effective_dof:.1f} edf; "
+                     f"{self.mass:.0f} kg: 1 m/s^2 = {self.mass:.0f} N)")
+        if path is not None:
+            fig.savefig(path)
+        return fig
+
+    def template(self, name: str = "FittedForceProfile") -> str:
+        """The SOURCE TEXT of a ready-to-paste :class:`~parasim_jax.AbstractEffect` subclass
+        holding the fitted force as constants (``exec`` it, or paste it into a module).
+
+        The class has no estimable parameters: its ``force_moment`` interpolates the knot
+        values [m/s^2] in time with ``jnp.interp`` exactly as in the fit, multiplies them by
+        ``system.mass`` and rotates the NED force into body axes; it acts at B (no moment).
+
+        Raises:
+            ValueError: ``name`` is not a Python identifier.
+        """
+        if not name.isidentifier():
+            raise ValueError(f"name must be a Python identifier, got {name!r}")
+        consts = "\n".join(f"    {c.upper()}: ClassVar[tuple] = {tuple(float(v) for v in self.knot_values[:, i])!r}  # m/s^2"
+                           for i, c in enumerate(self.components))
+        body = "\n".join(f"        {c} = jnp.interp(t, knots, jnp.asarray(self.{c.upper()}, dtype=dt))"
+                         for c in self.components)
+        axes = [c if c in self.components else "zero" for c in FORCE_COMPONENTS]
+        return f'''import jax.numpy as jnp
+from typing import ClassVar
+
+from parasim_jax import AbstractEffect
+
+
+class {name}(AbstractEffect):
+    """The correction force in time fitted to {self.dataset} by parasim_jax.diagnose.force_profile.
+
+    A piecewise-linear NED force, components {", ".join(self.components)}, given as the acceleration it
+    gives the system mass [m/s^2] at the knot times TIMES [s], interpolated with jnp.interp (held at
+    the end values outside the knots), times system.mass [kg] (fitted with {self.mass:.6g} kg), rotated
+    into body axes and applied at B (no moment). Fitted jointly with the base parameters: smoothing
+    {self.smoothing_rule}, {self.effective_dof:.2f} effective dof; PEM cost {self.cost_before:.6g} (nominal) ->
+    {self.cost_after:.6g}; chi2 {self.chi2_before:.1f} -> {self.chi2_after:.1f} over {self.n_residuals} residuals.
+    Largest knot SE {float(np.max(self.knot_se)):.3g} m/s^2 (Bayesian, see ForceProfile.se). No estimable
+    parameters: edit the constants, or refit with force_profile.
+    """
+
+    TIMES: ClassVar[tuple] = {tuple(float(x) for x in self.knots)!r}  # s
+{consts}
+    parameters: ClassVar[dict] = {{}}
+
+    def force_moment(self, t, state, fc, system):
+        dt = state.dtype
+        t = jnp.asarray(t, dtype=dt)
+        knots = jnp.asarray(self.TIMES, dtype=dt)
+        zero = jnp.zeros_like(t)
+{body}
+        m = jnp.asarray(system.mass, dtype=dt)
+        F = fc.dcm[0] * (m * {axes[0]}) + fc.dcm[1] * (m * {axes[1]}) + fc.dcm[2] * (m * {axes[2]})
+        return F.astype(dt), jnp.zeros(3, dtype=dt)
+'''
+
+
+def _descent_speed(data) -> float:
+    """The median measured descent speed [m/s]: ``Zdot`` if present, else the ``Z`` differences."""
+    if "Zdot" in data.channels:
+        zd = np.asarray(data.channels["Zdot"], dtype=float)
+        zd = zd[np.isfinite(zd)]
+        if zd.size:
+            return float(np.median(zd))
+    if "Z" in data.channels:
+        z = np.asarray(data.channels["Z"], dtype=float)
+        t = np.asarray(data.t, dtype=float)
+        ok = np.isfinite(z)
+        if ok.sum() >= 2:
+            return float(np.median(np.diff(z[ok]) / np.diff(t[ok])))
+    return math.nan
+
+
+def force_profile(
+    data,
+    *,
+    system=None,
+    atmosphere=None,
+    space: ParameterSpace | None = None,
+    knots: int = 10,
+    components: Sequence[str] = ("north", "east", "down"),
+    smoothing: str | float = "auto",
+    iterations: int = 40,
+    channels: Sequence[str] | None = None,
+    start: str = "auto",
+    progress: bool = False,
+) -> ForceProfile:
+    """Estimate a smooth correction force as a function of time, jointly with the base parameters.
+
+    Like :func:`air_profile` (the same fits, REML smoothing, Bayesian bands and simultaneous
+    band; see its docstring), with a piecewise-linear NED force in **time** instead of an air
+    velocity in height: ``knots`` knot values per component, evenly spaced over the record's
+    times, held at the end values outside them, each the force divided by the system mass
+    [m/s^2] (so the knots' box, +-:data:`FORCE_BOUNDS`, and the ridge, SD
+    :data:`FORCE_PRIOR_SD`, do not depend on the parachute), applied at B through
+    :meth:`~parasim_jax.AbstractEffect.force_moment` (rotated into body axes with the
+    attitude; no moment about B). The roughness penalty is on the second differences in time.
+
+    Whatever acts for a while and is not in the model (a wind change missing from the
+    recorded wind, a glide, a thermal) shows as a force over its time span; the sentences give
+    its equivalent wind change (see :meth:`ForceProfile.findings`).
+
+    Args:
+        data: a :class:`~parasim_jax.data.FlightData`.
+        system: default ``G12()``; its mass turns the profile into N.
+        atmosphere, space, smoothing, iterations, channels, start, progress: as
+            :func:`air_profile` (lambda [1/(m/s^2)^2]).
+        knots: knot values per component (>= 3), evenly spaced over the sample times [s].
+        components: a subset of ``("north", "east", "down")`` (NED).
+
+    Returns:
+        :class:`ForceProfile`.
+
+    Raises:
+        ValueError: fewer than 3 knots or sample times spanning no range, bad components or
+            smoothing, a space with effect parameters, a simulation that fails at the start.
+    """
+    t_start = time.perf_counter()
+    comps = _check_force_components(components)
+    K = _check_fit_arguments(knots, smoothing, iterations, start)
+    t = np.asarray(data.t, dtype=float)
+    if t.size < 2 or not t[-1] > t[0]:
+        raise ValueError("the sample times span no range: no profile in time")
+    if system is None:
+        from ..model._system import G12
+
+        system = G12()
+    knot_t = np.linspace(t[0], t[-1], K)
+    effect = time_force_effect(knot_t, comps)
+    fit = _fit_profile(data, effect, _FORCE_LABEL, comps, K, system=system, atmosphere=atmosphere, space=space,
+                       smoothing=smoothing, iterations=iterations, channels=channels, start=start,
+                       prior_sd=FORCE_PRIOR_SD, say=_sayer("force_profile", progress, t_start))
+    grid = np.linspace(knot_t[0], knot_t[-1], N_TIMES)
+    prof, se, crit = _bands(grid, knot_t, fit["v"], fit["C"])
+    rule = (f"REML, lambda = {fit['lam']:.4g}" + (" (the top of its grid: a straight line in time)" if fit["at_limit"] else "")
+            if fit["auto"] else f"given, lambda = {fit['lam']:.4g}")
+    fit["timings"]["total"] = time.perf_counter() - t_start
+    return ForceProfile(components=comps, times=grid, profile=prof, se=se, knots=knot_t, critical_value=crit,
+                        smoothing_rule=rule, mass=float(system.mass), gravity=float(system.gravity),
+                        descent_speed=_descent_speed(data), dataset=getattr(data, "name", "data") or "data",
+                        **_result_fields(fit))
