@@ -1,11 +1,14 @@
-"""air_profile: the library-free, non-parametric air-velocity correction in height.
+"""air_profile and force_profile: the library-free, non-parametric corrections (air velocity in
+height; force in time).
 
-Two fits are shared by the tests (module fixtures, the compiled programs shared between
-them): the hidden wind shear (north/east profile, 6 knots) and the control flight (no hidden
-effect; the default north/east/up profile, 6 knots). They are marked slow: on this 2-core
-machine, shared with other jobs (load average 2-5), the two fixtures took 110 s and 49 s and
-the template's cost 7 s (the whole file 171 s; 292 s at load 5), over the 90 s the default
-tier allows; the two tests without a fit run in about 3 s.
+Four fits are shared by the tests (module fixtures, the compiled programs shared between
+them): the hidden wind shear (north/east air profile, 6 knots), the control flight (the
+default north/east/up air profile, 6 knots), the discovery gust (north/east force profile, 21
+knots) and the control flight again (the default force profile: north/east/down, 10 knots).
+They are marked slow: on this 2-core machine, shared with other jobs, the four fixtures took
+82 s, 37 s, 109 s and 46 s and the two templates' costs 6 s and 8 s (the whole file 293 s,
+``pytest -n 0 tests/test_nonparametric.py -m "slow or not slow"``), over the 90 s the
+default tier allows; the four tests without a fit run in about 3 s.
 """
 
 import json
