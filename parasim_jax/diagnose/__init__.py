@@ -19,4 +19,11 @@ from ._search import (
 )
 from ._stats import acf as acf, ccf as ccf, chi2_sf as chi2_sf, ljung_box as ljung_box, noise_sigma as noise_sigma
 from ._localise import Localisation as Localisation, Segment as Segment, localise as localise
-from ._nonparametric import AirProfile as AirProfile, air_profile as air_profile, height_profile_effect as height_profile_effect
+from ._nonparametric import (
+    AirProfile as AirProfile,
+    ForceProfile as ForceProfile,
+    air_profile as air_profile,
+    force_profile as force_profile,
+    height_profile_effect as height_profile_effect,
+    time_force_effect as time_force_effect,
+)
