@@ -1285,7 +1285,7 @@ def verdict(diag: Diagnosis) -> str:
                 f"{' + '.join(('nominal',) + tuple(diag.partial))}, explains only {100 * diag.explained:.0f} % of the "
                 f"misfit above the noise (chi2 {nom.chi2:.1f} -> {last.fit.chi2:.1f}; about "
                 f"{n_res - nom.n_params} at the noise level; {MIN_EXPLAINED:.0%} needed to claim it): a partial "
-                "explanation, not the missing physics, so no effect is claimed."
+                "explanation, not the missing physics. No effect is claimed."
                 + (f" Not added: {why}." if why else ""))
         elif nom.residuals.passes:
             lines.append("No effect is claimed, and none is needed: " + (why + "." if why else "") + tail)
