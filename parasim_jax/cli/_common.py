@@ -164,3 +164,19 @@ def load_effects_file(path) -> dict:
     if not found:
         raise ValueError(f"{path}: defines no AbstractEffect subclass with a `parameters` table (or an EFFECTS dict)")
     return found
+
+
+def run_folder(parser, output, kind: str):
+    """The run folder of a CLI: ``output``, or ``runs/<UTC timestamp>-<kind>``, checked before
+    any work (:func:`parasim_jax._io.check_output_dir`); a bad one exits through ``parser.error``."""
+    from datetime import datetime, timezone
+    from pathlib import Path
+
+    from .._io import check_output_dir
+
+    out = output or Path("runs") / f"{datetime.now(timezone.utc).strftime('%Y%m%d-%H%M%SZ')}-{kind}"
+    try:
+        check_output_dir(out)
+    except ValueError as e:
+        parser.error(f"--output: {e}")
+    return out

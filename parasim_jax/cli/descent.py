@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import sys
 import textwrap
-from datetime import datetime, timezone
 from pathlib import Path
 
 from ._common import EXIT_BAD_INPUT, HelpFormatter, number
@@ -73,13 +72,9 @@ def load_data(parser, path: Path, window):
 def main(argv=None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
-    from .._io import check_output_dir
+    from ._common import run_folder
 
-    out = args.output or Path("runs") / f"{datetime.now(timezone.utc).strftime('%Y%m%d-%H%M%SZ')}-descent"
-    try:
-        check_output_dir(out)
-    except ValueError as e:
-        parser.error(f"--output: {e}")
+    out = run_folder(parser, args.output, "descent")
     from ..model._spec import data_atmosphere, read_system
 
     try:

@@ -17,7 +17,6 @@ import argparse
 import json
 import sys
 import textwrap
-from datetime import datetime, timezone
 from pathlib import Path
 
 from ..model._library import EFFECT_LIBRARY
@@ -84,13 +83,9 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
-    from .._io import check_output_dir
+    from ._common import run_folder
 
-    out_dir = args.output or Path("runs") / f"{datetime.now(timezone.utc).strftime('%Y%m%d-%H%M%SZ')}-diagnose"
-    try:
-        check_output_dir(out_dir)
-    except ValueError as e:
-        parser.error(f"--output: {e}")
+    out_dir = run_folder(parser, args.output, "diagnose")
     data, truth_path = load_data_and_truth(parser, args.data, args.truth)
     missing = [c for c in args.channels if c not in data.channels]
     if missing:
