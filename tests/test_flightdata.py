@@ -201,7 +201,7 @@ def test_multirate_views():
 
 
 def test_multirate_round_trip_with_empty_cells(tmp_path):
-    d = _multirate()
+    d = _multirate(n=101)  # X and Y every 10th sample: 11 of them, at least MIN_SAMPLES
     csv_path, _ = write_flight_data(d, tmp_path / "mr.csv")
     lines = csv_path.read_text().splitlines()
     assert lines[0] == "t,X,Y,Z,Zdot,wind_x,wind_y"
@@ -218,15 +218,17 @@ def test_reader_accepts_a_byte_order_mark(tmp_path):
     (tmp_path / JSON_NAME).write_text(json.dumps(GOOD_SIDECAR))
     d = read_flight_data(tmp_path / CSV_NAME)
     assert d.columns == ("t", "X", "Z", "wind_x", "wind_y")
-    np.testing.assert_array_equal(d.channels["X"], [1.0, np.nan, 3.0])
-    assert d.n_samples("X") == 2 and d.n_samples("Z") == 3
+    np.testing.assert_array_equal(d.channels["X"][:3], [1.0, np.nan, 3.0])
+    assert d.n_samples("X") == N_GOOD - 1 and d.n_samples("Z") == N_GOOD
 
 
 GOOD_SIDECAR = {
     "format": "parasim_jax.flightdata", "version": 1, "channels": ["X", "Z"], "inputs": ["wind_x", "wind_y"],
     "units": {"t": "s", "X": "m", "Z": "m", "wind_x": "m/s", "wind_y": "m/s"}, "metadata": {"name": "bad"},
 }
-GOOD_CSV = "t,X,Z,wind_x,wind_y\n0,1,-100,2,-1\n1,2,-91,2,-1\n2,3,-82,2,-1\n"
+# MIN_SAMPLES (10) rows and one more: rows 1..11 are "k,k+1,-100+9k,2,-1" for k = 0..10
+GOOD_CSV = "t,X,Z,wind_x,wind_y\n" + "".join(f"{k},{k + 1},{-100 + 9 * k},2,-1\n" for k in range(11))
+N_GOOD = 11
 
 
 def _sidecar(**changes):
@@ -263,8 +265,8 @@ BAD_FILES = {
                    ["column 't'", "row 2 (line 3)", "not a number"]),
     "empty-channel-row": (GOOD_CSV.replace("1,2,-91,2,-1", "1,,,2,-1"), GOOD_SIDECAR, CSV_NAME,
                           ["row 2 (line 3)", "no channel value"]),
-    "one-sample-channel": (GOOD_CSV.replace("1,2,-91", "1,,-91").replace("2,3,-82", "2,,-82"), GOOD_SIDECAR,
-                           CSV_NAME, ["column 'X'", "1 sample(s)", "at least 2"]),
+    "few-sample-channel": (GOOD_CSV.replace("1,2,-91", "1,,-91").replace("2,3,-82", "2,,-82"), GOOD_SIDECAR,
+                           CSV_NAME, ["column 'X'", "9 sample(s)", "at least 10"]),
     "duplicate-time": (GOOD_CSV.replace("2,3,-82", "1,3,-82"), GOOD_SIDECAR, CSV_NAME,
                        ["column 't'", "duplicate time", "row 3 (line 4)", "row 2"]),
     "decreasing-time": (GOOD_CSV.replace("2,3,-82", "0.5,3,-82"), GOOD_SIDECAR, CSV_NAME,
@@ -295,7 +297,9 @@ BAD_FILES = {
     "wrong-version": (GOOD_CSV, _sidecar(version=2), JSON_NAME, ["version 2", "newer"]),
     "version-text": (GOOD_CSV, _sidecar(version="1"), JSON_NAME, ["'version' must be an integer"]),
     "metadata-list": (GOOD_CSV, _sidecar(metadata=[1]), JSON_NAME, ["'metadata' must be a JSON object"]),
-    "one-row": ("t,X,Z,wind_x,wind_y\n0,1,-100,2,-1\n", GOOD_SIDECAR, CSV_NAME, ["at least 2 data rows"]),
+    "one-row": ("t,X,Z,wind_x,wind_y\n0,1,-100,2,-1\n", GOOD_SIDECAR, CSV_NAME, ["at least 10 data rows", "found 1"]),
+    "nine-rows": ("".join(GOOD_CSV.splitlines(keepends=True)[:10]), GOOD_SIDECAR, CSV_NAME,
+                  ["at least 10 data rows", "found 9"]),
     "empty-csv": ("", GOOD_SIDECAR, CSV_NAME, ["empty"]),
     "bad-json": (GOOD_CSV, "{not json", JSON_NAME, ["not valid JSON", "line 1"]),
 }
@@ -320,8 +324,8 @@ def test_reader_good_file_and_missing_partners(tmp_path):
         read_flight_data(tmp_path / CSV_NAME)
     (tmp_path / JSON_NAME).write_text(json.dumps(GOOD_SIDECAR))
     d = read_flight_data(tmp_path / JSON_NAME)
-    assert d.channel_names == ("X", "Z") and len(d) == 3
-    np.testing.assert_array_equal(d.channels["Z"], [-100.0, -91.0, -82.0])
+    assert d.channel_names == ("X", "Z") and len(d) == N_GOOD
+    np.testing.assert_array_equal(d.channels["Z"][:3], [-100.0, -91.0, -82.0])
     (tmp_path / CSV_NAME).unlink()
     with pytest.raises(ValueError, match=r"flight\.json: the measurement file .*flight\.csv is missing"):
         read_flight_data(tmp_path / JSON_NAME)

@@ -42,7 +42,40 @@ PAPER_CHANNELS = ("X", "Y", "Z", "Xdot", "Ydot", "Zdot")
 STANDARD_UNITS = {"t": "s", **OUTPUT_UNITS, **INPUT_UNITS}
 
 
+#: The fewest samples a flight-data file may have, in all and per channel: what the study
+#: report's statistics and the diagnosis's residual tests need, so that a file the reader
+#: accepts is never refused later, after the long work. (An in-memory :class:`FlightData`
+#: needs only 2, for tests and subsets.)
+MIN_SAMPLES = 10
+
+
 # --- shared CSV helpers (also used by load_wind_csv) ----------------------------------------
+
+
+def read_text(path, what: str = "file") -> str:
+    """The text of ``path`` as UTF-8; a UTF-8 byte-order mark (Excel's "CSV UTF-8") is
+    skipped. A UTF-16/UTF-32 file or any other bytes that are not UTF-8 give a
+    ``ValueError`` that names the file (and the byte), never a bare ``UnicodeDecodeError``."""
+    path = Path(path)
+    try:
+        raw = path.read_bytes()
+    except OSError as e:
+        raise ValueError(f"{path}: cannot read the {what} ({e.strerror or e})") from None
+    for bom, enc in ((b"\xff\xfe\x00\x00", "UTF-32"), (b"\x00\x00\xfe\xff", "UTF-32"),
+                     (b"\xff\xfe", "UTF-16"), (b"\xfe\xff", "UTF-16")):
+        if raw.startswith(bom):
+            raise ValueError(f"{path}: the {what} is {enc} encoded; save it as UTF-8 (Excel: \"CSV UTF-8\") or ASCII")
+    try:
+        text = raw.decode("utf-8-sig")
+    except UnicodeDecodeError as e:
+        line = raw[: e.start].count(b"\n") + 1
+        raise ValueError(f"{path}: the {what} is not UTF-8 text (byte {e.start}, line {line}: "
+                         f"{raw[e.start:e.start + 1]!r}); save it as UTF-8 or ASCII") from None
+    if "\x00" in text:
+        i = text.index("\x00")
+        raise ValueError(f"{path}: the {what} holds a NUL byte (line {text.count(chr(10), 0, i) + 1}); "
+                         "it is not a text file (UTF-16 without a byte-order mark?)")
+    return text
 
 
 def _where(row: int) -> str:
@@ -75,45 +108,54 @@ def read_numeric_csv(
             (row 1 = first data row = line 2).
     """
     missing_ok = allow_missing if callable(allow_missing) else frozenset(allow_missing).__contains__
-    with open(path, newline="", encoding="utf-8-sig") as f:
-        reader = csv.reader(f)
-        try:
-            header = next(reader)
-        except StopIteration:
-            raise ValueError(f"{path}: the {what} is empty (no header row)") from None
-        header = [h.strip() for h in header]
-        cols = list(select(header))
-        dupes = sorted({h for h in header if header.count(h) > 1 and h in cols})
-        if dupes:
-            raise ValueError(f"{path}: column(s) {dupes} appear more than once in the header (line 1)")
-        idx = {c: header.index(c) for c in cols}
-        may_miss = {c: bool(missing_ok(c)) for c in cols}
-        values: dict[str, list[float]] = {c: [] for c in cols}
-        for row, fields in enumerate(reader, start=1):
-            if not fields or all(not x.strip() for x in fields):
-                raise ValueError(f"{path}: {_where(row)} is empty")
-            if len(fields) != len(header):
+    text = read_text(path, what)
+    try:
+        return _parse_numeric_csv(path, text, select, what, missing_ok)
+    except csv.Error as e:  # e.g. a field over csv.field_size_limit() or a stray quote
+        raise ValueError(f"{path}: the {what} is not a readable CSV ({e})") from None
+
+
+def _parse_numeric_csv(path, text, select, what, missing_ok):
+    import io
+
+    reader = csv.reader(io.StringIO(text, newline=""))
+    try:
+        header = next(reader)
+    except StopIteration:
+        raise ValueError(f"{path}: the {what} is empty (no header row)") from None
+    header = [h.strip() for h in header]
+    cols = list(select(header))
+    dupes = sorted({h for h in header if header.count(h) > 1 and h in cols})
+    if dupes:
+        raise ValueError(f"{path}: column(s) {dupes} appear more than once in the header (line 1)")
+    idx = {c: header.index(c) for c in cols}
+    may_miss = {c: bool(missing_ok(c)) for c in cols}
+    values: dict[str, list[float]] = {c: [] for c in cols}
+    for row, fields in enumerate(reader, start=1):
+        if not fields or all(not x.strip() for x in fields):
+            raise ValueError(f"{path}: {_where(row)} is empty")
+        if len(fields) != len(header):
+            raise ValueError(
+                f"{path}: {_where(row)} has {len(fields)} fields, the header has {len(header)} "
+                f"({', '.join(header)}) -- a ragged row"
+            )
+        for c in cols:
+            text = fields[idx[c]].strip()
+            if not text and may_miss[c]:
+                values[c].append(math.nan)  # not sampled at this time
+                continue
+            try:
+                v = float(text)
+            except ValueError:
+                hint = (" (an empty cell means a missing sample, which only a channel column may have)"
+                        if not text else "")
+                raise ValueError(f"{path}: column {c!r}, {_where(row)}: {text!r} is not a number{hint}") from None
+            if not math.isfinite(v):
                 raise ValueError(
-                    f"{path}: {_where(row)} has {len(fields)} fields, the header has {len(header)} "
-                    f"({', '.join(header)}) -- a ragged row"
+                    f"{path}: column {c!r}, {_where(row)} is {text!r} (NaN/inf not allowed"
+                    + ("; leave the cell empty for a missing sample)" if may_miss[c] else ")")
                 )
-            for c in cols:
-                text = fields[idx[c]].strip()
-                if not text and may_miss[c]:
-                    values[c].append(math.nan)  # not sampled at this time
-                    continue
-                try:
-                    v = float(text)
-                except ValueError:
-                    hint = (" (an empty cell means a missing sample, which only a channel column may have)"
-                            if not text else "")
-                    raise ValueError(f"{path}: column {c!r}, {_where(row)}: {text!r} is not a number{hint}") from None
-                if not math.isfinite(v):
-                    raise ValueError(
-                        f"{path}: column {c!r}, {_where(row)} is {text!r} (NaN/inf not allowed"
-                        + ("; leave the cell empty for a missing sample)" if may_miss[c] else ")")
-                    )
-                values[c].append(v)
+            values[c].append(v)
     return header, {c: np.asarray(v, dtype=float) for c, v in values.items()}
 
 
@@ -503,9 +545,11 @@ def write_flight_data(data: FlightData, path: str | os.PathLike) -> tuple[Path, 
 
 def _read_sidecar(json_path: Path, csv_path: Path) -> dict:
     try:
-        side = json.loads(json_path.read_text())
+        side = json.loads(read_text(json_path, "JSON sidecar"))
     except json.JSONDecodeError as e:
         raise ValueError(f"{json_path}: not valid JSON ({e})") from None
+    except RecursionError:
+        raise ValueError(f"{json_path}: the JSON is nested too deeply to be a flight-data sidecar") from None
     if not isinstance(side, dict):
         raise ValueError(f"{json_path}: the sidecar must be a JSON object, got {type(side).__name__}")
     if side.get("format") != FORMAT:
@@ -600,14 +644,14 @@ def read_flight_data(path: str | os.PathLike) -> FlightData:
 
     _, values = read_numeric_csv(csv_path, select, what="flight-data CSV", allow_missing=side["channels"])
     n = values["t"].shape[0]
-    if n < 2:
-        raise ValueError(f"{csv_path}: a flight-data file needs at least 2 data rows, found {n}")
+    if n < MIN_SAMPLES:
+        raise ValueError(f"{csv_path}: a flight-data file needs at least {MIN_SAMPLES} data rows, found {n}")
     check_times(values["t"], f"{csv_path}: ")
     for c in side["channels"]:
         present = int(np.sum(~np.isnan(values[c])))
-        if present < 2:
+        if present < MIN_SAMPLES:
             raise ValueError(f"{csv_path}: column {c!r} has {present} sample(s) (the other cells are empty); "
-                             "a channel needs at least 2")
+                             f"a channel needs at least {MIN_SAMPLES}")
     empty = np.flatnonzero(np.all(np.isnan(np.stack([values[c] for c in side["channels"]], axis=1)), axis=1))
     if empty.size:
         row = int(empty[0]) + 1
