@@ -31,3 +31,83 @@ class Interrupted(KeyboardInterrupt):
         self.result = result
         self.completed = int(completed)
         self.requested = int(requested)
+
+
+class StopSignals:
+    """Ctrl-C and SIGTERM for the length of a command-line run (a context manager).
+
+    Inside it, SIGTERM (what batch schedulers and ``docker stop`` send) acts like Ctrl-C:
+    the **first** SIGINT or SIGTERM raises ``KeyboardInterrupt`` where the program is, so the
+    compiled-chunk loops stop between two chunks and keep the finished ones
+    (:class:`Interrupted`). Every **later** signal is recorded and reported on stderr but not
+    raised, so a second Ctrl-C cannot throw away the finished work while it is written; a
+    writer sees it in :attr:`received` and skips what is left to draw (the figures), never
+    the numbers. Inside :meth:`hold` even the first signal is only recorded.
+
+    On exit the previous handlers are restored. Outside the main thread (where Python
+    cannot install handlers) it does nothing.
+
+    Attributes:
+        received: the names of the signals that arrived (``["SIGTERM"]``), in order.
+    """
+
+    def __init__(self, stream=None):
+        self.received: list[str] = []
+        self._stream = stream
+        self._hold = 0
+        self._previous: dict = {}
+
+    def __enter__(self) -> "StopSignals":
+        import signal
+        import threading
+
+        if threading.current_thread() is threading.main_thread():
+            for s in (signal.SIGINT, signal.SIGTERM):
+                self._previous[s] = signal.getsignal(s)
+                signal.signal(s, self._handle)
+        return self
+
+    def __exit__(self, *exc) -> None:
+        import signal
+
+        for s, h in self._previous.items():
+            signal.signal(s, signal.SIG_DFL if h is None else h)
+        self._previous.clear()
+
+    @property
+    def interrupted(self) -> bool:
+        """Whether any signal arrived."""
+        return bool(self.received)
+
+    def _handle(self, signum, frame) -> None:
+        import signal
+        import sys
+
+        name = signal.Signals(signum).name
+        self.received.append(name)
+        if self._hold or len(self.received) > 1:
+            print(f"{name} received: finishing writing the work done first (kill -9 stops at once, "
+                  "losing what is not written)", file=self._stream or sys.stderr, flush=True)
+            return
+        raise KeyboardInterrupt(name)
+
+    def hold(self):
+        """A context in which signals are recorded but never raised (for writing the numbers)."""
+        import contextlib
+
+        @contextlib.contextmanager
+        def held():
+            self._hold += 1
+            try:
+                yield self
+            finally:
+                self._hold -= 1
+
+        return held()
+
+
+class NoSignals(StopSignals):
+    """A :class:`StopSignals` that installs nothing (for library callers of the writers)."""
+
+    def __enter__(self) -> "NoSignals":
+        return self

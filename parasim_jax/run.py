@@ -10,8 +10,13 @@ shows a progress bar, and writes a run folder (default ``runs/<UTC timestamp>-st
 * ``figures/*.png`` -- Figs 9-24 and the convergence of the starts;
 * ``report.md`` -- a human summary that embeds the figures.
 
-Ctrl-C during the iterations stops them at the end of the chunk in flight; the run folder is
-then written from the iterations done (the report says so) and the exit status is 130.
+The output folder (and every option) is checked before any work. The folder is written
+numbers first (``summary.json``, the CSVs), then the figures, each file atomically; a
+figure that fails is listed under ``figures_failed``; ``status`` says complete, interrupted
+or failed. Ctrl-C or SIGTERM during the iterations stops them at the end of the chunk in
+flight; the run folder is then written from the iterations done (the report says so) and
+the exit status is 130. Further signals while it is written are ignored for the numbers and
+skip the figures.
 
 When a truth file ``<stem>.truth.json`` sits next to the data (synthetic data), it is used
 for the noise floor and the truth comparison. The single-drop simulator that used to live
@@ -27,10 +32,10 @@ import statistics
 import sys
 import textwrap
 import time
-from datetime import datetime, timezone
 from pathlib import Path
 
-from .cli._common import _HelpFormatter, _number, add_model_options, comma_list, load_model  # noqa: F401 (re-exported for compare, diagnose)
+from ._io import write_stopped_run
+from .cli._common import MAX_SEED, _HelpFormatter, _number, add_model_options, comma_list, load_model  # noqa: F401 (re-exported for compare, diagnose)
 
 DATA_DIR = Path(__file__).resolve().parents[1] / "data"
 DEFAULT_DATA = DATA_DIR / "synthetic_g12.csv"
@@ -86,8 +91,9 @@ def build_parser() -> argparse.ArgumentParser:
             "iterations) on the bundled synthetic dataset.", width=88),
         epilog="\n".join(textwrap.fill(t, width=88) for t in (
             "Exit status: 0 on success; 1 when no start reached a finite cost (the run folder is still written); "
-            "2 for bad options or a bad data/truth file; 130 when Ctrl-C stopped the iterations (the run folder "
-            "is still written, with the estimates after the iterations done).",
+            "2 for bad options, a bad data/truth file or an --output that cannot be a folder (all checked before "
+            "the work); 130 when Ctrl-C or SIGTERM stopped the iterations (the run folder is still written, with "
+            "the estimates after the iterations done, status 'interrupted').",
             "Gains are in normalised units: each parameter is mapped to [0, 1] over its bounds.",
         )),
         formatter_class=_HelpFormatter,
@@ -100,7 +106,7 @@ def build_parser() -> argparse.ArgumentParser:
                     help="synthetic truth file for the noise floor and the truth comparison (default: "
                     "<stem>.truth.json next to the data, when it exists; real data have none)")
     io.add_argument("--output", type=Path, default=None, metavar="DIR",
-                    help="run folder to write (created if missing; existing files are overwritten) "
+                    help="run folder to write (created if missing; the files of an earlier study there are replaced) "
                     "(default: runs/<YYYYmmdd-HHMMSSZ>-study in the current directory, UTC time)")
     add_model_options(p)
     st = p.add_argument_group("study")
@@ -108,7 +114,7 @@ def build_parser() -> argparse.ArgumentParser:
                     help="number of SPSA starts, each from random theta_1..7 in their bounds")
     st.add_argument("--iterations", type=_number(int, minimum=0), default=100, metavar="N",
                     help="SPSA iterations per start")
-    st.add_argument("--seed", type=_number(int, minimum=0), default=0, metavar="N",
+    st.add_argument("--seed", type=_number(int, minimum=0, maximum=MAX_SEED), default=0, metavar="N",
                     help="seed of the initial guesses and of every start's perturbations")
     st.add_argument("--channels", type=_channels, default=",".join(CHANNELS), metavar="X,Y,Z,Xdot,Ydot,Zdot",
                     help="comma-separated measured channels in the cost (Eqn 21)")
@@ -197,10 +203,13 @@ def main(argv: list[str] | None = None) -> int:
         if getattr(args, opt) is not None and args.rescale_every is None:
             flag = "--" + opt.replace("_", "-")
             parser.error(f"{flag} only acts with --rescale-every (add --rescale-every N or drop {flag})")
+    from .cli._common import run_folder
+
+    out_dir = run_folder(parser, args.output, "study")  # before any work: a bad folder exits 2 now
     data_path = Path(args.data)
-    from ._interrupt import Interrupted
+    from ._interrupt import Interrupted, StopSignals
     from .estimate._study import StudyConfig, run_study
-    from .report._study_report import outlier_threshold, write_study_run
+    from .report._study_report import RUN_FILES, outlier_threshold, write_study_run
 
     data, truth_path = load_data_and_truth(parser, data_path, args.truth)
     missing = [c for c in args.channels if c not in data.channels]
@@ -221,29 +230,54 @@ def main(argv: list[str] | None = None) -> int:
         )
     except ValueError as e:
         parser.error(str(e))
+    space = None
+    if args.yaw_rate_bound is not None:
+        from .estimate._parameters import paper_parameters
 
-    out_dir = args.output or Path("runs") / f"{datetime.now(timezone.utc).strftime('%Y%m%d-%H%M%SZ')}-study"
-    wall0 = time.perf_counter()
-    try:
-        space = None
-        if args.yaw_rate_bound is not None:
-            from .estimate._parameters import paper_parameters
-
+        try:
             space = paper_parameters(data, yaw_rate_bound=args.yaw_rate_bound)  # each channel's first present sample
-        result = run_study(data, config, space=space, system=system, atmosphere=atmosphere, progress=not args.quiet)
-    except ValueError as e:  # e.g. a nominal prediction that fails on this data
-        parser.error(f"the study cannot start on {data_path}: {e}")
-    except Interrupted as stop:  # Ctrl-C: keep the iterations done (a second Ctrl-C aborts the writing)
-        result = stop.result
-        phase = "the Levenberg-Marquardt polish" if result.polish is not None else "SPSA"
-        print(f"interrupted {phase} after {stop.completed} of {stop.requested} iterations: writing the run folder "
-              "with the estimates so far", file=sys.stderr)
+        except ValueError as e:
+            parser.error(f"--yaw-rate-bound: {e}")
+
+    tool = "python -m parasim_jax.run"
     extra = {"argv": list(sys.argv[1:] if argv is None else argv), "system_check": system_check,
              "truth_path": None if truth_path is None else str(Path(truth_path).resolve())}
-    out = write_study_run(result, data, out_dir, truth=truth_path, extra=extra, data_path=data_path,
-                          tool="python -m parasim_jax.run")
+    wall0 = time.perf_counter()
+    # SIGTERM acts like Ctrl-C for the run; a second signal never stops the writing of the numbers
+    with StopSignals() as signals:
+        status, reason = "complete", None
+        try:
+            result = run_study(data, config, space=space, system=system, atmosphere=atmosphere,
+                               progress=not args.quiet)
+        except ValueError as e:  # e.g. a nominal prediction that fails on this data
+            parser.error(f"the study cannot start on {data_path}: {e}")
+        except Interrupted as stop:  # keep the iterations done
+            result = stop.result
+            phase = "the Levenberg-Marquardt polish" if result.polish is not None else "SPSA"
+            how = signals.received[0] if signals.received else "KeyboardInterrupt"
+            status, reason = "interrupted", f"{how} during {phase}, after {stop.completed} of {stop.requested} iterations"
+            print(f"interrupted {phase} ({how}) after {stop.completed} of {stop.requested} iterations: writing the "
+                  "run folder with the estimates so far", file=sys.stderr)
+        except KeyboardInterrupt:  # before the first chunk finished: nothing to keep but the facts
+            how = signals.received[0] if signals.received else "KeyboardInterrupt"
+            with signals.hold():
+                write_stopped_run(out_dir, "interrupted", f"{how} before the first chunk of iterations finished",
+                                  tool=tool, files=RUN_FILES, extra=extra)
+            print(f"interrupted ({how}) before any iteration finished; wrote {Path(out_dir).resolve()}/summary.json "
+                  "(status interrupted, no results)", file=sys.stderr)
+            return EXIT_INTERRUPTED
+        except Exception as e:
+            with signals.hold():
+                write_stopped_run(out_dir, "failed", f"{type(e).__name__}: {e}", tool=tool, files=RUN_FILES, extra=extra)
+            raise
+        out = write_study_run(result, data, out_dir, truth=truth_path, extra=extra, data_path=data_path, tool=tool,
+                              status=status, status_reason=reason, signals=signals)
     s = json.loads((out / "summary.json").read_text())
     total = time.perf_counter() - wall0
+    if s["effective_cd"] is None:  # the statistics failed; the per-start numbers are written
+        print(f"wrote {out.resolve()}")
+        print(f"  status: {s['status']} ({s['status_reason']})")
+        return 1
 
     n = len(s["starts"])
     finite = [st["final_cost"] for st in s["starts"] if st["final_cost"] is not None]
@@ -268,7 +302,10 @@ def main(argv: list[str] | None = None) -> int:
     polish = "" if result.polish is None else f", Levenberg-Marquardt polish {result.polish_s:.1f} s"
     print(f"  time: study {s['wall_s']:.1f} s wall (compile about {s['compile_s']:.1f} s, SPSA {s['run_s']:.1f} s"
           f"{polish}), with the report {total:.1f} s")
-    if result.interrupted:
+    if s["figures_failed"]:
+        print(f"  figures not drawn: {', '.join(f'{k} ({v})' for k, v in s['figures_failed'].items())}",
+              file=sys.stderr)
+    if result.interrupted or s["status"] == "interrupted":
         return EXIT_INTERRUPTED
     return 0 if finite else 1
 

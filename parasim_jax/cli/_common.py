@@ -12,8 +12,13 @@ EXIT_BAD_INPUT = 2  # argparse's own status for a usage error
 EXIT_INTERRUPTED = 130  # the shell's code for a run stopped by Ctrl-C (128 + SIGINT)
 
 
-def number(kind, *, minimum=None, strict: bool = False):
-    """An argparse type: a finite ``kind`` (int/float) >= (or >, if strict) ``minimum``."""
+#: The largest seed a CLI accepts (JAX's PRNG keys take a signed 64-bit integer).
+MAX_SEED = 2**63 - 1
+
+
+def number(kind, *, minimum=None, strict: bool = False, maximum=None):
+    """An argparse type: a finite ``kind`` (int/float) >= (or >, if strict) ``minimum`` and
+    <= ``maximum`` (if given)."""
 
     def parse(text: str):
         try:
@@ -25,6 +30,8 @@ def number(kind, *, minimum=None, strict: bool = False):
             raise argparse.ArgumentTypeError(f"must be a finite number, got {text!r}")
         if minimum is not None and (v <= minimum if strict else v < minimum):
             raise argparse.ArgumentTypeError(f"must be {'>' if strict else '>='} {minimum:g}, got {text!r}")
+        if maximum is not None and v > maximum:
+            raise argparse.ArgumentTypeError(f"must be <= {maximum}, got {text!r}")
         return v
 
     return parse
@@ -166,17 +173,19 @@ def load_effects_file(path) -> dict:
     return found
 
 
-def run_folder(parser, output, kind: str):
+def run_folder(parser, output, kind: str, *, option: str = "--output"):
     """The run folder of a CLI: ``output``, or ``runs/<UTC timestamp>-<kind>``, checked before
-    any work (:func:`parasim_jax._io.check_output_dir`); a bad one exits through ``parser.error``."""
+    any work (:func:`parasim_jax._io.check_output_dir`: not a file, no file among its parents,
+    writable); a bad one exits through ``parser.error`` (status 2) naming ``option``. Nothing
+    is created here."""
     from datetime import datetime, timezone
     from pathlib import Path
 
     from .._io import check_output_dir
 
-    out = output or Path("runs") / f"{datetime.now(timezone.utc).strftime('%Y%m%d-%H%M%SZ')}-{kind}"
+    out = Path(output) if output else Path("runs") / f"{datetime.now(timezone.utc).strftime('%Y%m%d-%H%M%SZ')}-{kind}"
     try:
         check_output_dir(out)
     except ValueError as e:
-        parser.error(f"--output: {e}")
+        parser.error(f"{option}: {e}")
     return out

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import csv
-import json
+import io
 import math
 from pathlib import Path
 from typing import Mapping
@@ -14,28 +14,12 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
+from .._io import clean_json  # noqa: E402,F401 (imported from here by the diagnosis report)
 from ._study_report import _alpha_t, _load_truth, effective_cd  # noqa: E402
 
 #: Parameters the position/velocity data identify (Table 1 and the study): the effective
 #: drag and the initial position and descent rate.
 IDENTIFIABLE = ("X0", "Y0", "Z0", "w0")
-
-
-def clean_json(x):
-    """Recursively replace NaN/inf floats by None (strict JSON) and NumPy scalars by Python ones."""
-    if isinstance(x, dict):
-        return {k: clean_json(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [clean_json(v) for v in x]
-    if isinstance(x, (np.floating, float)):
-        return float(x) if math.isfinite(float(x)) else None
-    if isinstance(x, (np.integer,)):
-        return int(x)
-    if isinstance(x, np.bool_):
-        return bool(x)
-    if isinstance(x, np.ndarray):
-        return clean_json(x.tolist())
-    return x
 
 
 def compare_summary(result, truth: Mapping | str | None = None) -> dict:
@@ -193,37 +177,83 @@ def plot_compare(result, noise_floor: float | None = None):
     return fig
 
 
-def write_compare_run(result, out, truth: Mapping | str | None = None) -> dict:
-    """Write ``compare.json`` (also as ``summary.json``, the run-folder contract's name),
-    ``compare.md``, ``costs.csv`` and ``figures/compare.png`` to ``out``; returns the summary."""
-    out = Path(out)
-    (out / "figures").mkdir(parents=True, exist_ok=True)
-    truth_d = _load_truth(truth)[0]
-    s = compare_summary(result, truth_d)
-    floor = None
-    if truth_d is not None:
-        from ..data._synthetic import noise_floor
+#: Every file :func:`write_compare_run` writes (removed first when a folder is reused).
+RUN_FILES = ("compare.json", "summary.json", "costs.csv", "compare.md", "figures/compare.png")
 
-        weights = dict(zip(result.cost.channels, map(float, np.asarray(result.cost.weights))))
-        floor = noise_floor(truth_d, weights, int(np.asarray(result.cost.ts).shape[0]), channels=result.cost.channels)
-        s["noise_floor"] = floor
-        for e in s["methods"].values():
-            e["median_final_cost_over_noise_floor"] = e["final_cost"]["median"] / floor
-    fig = plot_compare(result, floor)
-    fig.savefig(out / "figures" / "compare.png", dpi=120)
-    plt.close(fig)
-    text = json.dumps(clean_json(s), indent=2, allow_nan=False)
-    (out / "compare.json").write_text(text)
-    (out / "summary.json").write_text(text)  # the run-folder contract's name for the same numbers
-    with open(out / "costs.csv", "w", newline="") as f:
-        w = csv.writer(f)
+
+def write_compare_run(result, out, truth: Mapping | str | None = None, *, status: str = "complete",
+                      status_reason: str | None = None, not_run=(), signals=None) -> dict:
+    """Write the comparison's run folder, the numbers first: ``compare.json`` (also as
+    ``summary.json``, the run-folder contract's name) and ``costs.csv``, then
+    ``figures/compare.png``, then ``compare.md``; returns the summary.
+
+    Every file is written under a temporary name and renamed; the files of an earlier run
+    (:data:`RUN_FILES`) are removed first; a figure that fails is listed under
+    ``figures_failed`` (the numbers are kept). ``status`` is ``"complete"`` or
+    ``"interrupted"`` (``not_run``: the methods that did not finish, in
+    ``methods_not_run``); ``signals`` (a :class:`~parasim_jax._interrupt.StopSignals`) are held
+    while the numbers are written.
+    """
+    from .._interrupt import NoSignals
+    from .._io import STATUSES, atomic_write_json, atomic_write_text, clear_run_folder, figures_failed_markdown, save_figures
+
+    if status not in STATUSES:
+        raise ValueError(f"status must be one of {STATUSES}, got {status!r}")
+    out = Path(out)
+    guard = NoSignals() if signals is None else signals
+    with guard.hold():
+        out.mkdir(parents=True, exist_ok=True)
+        clear_run_folder(out, RUN_FILES)
+        truth_d = _load_truth(truth)[0]
+        s = compare_summary(result, truth_d)
+        floor = None
+        if truth_d is not None:
+            from ..data._synthetic import noise_floor
+
+            weights = dict(zip(result.cost.channels, map(float, np.asarray(result.cost.weights))))
+            floor = noise_floor(truth_d, weights, int(np.asarray(result.cost.ts).shape[0]),
+                                channels=result.cost.channels)
+            s["noise_floor"] = floor
+            for e in s["methods"].values():
+                e["median_final_cost_over_noise_floor"] = e["final_cost"]["median"] / floor
+        s["status"], s["status_reason"], s["methods_not_run"] = status, status_reason, list(not_run)
+        s["figures_failed"] = {}
+
+        def write_json():
+            for name in ("compare.json", "summary.json"):
+                atomic_write_json(out / name, s)
+
+        write_json()
+        buf = io.StringIO()
+        w = csv.writer(buf)
         w.writerow(["method", "start", "final_cost", "evaluations", "stop"])
         for m, r in result.runs.items():
             for i in range(len(r.final_cost)):
                 w.writerow([m, i, repr(float(r.final_cost[i])), repr(float(r.evaluations[i, -1])), r.stop[i]])
+        atomic_write_text(out / "costs.csv", buf.getvalue())
+    _, failed = save_figures(out / "figures", {"compare": lambda: plot_compare(result, floor)}, signals=guard, dpi=120)
+    with guard.hold():
+        if failed:
+            s["figures_failed"] = failed
+            if s["status"] == "complete" and any(v == "skipped: interrupted" for v in failed.values()):
+                s["status"], s["status_reason"] = "interrupted", "interrupted while drawing the figure"
+            write_json()
+        try:
+            text = _compare_markdown(result, s, floor, failed)
+        except Exception as e:  # noqa: BLE001 -- the report never loses the numbers
+            s["figures_failed"]["report"] = f"{type(e).__name__}: {e}"
+            write_json()
+            text = f"# SPSA vs autodiff estimators\n\nThe report failed ({type(e).__name__}: {e}); the numbers are in compare.json.\n"
+        atomic_write_text(out / "compare.md", text + figures_failed_markdown(failed))
+    return s
+
+
+def _compare_markdown(result, s: dict, floor, failed) -> str:
     eq = s["simulation_equivalents"]
-    lines = [
-        "# SPSA vs autodiff estimators", "",
+    lines = ["# SPSA vs autodiff estimators", ""]
+    if s["status"] != "complete":
+        lines += [f"**Interrupted: {s['status_reason']}.** The table holds the methods that finished.", ""]
+    lines += [
         f"{result.config.n_starts} starts (seed {result.config.seed}), the same initial guesses for every method.",
         "", compare_table(s), "",
         f"- Best cost found by any method: {s['best_cost']:.6g}; success = final cost within "
@@ -249,10 +279,11 @@ def write_compare_run(result, out, truth: Mapping | str | None = None) -> dict:
                      f"{e['time_to_within_10pct_of_best_incl_compile_s']:.1f} s including compile.")
     else:
         lines.append("- No method's median start came within 10 % of the best cost.")
-    lines += ["", "![compare](figures/compare.png)", "",
+    if "compare" not in failed:
+        lines += ["", "![compare](figures/compare.png)"]
+    lines += ["",
               "How to read it: the left panel is what a user waits for (compile excluded, see the table for it); "
               "the right panel is the work per start, with a gradient or Jacobian counted as the measured "
               "number of cost evaluations it costs. Pick the method whose median curve reaches a low cost "
               "first and whose success rate is high."]
-    (out / "compare.md").write_text("\n".join(lines) + "\n")
-    return s
+    return "\n".join(lines) + "\n"

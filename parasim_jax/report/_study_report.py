@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import csv
 import dataclasses
+import io
 import json
 import math
 import os
@@ -30,6 +31,7 @@ from matplotlib.figure import Figure
 from matplotlib.ticker import MaxNLocator
 
 from .._simulate import OUTPUT_UNITS, Trajectory
+from ..data._flightdata import MIN_SAMPLES
 from ..data._synthetic import noise_floor as _noise_floor, read_truth
 from ..estimate._gradient import STOP_INTERRUPTED, STOP_MESSAGES
 from ..estimate._study import PAPER_TABLE1, TABLE1_LABELS, StudyResult
@@ -55,7 +57,7 @@ SUMMARY_KEYS = (
     "schema_version", "tool", "created_utc", "parasim_jax_version", "data", "config", "parameter_space",
     "starts", "outlier_rule", "n_outliers", "median_theta", "table1", "paper_table1", "effective_cd",
     "noise_floor", "truth", "n_evaluations_total", "wall_s", "compile_s", "run_s", "files", "extra",
-    "completed_iterations", "polish",
+    "completed_iterations", "polish", "status", "status_reason", "figures_failed",
 )
 STARTS_CSV_FIXED = ("index", "outlier", "initial_cost", "final_cost", "n_evaluations", "n_blocked",
                     "effective_cd_initial", "effective_cd_final")
@@ -482,6 +484,9 @@ def wind_error_xcorr(result: StudyResult, data, traj: Trajectory | None = None, 
     traj, _ = _traj(result, traj)
     err = np.asarray(data.channels["X"]) - np.asarray(traj["X"])
     ok = np.isfinite(err)
+    if int(ok.sum()) < MIN_SAMPLES:
+        raise ValueError(f"the X-wind / X-position cross-correlation needs at least {MIN_SAMPLES} X samples "
+                         f"(the flight-data reader's minimum), got {int(ok.sum())}")
     dt = float(np.median(np.diff(np.asarray(data.t)[ok])))
     return cross_correlation(np.asarray(data.inputs["wind_x"])[ok], err[ok], dt=dt, max_lag=max_lag,
                              confidence=confidence)
@@ -725,13 +730,17 @@ def _polish_dict(result: StudyResult, nums: dict) -> dict | None:
 
 def _interrupted_lines(s: dict) -> list[str]:
     done, asked = s["completed_iterations"], s["config"]["n_iterations"]
+    if s.get("status") == "failed":
+        return [f"**The study failed: {s['status_reason']}.**", ""]
     if done < asked:
-        return [f"**Interrupted after {done} of {asked} iterations** (Ctrl-C): everything below describes the "
+        return [f"**Interrupted after {done} of {asked} iterations** (Ctrl-C or SIGTERM): everything below describes the "
                 "estimates at that point, not a finished study.", ""]
     pol = s["polish"]
     if pol is not None and STOP_MESSAGES[STOP_INTERRUPTED] in pol["stop"]:
-        return ["**The polish was interrupted** (Ctrl-C): the estimates below are Levenberg-Marquardt's best "
+        return ["**The polish was interrupted** (Ctrl-C or SIGTERM): the estimates below are Levenberg-Marquardt's best "
                 "points when it stopped.", ""]
+    if s.get("status") == "interrupted":
+        return [f"**Interrupted: {s['status_reason']}.**", ""]
     return []
 
 
@@ -750,7 +759,7 @@ def _polish_lines(s: dict) -> list[str]:
     return [line + "."]
 
 
-def _write_report(path: Path, s: dict, figures: dict) -> None:
+def _report_text(s: dict, figures: dict) -> str:
     cfg, data = s["config"], s["data"]
     n_starts = len(s["starts"])
     n_out = s["n_outliers"]
@@ -874,7 +883,22 @@ def _write_report(path: Path, s: dict, figures: dict) -> None:
     for stem, rel in figures.items():
         lines += [f"### {FIGURES.get(stem, stem)}", "", f"![{stem}]({rel})", ""]
     lines += ["Files: `summary.json` (all numbers), `table1.csv`, `starts.csv` (one row per start).", ""]
-    path.write_text("\n".join(lines))
+    return "\n".join(lines)
+
+
+#: Every file :func:`write_study_run` writes (removed first when a folder is reused).
+RUN_FILES = ("summary.json", "table1.csv", "starts.csv", "report.md", *(f"figures/{stem}.png" for stem in FIGURES))
+
+
+def _raw_starts(result: StudyResult) -> list[dict]:
+    """The per-start numbers straight from the result (when :func:`study_summary` fails)."""
+    sp = result.space
+    return [{"index": i, "initial_theta": sp.as_dict(result.theta0[i]), "final_theta": sp.as_dict(result.theta[i]),
+             "initial_cost": _num(result.initial_cost[i]), "final_cost": _num(result.final_cost[i]),
+             "outlier": bool(result.outlier[i]), "n_evaluations": int(np.asarray(result.spsa.n_evaluations).ravel()[i]),
+             "n_blocked": int(np.asarray(result.spsa.n_blocked).ravel()[i]), "effective_cd_initial": None,
+             "effective_cd_final": None, "spsa_final_cost": _num(result.spsa_final_cost[i])}
+            for i in range(result.theta.shape[0])]
 
 
 def write_study_run(
@@ -887,9 +911,20 @@ def write_study_run(
     data_path: str | os.PathLike | None = None,
     tool: str = "parasim_jax.report.write_study_run",
     dpi: int = 110,
+    status: str = "complete",
+    status_reason: str | None = None,
+    signals=None,
 ) -> Path:
-    """Write the study's run folder: ``summary.json``, ``table1.csv``, ``starts.csv``,
-    ``figures/*.png`` and ``report.md`` (existing files are overwritten).
+    """Write the study's run folder, the numbers first: ``summary.json``, ``table1.csv`` and
+    ``starts.csv``, then ``figures/*.png``, then ``report.md``.
+
+    Every file is written under a temporary name and renamed; the files of an earlier run in
+    the same folder (:data:`RUN_FILES`) are removed first, so a reused folder never mixes two
+    runs. A figure that fails is listed under ``summary["figures_failed"]`` and in the
+    report, and never loses the numbers. ``summary["status"]`` is ``"complete"``,
+    ``"interrupted"`` (the run, or the drawing of the figures, was stopped by a signal) or
+    ``"failed"`` (no start reached a finite cost, or the summary's numbers could not be
+    computed; ``status_reason`` says why).
 
     Args:
         result: the :class:`StudyResult` of :func:`run_study` on ``data``.
@@ -901,6 +936,10 @@ def write_study_run(
         data_path: where ``data`` was read from (recorded in the summary).
         tool: who wrote the folder (``summary["tool"]``).
         dpi: resolution of the PNGs.
+        status, status_reason: how the run ended (``"interrupted"`` for a result carried by
+            :class:`~parasim_jax.Interrupted`) and why.
+        signals: the CLI's :class:`~parasim_jax._interrupt.StopSignals`: signals are held
+            while the numbers are written, and a signal during the figures skips the rest.
 
     Returns:
         The folder's path.
@@ -909,82 +948,118 @@ def write_study_run(
         ValueError: ``result`` is not a StudyResult or does not match ``data``; bad truth file.
     """
     from .. import __version__
+    from .._interrupt import NoSignals
+    from .._io import STATUSES, atomic_write_json, atomic_write_text, clear_run_folder, figures_failed_markdown, save_figures
 
+    if status not in STATUSES:
+        raise ValueError(f"status must be one of {STATUSES}, got {status!r}")
     _check(result, data)
     truth, truth_path = _load_truth(truth)
     out = Path(out_dir)
-    fig_dir = out / "figures"
-    fig_dir.mkdir(parents=True, exist_ok=True)
-    traj = median_model(result)
-    nums = study_summary(result, data, traj, truth)
-    floor = None if nums["noise_floor"] is None else nums["noise_floor"]["value"]
-
-    makers = {
-        "fig09_cost_histogram": lambda: plot_cost_histogram(result, noise_floor=floor),
-        "fig10_15_fit": lambda: plot_fit(result, data, traj),
-        "fig16_ground_track": lambda: plot_ground_track_fit(result, data, traj),
-        "fig17_trajectory_3d": lambda: plot_trajectory_3d_fit(result, data, traj),
-        "fig18_23_errors": lambda: plot_errors(result, data, traj),
-        "fig24_wind_error_xcorr": lambda: plot_wind_error_xcorr(result, data, traj),
-        "convergence": lambda: plot_convergence(result, noise_floor=floor, truth=truth),
-    }
-    figures = {}
-    for stem, make in makers.items():
-        if stem == "fig24_wind_error_xcorr" and ("wind_x" not in data.inputs or "X" not in data.channels):
-            continue
-        fig = make()
-        fig.savefig(fig_dir / f"{stem}.png", dpi=dpi)
-        figures[stem] = f"figures/{stem}.png"
-
+    guard = NoSignals() if signals is None else signals
     sp = result.space
-    table = result.table1()
-    if nums["truth"] is not None:
-        nums["truth"]["file"] = truth_path  # None when the truth was passed as a dict
-    summary = {
-        "schema_version": SCHEMA_VERSION,
-        "tool": tool,
-        "created_utc": datetime.now(timezone.utc).isoformat(timespec="seconds"),
-        "parasim_jax_version": __version__,
-        "data": {"name": data.name, "path": None if data_path is None else str(Path(data_path).resolve()),
-                 "n_samples": len(data), "t0": float(data.t[0]), "t1": float(data.t[-1]),
-                 "channels": list(data.channels), "inputs": list(data.inputs)},
-        "config": _config_dict(result.config),
-        "parameter_space": [{"name": p.name, "unit": p.unit, "nominal": float(p.nominal), "lower": float(p.lower),
-                             "upper": float(p.upper)} for p in sp.parameters],
-        "starts": nums["starts"],
-        "outlier_rule": result.outlier_rule,
-        "n_outliers": int(np.sum(result.outlier)),
-        "median_theta": nums["median_theta"],
-        "table1": table,
-        "paper_table1": _paper_table1(),
-        "effective_cd": nums["effective_cd"],
-        "noise_floor": nums["noise_floor"],
-        "truth": nums["truth"],
-        "n_evaluations_total": int(result.n_evaluations),
-        "wall_s": float(result.wall_s), "compile_s": float(result.compile_s), "run_s": float(result.run_s),
-        "files": {"summary": "summary.json", "table1": "table1.csv", "starts": "starts.csv", "report": "report.md",
-                  "figures": figures},
-        "extra": json.loads(json.dumps(dict(extra or {}), default=str)),
-        "completed_iterations": int(result.completed_iterations),  # < config.n_iterations: interrupted
-        "polish": _polish_dict(result, nums),
-    }
-    assert tuple(summary) == SUMMARY_KEYS
-    (out / "summary.json").write_text(json.dumps(summary, indent=2, allow_nan=False) + "\n")
+    with guard.hold():  # the numbers: a signal now is recorded, not raised
+        out.mkdir(parents=True, exist_ok=True)
+        clear_run_folder(out, RUN_FILES)
+        try:
+            traj = median_model(result)
+            nums = study_summary(result, data, traj, truth)
+        except Exception as e:  # noqa: BLE001 -- keep the per-start numbers whatever fails
+            traj = None
+            nums = {"starts": _raw_starts(result), "effective_cd": None, "noise_floor": None, "truth": None,
+                    "median_theta": None}
+            status, status_reason = "failed", f"the summary's statistics failed ({type(e).__name__}: {e})"
+        if status == "complete" and not np.any(np.isfinite(np.asarray(result.final_cost, dtype=float))):
+            status, status_reason = "failed", "no start reached a finite cost"
+        floor = None if nums["noise_floor"] is None else nums["noise_floor"]["value"]
+        table = result.table1()
+        if nums["truth"] is not None:
+            nums["truth"]["file"] = truth_path  # None when the truth was passed as a dict
+        summary = {
+            "schema_version": SCHEMA_VERSION,
+            "tool": tool,
+            "created_utc": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+            "parasim_jax_version": __version__,
+            "data": {"name": data.name, "path": None if data_path is None else str(Path(data_path).resolve()),
+                     "n_samples": len(data), "t0": float(data.t[0]), "t1": float(data.t[-1]),
+                     "channels": list(data.channels), "inputs": list(data.inputs)},
+            "config": _config_dict(result.config),
+            "parameter_space": [{"name": p.name, "unit": p.unit, "nominal": float(p.nominal),
+                                 "lower": float(p.lower), "upper": float(p.upper)} for p in sp.parameters],
+            "starts": nums["starts"],
+            "outlier_rule": result.outlier_rule,
+            "n_outliers": int(np.sum(result.outlier)),
+            "median_theta": nums["median_theta"],
+            "table1": table,
+            "paper_table1": _paper_table1(),
+            "effective_cd": nums["effective_cd"],
+            "noise_floor": nums["noise_floor"],
+            "truth": nums["truth"],
+            "n_evaluations_total": int(result.n_evaluations),
+            "wall_s": float(result.wall_s), "compile_s": float(result.compile_s), "run_s": float(result.run_s),
+            "files": {"summary": "summary.json", "table1": "table1.csv", "starts": "starts.csv",
+                      "report": "report.md", "figures": {}},
+            "extra": json.loads(json.dumps(dict(extra or {}), default=str)),
+            "completed_iterations": int(result.completed_iterations),  # < config.n_iterations: interrupted
+            "polish": None if traj is None else _polish_dict(result, nums),
+            "status": status,
+            "status_reason": status_reason,
+            "figures_failed": {},
+        }
+        assert tuple(summary) == SUMMARY_KEYS
+        atomic_write_json(out / "summary.json", summary)
 
-    with open(out / "table1.csv", "w", newline="") as f:
-        w = csv.writer(f)
+        buf = io.StringIO()
+        w = csv.writer(buf)
         w.writerow(TABLE1_CSV_COLUMNS)
         for n, row in table.items():
             pap = PAPER_TABLE1.get(n, ((None,) * 3, (None,) * 3))
             w.writerow([n, row["label"], *(row["initial"][k] for k in ("mean", "median", "std")),
                         *(row["estimate"][k] for k in ("mean", "median", "std")), *pap[0], *pap[1]])
+        atomic_write_text(out / "table1.csv", buf.getvalue())
 
-    with open(out / "starts.csv", "w", newline="") as f:
-        w = csv.writer(f)
+        buf = io.StringIO()
+        w = csv.writer(buf)
         w.writerow([*STARTS_CSV_FIXED, *(f"initial_{n}" for n in sp.names), *(f"final_{n}" for n in sp.names)])
         for st in nums["starts"]:
             w.writerow([*(("" if st[k] is None else st[k]) for k in STARTS_CSV_FIXED),
                         *(st["initial_theta"][n] for n in sp.names), *(st["final_theta"][n] for n in sp.names)])
+        atomic_write_text(out / "starts.csv", buf.getvalue())
 
-    _write_report(out / "report.md", summary, figures)
+    makers = {}
+    if traj is not None:
+        makers = {
+            "fig09_cost_histogram": lambda: plot_cost_histogram(result, noise_floor=floor),
+            "fig10_15_fit": lambda: plot_fit(result, data, traj),
+            "fig16_ground_track": lambda: plot_ground_track_fit(result, data, traj),
+            "fig17_trajectory_3d": lambda: plot_trajectory_3d_fit(result, data, traj),
+            "fig18_23_errors": lambda: plot_errors(result, data, traj),
+            "fig24_wind_error_xcorr": lambda: plot_wind_error_xcorr(result, data, traj),
+            "convergence": lambda: plot_convergence(result, noise_floor=floor, truth=truth),
+        }
+        if "wind_x" not in data.inputs or "X" not in data.channels:
+            del makers["fig24_wind_error_xcorr"]
+    figures, failed = save_figures(out / "figures", makers, signals=guard, dpi=dpi)
+    with guard.hold():
+        if summary["status"] == "complete" and any(v == "skipped: interrupted" for v in failed.values()):
+            summary["status"], summary["status_reason"] = "interrupted", "interrupted while drawing the figures"
+        summary["files"]["figures"] = figures
+        summary["figures_failed"] = failed
+        try:
+            text = _report_text(summary, figures) if nums["effective_cd"] is not None else _short_report(summary)
+        except Exception as e:  # noqa: BLE001 -- the report never loses the numbers
+            failed["report"] = f"{type(e).__name__}: {e}"
+            text = _short_report(summary)
+        atomic_write_json(out / "summary.json", summary)
+        atomic_write_text(out / "report.md", text + figures_failed_markdown(failed))
     return out
+
+
+def _short_report(s: dict) -> str:
+    """The report of a run whose statistics could not be computed: what happened, where the numbers are."""
+    return "\n".join([
+        "# SPSA parameter-estimation study", "",
+        f"Created {s['created_utc']} by `{s['tool']}` (parasim_jax {s['parasim_jax_version']}).", "",
+        f"**Status: {s['status']}**" + (f" -- {s['status_reason']}." if s["status_reason"] else "."), "",
+        f"{len(s['starts'])} starts x {s['completed_iterations']} iterations. The per-start numbers are in "
+        "`summary.json` and `starts.csv`.", ""])
