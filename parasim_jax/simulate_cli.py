@@ -17,13 +17,15 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
+import io
 import sys
 import time
 from datetime import datetime, timezone
 from pathlib import Path
 
 import numpy as np
+
+from .cli._common import EXIT_INTERRUPTED, number
 
 DATA_DIR = Path(__file__).resolve().parents[1] / "data"
 DEFAULT_WIND = DATA_DIR / "default_wind.csv"
@@ -33,13 +35,18 @@ DEFAULT_ALTITUDE = 1000.0
 INITIAL_W = 8.4  # m/s, about the G-12's steady descent rate at sea level
 INITIAL_THETA = 0.05  # rad, a small pitch so the run shows the pendulum mode
 
+FIGURES = ("trajectory_3d", "ground_track", "states", "flight_angles", "outputs")
 SUMMARY_KEYS = (
     "schema_version", "tool", "parasim_jax_version", "created_utc", "inputs", "system", "params",
     "y0", "final_time_s", "final_state", "landing_time_s", "landing", "descent_rate_m_s", "drift_m",
     "status", "status_message", "num_steps", "compile_time_s", "simulate_time_s", "wall_time_s", "files",
+    "run_status", "figures_failed",
 )
-FIGURES = ("trajectory_3d", "ground_track", "states", "flight_angles", "outputs")
-
+#: The most output samples one run may ask for (``duration * rate + 1``): beyond it the
+#: request is refused before any work rather than ending in an out-of-memory traceback.
+MAX_SAMPLES = 1_000_000
+#: Every file a run writes (removed first when a folder is reused).
+RUN_FILES = ("summary.json", "trajectory.csv", "report.md", *(f"figures/{f}.png" for f in FIGURES))
 
 def default_y0(altitude: float) -> np.ndarray:
     """Initial state of the default drop: ``[0, 0, 8.4, 0, 0, 0, 0, 0.05, 0, 0, 0, -altitude]``."""
@@ -72,9 +79,11 @@ def build_parser() -> argparse.ArgumentParser:
         ),
         epilog=(
             "Exit status: 0 on success; 1 when the solver reports a failure (the run folder is still "
-            "written, see status_message in summary.json); 2 for bad options or a bad wind file."
+            "written, see status_message in summary.json); 2 for bad options, a bad wind/system/atmosphere "
+            f"file, more than {MAX_SAMPLES:,} samples or an --output that cannot be a folder (all checked "
+            "before the work); 130 when Ctrl-C or SIGTERM stopped it."
         ),
-        formatter_class=_HelpFormatter,
+        formatter_class=_HelpFormatter, allow_abbrev=False,
     )
     p.add_argument(
         "--wind", type=Path, default=DEFAULT_WIND, metavar="PATH",
@@ -83,16 +92,16 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument(
         "--output", type=Path, default=None, metavar="DIR",
-        help="run folder to write (created if missing; existing files are overwritten) "
-        "(default: runs/<YYYYmmdd-HHMMSS>-simulate in the current directory)",
+        help="run folder to write (created if missing; the files of an earlier simulation there are replaced) "
+        "(default: runs/<YYYYmmdd-HHMMSSZ>-simulate in the current directory, UTC)",
     )
-    p.add_argument("--duration", type=float, default=DEFAULT_DURATION, metavar="SECONDS",
+    p.add_argument("--duration", type=number(float, minimum=0, strict=True), default=DEFAULT_DURATION, metavar="SECONDS",
                    help="simulated time from release [s]; the model has no ground, so the flight continues "
                    "below altitude 0 and the landing time is interpolated where altitude crosses 0")
-    p.add_argument("--rate", type=float, default=DEFAULT_RATE, metavar="HZ",
+    p.add_argument("--rate", type=number(float, minimum=0, strict=True), default=DEFAULT_RATE, metavar="HZ",
                    help="output sample rate [Hz]; samples at t = 0, 1/rate, ..., duration "
                    "(duration * rate + 1 rows, rounded to whole samples)")
-    p.add_argument("--altitude", type=float, default=DEFAULT_ALTITUDE, metavar="METRES",
+    p.add_argument("--altitude", type=number(float, minimum=0, strict=True), default=DEFAULT_ALTITUDE, metavar="METRES",
                    help="release altitude above the datum (sea level, ISA) [m], i.e. Z0 = -altitude")
     p.add_argument("--system", type=Path, default=None, metavar="JSON",
                    help="the parachute system ({mass_kg, nominal_diameter_m, cd} or {preset: G12}; "
@@ -158,7 +167,7 @@ def descent_rate_stats(ts: np.ndarray, outputs: dict) -> dict:
     }
 
 
-def _write_report(path: Path, summary: dict, figures: dict) -> None:
+def _report_text(summary: dict, figures: dict) -> str:
     s = summary
     land = s["landing"]
     d = s["descent_rate_m_s"]
@@ -200,27 +209,24 @@ def _write_report(path: Path, summary: dict, figures: dict) -> None:
     ]
     for name, rel in figures.items():
         lines += [f"### {name.replace('_', ' ')}", "", f"![{name}]({rel})", ""]
-    path.write_text("\n".join(lines))
+    return "\n".join(lines)
 
 
 def main(argv: list[str] | None = None) -> int:
     wall0 = time.perf_counter()
     parser = build_parser()
     args = parser.parse_args(argv)
-    if not (args.duration > 0 and np.isfinite(args.duration)):
-        parser.error(f"--duration must be a positive number of seconds, got {args.duration}")
-    if not (args.rate > 0 and np.isfinite(args.rate)):
-        parser.error(f"--rate must be a positive number of Hz, got {args.rate}")
-    n_intervals = max(1, int(round(args.duration * args.rate)))
+    from .cli._common import run_folder
 
-    import jax.numpy as jnp
+    out_dir = run_folder(parser, args.output, "simulate")  # before any work: a bad folder exits 2 now
+    n = args.duration * args.rate
+    if not (np.isfinite(n) and n + 1 <= MAX_SAMPLES):
+        parser.error(f"--duration {args.duration:g} s at --rate {args.rate:g} Hz asks for {n + 1:.3g} samples; "
+                     f"at most {MAX_SAMPLES:,} (lower --rate or --duration)")
+    n_intervals = max(1, int(round(n)))
 
     import parasim_jax as ps
     from parasim_jax.data import load_wind_csv
-    from parasim_jax.report import (
-        flight_condition_series, plot_flight_angles, plot_ground_track, plot_outputs, plot_states,
-        plot_trajectory_3d,
-    )
 
     atmosphere = ps.ISA()
     system = ps.G12()
@@ -249,9 +255,44 @@ def main(argv: list[str] | None = None) -> int:
         print(f"note: the wind table ends at {wind_t[-1]:.1f} s; after that the wind is held at its last value",
               file=sys.stderr)
 
-    out_dir = args.output or Path("runs") / f"{datetime.now().strftime('%Y%m%d-%H%M%S')}-simulate"
-    fig_dir = out_dir / "figures"
-    fig_dir.mkdir(parents=True, exist_ok=True)
+    from ._interrupt import StopSignals
+
+    with StopSignals() as signals:  # SIGTERM acts like Ctrl-C; the numbers are written whatever comes after
+        written = []  # set once the numbers are on disk: a later interrupt must not replace them
+        try:
+            return _run(args, n_intervals, out_dir, ps, system, atmosphere, wind, signals, wall0, written)
+        except KeyboardInterrupt:
+            from ._io import write_stopped_run
+
+            if written:
+                return EXIT_INTERRUPTED
+
+            how = signals.received[0] if signals.received else "KeyboardInterrupt"
+            with signals.hold():
+                write_stopped_run(out_dir, "interrupted", f"{how} before the simulation finished",
+                                  tool="python -m parasim_jax.simulate_cli", files=RUN_FILES)
+            print(f"interrupted ({how}) before the simulation finished; wrote {out_dir.resolve()}/summary.json "
+                  "(status interrupted, no results)", file=sys.stderr)
+            return EXIT_INTERRUPTED
+        except Exception as e:
+            if not written:
+                from ._io import write_stopped_run
+
+                with signals.hold():
+                    write_stopped_run(out_dir, "failed", f"{type(e).__name__}: {e}",
+                                      tool="python -m parasim_jax.simulate_cli", files=RUN_FILES)
+            raise
+
+
+def _run(args, n_intervals, out_dir, ps, system, atmosphere, wind, signals, wall0, written: list) -> int:
+    import jax.numpy as jnp
+
+    from parasim_jax.report import (
+        flight_condition_series, plot_flight_angles, plot_ground_track, plot_outputs, plot_states,
+        plot_trajectory_3d,
+    )
+
+    from ._io import atomic_write_json, atomic_write_text, clear_run_folder, figures_failed_markdown, save_figures
 
     params = ps.ModelParams()
     y0 = default_y0(args.altitude)
@@ -273,28 +314,6 @@ def main(argv: list[str] | None = None) -> int:
     outputs = {k: np.asarray(v) for k, v in traj.outputs.items()}
     states = np.asarray(traj.states)
     status = int(np.asarray(traj.status))
-
-    # trajectory.csv
-    cols = ["t", *ps.OUTPUT_NAMES]
-    table = np.column_stack([ts] + [outputs[k] for k in ps.OUTPUT_NAMES])
-    np.savetxt(out_dir / "trajectory.csv", table, delimiter=",", header=",".join(cols), comments="", fmt="%.10g")
-
-    # figures
-    fc = flight_condition_series(traj, system, wind, atmosphere)
-    makers = {
-        "trajectory_3d": lambda: plot_trajectory_3d(traj, title="G-12 drop: 3-D path"),
-        "ground_track": lambda: plot_ground_track(traj, wind, title="G-12 drop: ground track and wind"),
-        "states": lambda: plot_states(traj, title="G-12 drop: the 12 states"),
-        "flight_angles": lambda: plot_flight_angles(traj, system, wind, atmosphere, conditions=fc,
-                                                    title="G-12 drop: flight conditions"),
-        "outputs": lambda: plot_outputs(traj, title="G-12 drop: positions and NED velocities"),
-    }
-    figures = {}
-    for name in FIGURES:
-        fig = makers[name]()
-        fig.savefig(fig_dir / f"{name}.png", dpi=110)
-        figures[name] = f"figures/{name}.png"
-
     land = landing_estimate(ts, outputs)
     summary = {
         "schema_version": 1,
@@ -325,12 +344,47 @@ def main(argv: list[str] | None = None) -> int:
         "compile_time_s": compile_time,
         "simulate_time_s": simulate_time,
         "wall_time_s": None,  # filled below
-        "files": {"trajectory": "trajectory.csv", "report": "report.md", "figures": figures},
+        "files": {"trajectory": "trajectory.csv", "report": "report.md", "figures": {}},
+        "run_status": "complete",
+        "figures_failed": {},
     }
     assert tuple(summary) == SUMMARY_KEYS
-    summary["wall_time_s"] = time.perf_counter() - wall0
-    (out_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
-    _write_report(out_dir / "report.md", summary, figures)
+    with signals.hold():  # the numbers first: trajectory.csv and summary.json
+        out_dir.mkdir(parents=True, exist_ok=True)
+        clear_run_folder(out_dir, RUN_FILES)
+        cols = ["t", *ps.OUTPUT_NAMES]
+        table = np.column_stack([ts] + [outputs[k] for k in ps.OUTPUT_NAMES])
+        buf = io.StringIO()
+        np.savetxt(buf, table, delimiter=",", header=",".join(cols), comments="", fmt="%.10g")
+        atomic_write_text(out_dir / "trajectory.csv", buf.getvalue())
+        summary["wall_time_s"] = time.perf_counter() - wall0
+        atomic_write_json(out_dir / "summary.json", summary)
+        written.append(True)
+
+    fc = []  # the flight conditions, computed once for the figure that needs them
+
+    def conditions():
+        if not fc:
+            fc.append(flight_condition_series(traj, system, wind, atmosphere))
+        return fc[0]
+
+    makers = {
+        "trajectory_3d": lambda: plot_trajectory_3d(traj, title="G-12 drop: 3-D path"),
+        "ground_track": lambda: plot_ground_track(traj, wind, title="G-12 drop: ground track and wind"),
+        "states": lambda: plot_states(traj, title="G-12 drop: the 12 states"),
+        "flight_angles": lambda: plot_flight_angles(traj, system, wind, atmosphere, conditions=conditions(),
+                                                    title="G-12 drop: flight conditions"),
+        "outputs": lambda: plot_outputs(traj, title="G-12 drop: positions and NED velocities"),
+    }
+    figures, failed = save_figures(out_dir / "figures", {n: makers[n] for n in FIGURES}, signals=signals, dpi=110)
+    with signals.hold():
+        summary["files"]["figures"] = figures
+        summary["figures_failed"] = failed
+        if signals.interrupted:
+            summary["run_status"] = "interrupted"
+        summary["wall_time_s"] = time.perf_counter() - wall0
+        atomic_write_json(out_dir / "summary.json", summary)
+        atomic_write_text(out_dir / "report.md", _report_text(summary, figures) + figures_failed_markdown(failed))
 
     d = summary["descent_rate_m_s"]
     print(f"wrote {out_dir.resolve()}")
@@ -343,6 +397,10 @@ def main(argv: list[str] | None = None) -> int:
         print(f"  no landing within {args.duration:g} s: final altitude {-states[-1, 11]:.1f} m, "
               f"drift {summary['drift_m']:.0f} m")
     print(f"  descent rate: mean {d['mean']:.2f} m/s, range {d['min']:.2f}..{d['max']:.2f} m/s")
+    if failed:
+        print(f"  figures not drawn: {', '.join(f'{k} ({v})' for k, v in failed.items())}", file=sys.stderr)
+    if summary["run_status"] == "interrupted":
+        return EXIT_INTERRUPTED
     return 0 if status == 0 else 1
 
 
