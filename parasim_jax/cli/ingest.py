@@ -19,7 +19,7 @@ import sys
 import textwrap
 from pathlib import Path
 
-from ._common import EXIT_BAD_INPUT, HelpFormatter, number
+from ._common import EXIT_BAD_INPUT, EXIT_INTERRUPTED, HelpFormatter, number
 
 
 def _window(text: str):
@@ -52,8 +52,10 @@ def build_parser() -> argparse.ArgumentParser:
             "apogee, deployments and landing, convert pressure to height through the day's atmosphere and GPS to "
             "north/east at the launch site, select one canopy's descent and write it as a flight-test dataset "
             "with a report of what was done and removed.", width=88),
-        epilog=textwrap.fill("Exit status: 0 on success; 2 for bad options or a log that cannot be ingested "
-                             "(the message names the file, column and row).", width=88),
+        epilog=textwrap.fill("Exit status: 0 on success; 2 for bad options, an --output that cannot be a folder "
+                             "(checked before the log is read) or a log that cannot be ingested (the message names "
+                             "the file, column and row); 130 when Ctrl-C or SIGTERM stopped it (what was finished "
+                             "is written, status 'interrupted').", width=88),
         formatter_class=HelpFormatter, allow_abbrev=False,
     )
     p.add_argument("log", type=Path, help="the logger's CSV file")
@@ -80,29 +82,56 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
-    from .._io import check_output_dir
+    from ._common import run_folder
 
+    out = run_folder(parser, args.output, "ingest")  # before the log is read: a bad folder exits 2 now
     if not args.log.is_file():
         parser.error(f"the log file {str(args.log)!r} does not exist")
-    if args.mapping is not None and not args.mapping.is_file():
-        parser.error(f"--mapping: {str(args.mapping)!r} does not exist")
-    try:
-        check_output_dir(args.output)
-    except ValueError as e:
-        parser.error(f"--output: {e}")
-    from ..logs import IngestOptions, ingest, write_ingest
+    mapping = None
+    if args.mapping is not None:
+        if not args.mapping.is_file():
+            parser.error(f"--mapping: {str(args.mapping)!r} does not exist")
+        from ..logs import read_mapping
 
-    try:
-        opts = IngestOptions(window=args.window, elevation_m=args.elevation, site=args.site,
-                             temperature_c=args.temperature, settle_s=args.settle, min_height_m=args.min_height)
-        ing = ingest(args.log, opts, mapping=args.mapping, name=args.name)
-    except (ValueError, FileNotFoundError) as e:
-        print(f"{parser.prog}: error: {e}", file=sys.stderr)
-        return EXIT_BAD_INPUT
-    report = write_ingest(ing, args.output)
+        try:
+            mapping = read_mapping(args.mapping)  # checked before the log is read
+        except (ValueError, FileNotFoundError) as e:
+            parser.error(f"--mapping: {e}")
+    from .._interrupt import StopSignals
+    from .._io import write_stopped_run
+    from ..data._flightdata import MIN_SAMPLES
+    from ..logs import IngestOptions, ingest, write_ingest
+    from ..logs._write import RUN_FILES
+
+    with StopSignals() as signals:  # SIGTERM acts like Ctrl-C; the numbers are written whatever comes after
+        try:
+            opts = IngestOptions(window=args.window, elevation_m=args.elevation, site=args.site,
+                                 temperature_c=args.temperature, settle_s=args.settle, min_height_m=args.min_height)
+            ing = ingest(args.log, opts, mapping=mapping, name=args.name)
+        except (ValueError, FileNotFoundError) as e:
+            print(f"{parser.prog}: error: {e}", file=sys.stderr)
+            return EXIT_BAD_INPUT
+        except KeyboardInterrupt:
+            how = signals.received[0] if signals.received else "KeyboardInterrupt"
+            with signals.hold():
+                write_stopped_run(out, "interrupted", f"{how} before the ingest finished", tool=parser.prog,
+                                  files=RUN_FILES)
+            print(f"interrupted ({how}) before the ingest finished; wrote {out.resolve()}/summary.json (status "
+                  "interrupted, nothing ingested)", file=sys.stderr)
+            return EXIT_INTERRUPTED
+        short = {c: ing.flight.n_samples(c) for c in ing.flight.channels if ing.flight.n_samples(c) < MIN_SAMPLES}
+        if short:
+            print(f"{parser.prog}: error: {args.log}: the window {float(ing.flight.t[0]):.2f}..{float(ing.flight.t[-1]):.2f} s "
+                  f"holds too few samples of {', '.join(f'{c} ({n})' for c, n in short.items())}; a flight-data file "
+                  f"needs at least {MIN_SAMPLES} per channel (choose a longer --window)", file=sys.stderr)
+            return EXIT_BAD_INPUT
+        report = write_ingest(ing, out, signals=signals)
+    if report["status"] == "interrupted":
+        print(f"interrupted: wrote {out.resolve()} with the numbers; the figure was skipped", file=sys.stderr)
+        return EXIT_INTERRUPTED
     ev = report["events"]["detected"]
     atm = report["atmosphere"]
-    print(f"wrote {args.output.resolve()}")
+    print(f"wrote {out.resolve()}")
     print(f"{ing.flight!r}")
     print("events: " + ", ".join(f"{k.replace('_', ' ')} {v:.2f} s" for k, v in ev.items() if v is not None))
     se = f" +- {atm['temperature_se_C']:.1f}" if "temperature_se_C" in atm else ""

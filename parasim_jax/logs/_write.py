@@ -2,40 +2,57 @@
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 from ..data._flightdata import write_flight_data
-from .._io import atomic_write_text, clear_run_folder
+from .._io import atomic_write_json, clear_run_folder, save_figures
+
+#: Every file :func:`write_ingest` writes (removed first when a folder is reused), with the
+#: temporary names of the dataset's two files.
+RUN_FILES = ("flight.csv", "flight.json", "ingest.json", "summary.json", "figures/ingest.png",
+             ".flight.tmp.csv", ".flight.tmp.json")
 
 
-def write_ingest(ing, out_dir) -> dict:
+def write_ingest(ing, out_dir, *, signals=None) -> dict:
     """Write ``flight.csv`` + ``flight.json`` (the FlightData), ``ingest.json`` (the report,
-    with ``status``) and ``figures/ingest.png``; returns the ``ingest.json`` contents.
+    with ``status``; also as ``summary.json``, the run-folder contract's name) and
+    ``figures/ingest.png``; returns the ``ingest.json`` contents.
 
     The folder's previous run files are removed first (a folder never mixes two runs); the
     JSON and CSV files are written to temporary names and renamed; a figure that fails to
-    draw is recorded in ``ingest.json`` (``figure_error``) and never loses the numbers.
+    draw is recorded in ``ingest.json`` (``figures_failed``, and ``figure_error``) and never
+    loses the numbers. ``signals`` (a :class:`~parasim_jax._interrupt.StopSignals`) are held
+    while the numbers are written; one that comes while the figure is drawn skips it and
+    sets ``status`` to ``"interrupted"``.
     """
+    from .._interrupt import NoSignals
+
     out = Path(out_dir)
-    clear_run_folder(out, ("flight.csv", "flight.json", "ingest.json", "figures/ingest.png"))
-    (out / "figures").mkdir(parents=True, exist_ok=True)
-    tmp = out / ".flight.tmp.csv"
-    write_flight_data(ing.flight, tmp)
-    tmp.replace(out / "flight.csv")
-    tmp.with_suffix(".json").replace(out / "flight.json")
-    report = {"format": "parasim_jax.ingest", "version": 1, "status": "complete", **ing.report,
-              "flight": {"csv": "flight.csv", "json": "flight.json", "samples": len(ing.flight),
-                         "t0": float(ing.flight.t[0]), "t1": float(ing.flight.t[-1])},
-              "figures": ["figures/ingest.png"]}
-    atomic_write_text(out / "ingest.json", json.dumps(report, indent=2, allow_nan=False) + "\n")
-    try:
-        fig = ing.figure()
-        tmpfig = out / "figures" / ".ingest.tmp.png"
-        fig.savefig(tmpfig, dpi=110)
-        tmpfig.replace(out / "figures" / "ingest.png")
-    except Exception as e:  # noqa: BLE001 - a figure must never lose the numbers
-        report["figures"] = []
-        report["figure_error"] = f"{type(e).__name__}: {e}"
-        atomic_write_text(out / "ingest.json", json.dumps(report, indent=2, allow_nan=False) + "\n")
+    guard = NoSignals() if signals is None else signals
+    with guard.hold():
+        out.mkdir(parents=True, exist_ok=True)
+        clear_run_folder(out, RUN_FILES)
+        tmp = out / ".flight.tmp.csv"
+        write_flight_data(ing.flight, tmp)
+        tmp.replace(out / "flight.csv")
+        tmp.with_suffix(".json").replace(out / "flight.json")
+        report = {"format": "parasim_jax.ingest", "version": 1, "status": "complete", **ing.report,
+                  "flight": {"csv": "flight.csv", "json": "flight.json", "samples": len(ing.flight),
+                             "t0": float(ing.flight.t[0]), "t1": float(ing.flight.t[-1])},
+                  "figures": [], "figures_failed": {}}
+
+        def write_json():
+            for name in ("ingest.json", "summary.json"):
+                atomic_write_json(out / name, report)
+
+        write_json()
+    written, failed = save_figures(out / "figures", {"ingest": ing.figure}, signals=guard, dpi=110)
+    with guard.hold():
+        report["figures"] = list(written.values())
+        if failed:
+            report["figures_failed"] = failed
+            report["figure_error"] = failed["ingest"]
+            if any(v == "skipped: interrupted" for v in failed.values()):
+                report["status"] = "interrupted"
+        write_json()
     return report
