@@ -10,7 +10,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._checks import check_increasing, is_concrete
+from ._checks import check_increasing, is_concrete, library_checks_as_nan
 from ._types import Array, ArrayLike, Float, Int
 from .model._atmosphere import AbstractAtmosphere, ISA
 from .model._dynamics import STATE_NAMES, body_to_ned, mass_matrix_margin, vector_field
@@ -31,6 +31,7 @@ SOLVER_FAILED = 2
 NONFINITE_STATE = 3
 ALTITUDE_OUT_OF_RANGE = 4
 MASS_MATRIX_NOT_POSITIVE = 5
+INVALID_INPUT = 6
 STATUS_MESSAGES = {
     SUCCESS: "success",
     MAX_STEPS_REACHED: "the solver reached max_steps before the last time",
@@ -39,6 +40,9 @@ STATUS_MESSAGES = {
     ALTITUDE_OUT_OF_RANGE: "the trajectory left the atmosphere model's altitude range",
     MASS_MATRIX_NOT_POSITIVE: "the mass matrix of Eqns 1-2 is not positive definite for these parameters "
     "(apparent-mass scales too large for the inertia); the trajectory was not integrated",
+    INVALID_INPUT: "an input found bad inside a compiled program (a cost function's): the initial state is NaN or "
+    "inf or starts outside the atmosphere model's altitude range, or a mass, inertia, area, length or radius of the "
+    "system is not finite and > 0; the trajectory was not integrated (its states are NaN)",
 }
 
 
@@ -101,33 +105,42 @@ class _Dynamics(eqx.Module):
     wind: AbstractWind
     atmosphere: AbstractAtmosphere
     effects: tuple
-    active: Array  # 0.0 freezes the state (used when the mass matrix is invalid)
+    active: Array  # 0.0 freezes the state (used when the mass matrix or an input is invalid)
 
     def __call__(self, t, y, args):
-        return self.active * vector_field(t, y, self.system, self.params, self.wind, self.atmosphere, self.effects)
+        dy = vector_field(t, y, self.system, self.params, self.wind, self.atmosphere, self.effects)
+        return jnp.where(self.active > 0, dy, jnp.zeros_like(dy))  # exactly dy when active
 
 
 @eqx.filter_jit
 def _solve(system, y0, ts, t0, params, wind, atmosphere, effects, solver, controller, adjoint, max_steps, dt0):
-    system = system.checked()
-    rho0 = atmosphere.density(atmosphere.altitude(y0[11]))
+    """The compiled solve. It holds no host callback (so JAX's persistent cache can keep it):
+    :func:`simulate` checked its inputs before, and a bad traced input that reaches it (from
+    a cost function, which does not raise on traced values) gives status ``INVALID_INPUT``."""
+    inputs_ok = system.valid() & jnp.all(jnp.isfinite(y0))
+    inputs_ok = inputs_ok & atmosphere.in_range(jnp.where(inputs_ok, atmosphere.altitude(y0[11]), 0.0))
+    y0_run = jnp.where(inputs_ok, y0, jnp.zeros_like(y0))  # a finite state to freeze
+    rho0 = atmosphere.density(atmosphere.altitude(y0_run[11]))
     margin_ok = mass_matrix_margin(system, params, rho0) > 0
-    dyn = _Dynamics(system, params, wind, atmosphere, tuple(effects), jnp.where(margin_ok, 1.0, 0.0).astype(y0.dtype))
-    sol = diffrax.diffeqsolve(
-        diffrax.ODETerm(dyn), solver, t0=t0, t1=ts[-1], dt0=dt0, y0=y0,
-        saveat=diffrax.SaveAt(ts=ts), stepsize_controller=controller, adjoint=adjoint,
-        max_steps=max_steps, throw=False,
-    )
-    states = sol.ys
+    active = jnp.where(margin_ok & inputs_ok, 1.0, 0.0).astype(y0.dtype)
+    dyn = _Dynamics(system, params, wind, atmosphere, tuple(effects), active)
+    with library_checks_as_nan():  # diffrax's checks of ts and dt0 repeat simulate's
+        sol = diffrax.diffeqsolve(
+            diffrax.ODETerm(dyn), solver, t0=t0, t1=ts[-1], dt0=dt0, y0=y0_run,
+            saveat=diffrax.SaveAt(ts=ts), stepsize_controller=controller, adjoint=adjoint,
+            max_steps=max_steps, throw=False,
+        )
+    states = jnp.where(inputs_ok, sol.ys, jnp.nan)
     finite = jnp.all(jnp.isfinite(states))
     altitudes = atmosphere.altitude(states[:, 11])
     in_range = jnp.all(atmosphere.in_range(jnp.where(jnp.isfinite(altitudes), altitudes, 0.0)))
     status = jnp.where(
-        ~margin_ok, MASS_MATRIX_NOT_POSITIVE,
+        ~inputs_ok, INVALID_INPUT,
+        jnp.where(~margin_ok, MASS_MATRIX_NOT_POSITIVE,
         jnp.where(sol.result == diffrax.RESULTS.max_steps_reached, MAX_STEPS_REACHED,
         jnp.where(sol.result != diffrax.RESULTS.successful, SOLVER_FAILED,
         jnp.where(~finite, NONFINITE_STATE,
-        jnp.where(~in_range, ALTITUDE_OUT_OF_RANGE, SUCCESS)))),
+        jnp.where(~in_range, ALTITUDE_OUT_OF_RANGE, SUCCESS))))),
     ).astype(jnp.int32)
     outputs = output_channels(states)
     for eff in effects:
@@ -146,12 +159,15 @@ def step_size_controller(solver, stepsize_controller, rtol, atol):
     return diffrax.ConstantStepSize()
 
 
-def _check_inputs(y0, ts, t0, atmosphere):
+def _check_inputs(y0, ts, t0, atmosphere, raise_traced=True):
+    """Shape checks; value checks of concrete inputs (``ValueError``); with ``raise_traced``,
+    ``eqx.error_if`` on traced ones (in the caller's program)."""
     if jnp.shape(y0) != (12,):
         raise ValueError(f"y0 must have shape (12,) = [u, v, w, p, q, r, phi, theta, psi, X, Y, Z], got {jnp.shape(y0)}")
     if jnp.ndim(ts) != 1 or jnp.shape(ts)[0] < 1:
         raise ValueError(f"ts must be a 1-D array of at least one sample time, got shape {jnp.shape(ts)}")
-    ts = check_increasing("ts (sample times)", ts)
+    if raise_traced or is_concrete(ts):
+        ts = check_increasing("ts (sample times)", ts)
     if is_concrete((y0, atmosphere.datum_altitude)):
         y = np.asarray(y0)
         bad = np.flatnonzero(~np.isfinite(y))
@@ -163,12 +179,16 @@ def _check_inputs(y0, ts, t0, atmosphere):
                 f"initial altitude {h0:.1f} m (Z0 = {y[11]:.1f} m) is outside the atmosphere model's range "
                 f"[{atmosphere.h_min:.0f}, {atmosphere.h_max:.0f}] m"
             )
-    else:
+    elif raise_traced:
         y0 = eqx.error_if(y0, ~jnp.all(jnp.isfinite(y0)), "y0 (initial state) contains NaN or inf")
         h0 = atmosphere.altitude(y0[11])
         y0 = eqx.error_if(y0, ~atmosphere.in_range(h0), "initial altitude is outside the atmosphere model's range")
-    if t0 is not None and is_concrete(t0) and is_concrete(ts) and float(t0) > float(np.asarray(ts)[0]):
-        raise ValueError(f"t0 = {float(t0)} s is after the first sample time ts[0] = {float(np.asarray(ts)[0])} s")
+    if t0 is not None:
+        if is_concrete(t0) and is_concrete(ts):
+            if float(t0) > float(np.asarray(ts)[0]):
+                raise ValueError(f"t0 = {float(t0)} s is after the first sample time ts[0] = {float(np.asarray(ts)[0])} s")
+        elif raise_traced:
+            ts = eqx.error_if(ts, jnp.asarray(t0) > ts[0], "t0 is after the first sample time ts[0]")
     return y0, ts
 
 
@@ -222,9 +242,23 @@ def simulate(
 
     Raises:
         ValueError: wrong shapes, a non-increasing time grid, NaN in ``y0``, an initial
-            altitude outside the atmosphere model, ``t0 > ts[0]`` (concrete inputs). For
-            traced inputs the same checks raise at run time through ``eqx.error_if``.
+            altitude outside the atmosphere model, ``t0 > ts[0]``, a bad system value, a
+            ``dt0`` that is not > 0 (concrete inputs, checked in Python before the compiled
+            solve, which itself holds no host callback and so is kept by the persistent
+            compilation cache). For traced inputs (``simulate`` inside your ``jit`` or
+            ``vmap``) the same checks raise at run time through ``eqx.error_if``, whose host
+            callbacks keep *your* program out of that cache.
     """
+    return _simulate(system, y0, ts, params=params, wind=wind, atmosphere=atmosphere, effects=effects, t0=t0,
+                     solver=solver, rtol=rtol, atol=atol, max_steps=max_steps, dt0=dt0,
+                     stepsize_controller=stepsize_controller, adjoint=adjoint, raise_traced=True)
+
+
+def _simulate(system, y0, ts, *, params, wind, atmosphere, effects, t0, solver, rtol, atol, max_steps, dt0,
+              stepsize_controller, adjoint, raise_traced):
+    """:func:`simulate`; ``raise_traced=False`` (the cost functions, whose fixed inputs were
+    checked when the cost was built) adds no ``eqx.error_if`` for traced values: a bad one
+    gives status ``INVALID_INPUT`` (or another non-zero status), never a host callback."""
     y0 = jnp.asarray(y0, dtype=float)
     ts = jnp.asarray(ts, dtype=float)
     if not isinstance(system, ParachuteSystem):
@@ -232,9 +266,13 @@ def simulate(
     for eff in effects:
         if not isinstance(eff, AbstractEffect):
             raise ValueError(f"every effect must be an AbstractEffect, got {type(eff).__name__}")
-    y0, ts = _check_inputs(y0, ts, t0, atmosphere)
+    if raise_traced or is_concrete(system):
+        system = system.checked()  # concrete: ValueError now; traced: error_if in the caller's program
+    y0, ts = _check_inputs(y0, ts, t0, atmosphere, raise_traced)
     t0 = ts[0] if t0 is None else jnp.asarray(t0, dtype=ts.dtype)
     controller = step_size_controller(solver, stepsize_controller, rtol, atol)
     if isinstance(controller, diffrax.ConstantStepSize) and dt0 is None:
         raise ValueError(f"constant steps (solver {type(solver).__name__}) need a step: give dt0 [s]")
+    if dt0 is not None and is_concrete(dt0) and not (np.isfinite(float(dt0)) and float(dt0) > 0):
+        raise ValueError(f"dt0 must be finite and > 0 [s], got {float(dt0)}")
     return _solve(system, y0, ts, t0, params, wind, atmosphere, tuple(effects), solver, controller, adjoint, max_steps, dt0)

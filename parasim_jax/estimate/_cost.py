@@ -19,7 +19,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .._simulate import OUTPUT_NAMES, Trajectory, simulate
+from .._checks import check_increasing
+from .._simulate import OUTPUT_NAMES, Trajectory, _simulate
 from ..model._atmosphere import AbstractAtmosphere, ISA
 from ..model._system import G12, ParachuteSystem
 from ..model._wind import AbstractWind
@@ -36,6 +37,12 @@ class PEMCost(eqx.Module):
     cost; :meth:`normalised` takes the optimiser's normalised vector. A trajectory that fails
     (any non-zero ``Trajectory.status``) costs ``+inf``, so an optimiser treats it as worse
     than anything and it never poisons a batch.
+
+    Its fixed inputs (the system's values, the strictly increasing ``ts``) are checked once,
+    when it is built (``ValueError``). Inside compiled programs it then adds no ``eqx.error_if``
+    (no host callback, so the study's programs go into the persistent compilation cache): an
+    initial state from ``theta`` that is NaN or outside the atmosphere's range gives the
+    trajectory status ``INVALID_INPUT``, so the cost ``+inf``, as any other failure.
 
     Attributes:
         system, wind, atmosphere, effects: the model (effects as a ``{label: module}`` dict).
@@ -76,6 +83,10 @@ class PEMCost(eqx.Module):
     pool_slots: int | None = eqx.field(static=True, default=None)
     weight_rule: str = eqx.field(static=True, default="paper")
 
+    def __check_init__(self):
+        self.system.checked()  # concrete values: ValueError now (as ParachuteSystem's own check)
+        check_increasing("PEMCost.ts (sample times)", self.ts)
+
     def _errors(self, yhat):
         """``mask * (y - yhat)``: 0 wherever the sample is missing (whatever ``y`` and
         ``yhat`` hold there); exactly ``y - yhat`` where ``mask == 1``."""
@@ -89,11 +100,12 @@ class PEMCost(eqx.Module):
         ``diffrax.ForwardMode()`` for ``jax.jvp`` / ``jax.jacfwd``).
         """
         params, y0, effects = self.space.assemble(theta, self.fixed, self.effects)
-        return simulate(
+        return _simulate(
             self.system, y0, self.ts, params=params, wind=self.wind, atmosphere=self.atmosphere,
-            effects=effects, rtol=self.rtol, atol=self.atol, max_steps=self.max_steps,
+            effects=effects, t0=None, rtol=self.rtol, atol=self.atol, max_steps=self.max_steps,
             solver=self.solver, stepsize_controller=self.stepsize_controller, dt0=self.dt0,
             adjoint=adjoint if adjoint is not None else diffrax.RecursiveCheckpointAdjoint(),
+            raise_traced=False,  # checked when built; a bad traced y0 is a status (cost +inf)
         )
 
     def residuals(self, theta) -> jnp.ndarray:

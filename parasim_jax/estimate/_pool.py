@@ -115,7 +115,11 @@ def pooled_costs(cost, theta, threshold=None, *, slots: int | None = None, retur
     thr = jnp.full((n,), jnp.inf, theta.dtype) if threshold is None else jnp.asarray(threshold, theta.dtype)
     thr = jnp.where(jnp.isnan(thr), jnp.inf, thr)
 
-    system, wind, atm = cost.system.checked(), cost.wind, cost.atmosphere
+    # No eqx.error_if here (a host callback keeps a program out of the persistent compilation
+    # cache): the cost checked its system when it was built, and a traced system or initial
+    # state that is bad makes the simulation fail (cost +inf), as in PEMCost.predict.
+    system, wind, atm = cost.system, cost.wind, cost.atmosphere
+    system_ok = system.valid()
     ts, y_meas, weights, channels = cost.ts, cost.y, cost.weights, cost.channels
     mask = cost.mask  # (n, k): 0 where a sample is missing (multi-rate data), so it adds nothing
     n_ts = ts.shape[0]
@@ -139,7 +143,8 @@ def pooled_costs(cost, theta, threshold=None, *, slots: int | None = None, retur
         tnext = jnp.minimum(tnext, t1)
         return margin, dict(
             args=args, tprev=t0, tnext=tnext, y=y0, sstate=solver.init(term, t0, tnext, y0, args), cstate=cstate,
-            j=jnp.zeros((), jnp.int32), acc=jnp.zeros((), theta.dtype), ok=margin > 0, thr=threshold_i,
+            j=jnp.zeros((), jnp.int32), acc=jnp.zeros((), theta.dtype),
+            ok=(margin > 0) & system_ok & jnp.all(jnp.isfinite(y0)), thr=threshold_i,
             steps=jnp.zeros((), jnp.int32),
         )
 

@@ -8,7 +8,7 @@ import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
 
-from .._checks import check_positive, is_concrete
+from .._checks import all_positive, check_positive, is_concrete
 from .._types import Array, Float
 from ._table import Table1D
 
@@ -40,7 +40,8 @@ class ParachuteSystem(eqx.Module):
     Raises:
         ValueError: at construction, when a mass, inertia, area, length or radius is not
             finite and positive, or an arm is not a 3-vector. (Traced values are checked
-            inside :func:`parasim_jax.simulate` with ``eqx.error_if``.)
+            by :func:`parasim_jax.simulate` with ``eqx.error_if`` in the caller's program, and
+            by the cost functions through :meth:`valid`.)
     """
 
     mass: Float[Array, ""]
@@ -59,7 +60,7 @@ class ParachuteSystem(eqx.Module):
     gravity: Float[Array, ""] = eqx.field(default=STANDARD_GRAVITY)
 
     def __check_init__(self):
-        for name in ("mass", "Ixx", "Iyy", "Izz", "R_p", "l_SL", "S_ref", "c_ref", "gravity"):
+        for name in _POSITIVE_FIELDS:
             check_positive(name, getattr(self, name), where="ParachuteSystem")
         for name in ("R_CB", "R_DB"):
             arm = getattr(self, name)
@@ -71,11 +72,30 @@ class ParachuteSystem(eqx.Module):
             raise ValueError(f"ParachuteSystem.J1 must be finite, got {self.J1!r}")
 
     def checked(self) -> "ParachuteSystem":
-        """Return self with value checks attached (``eqx.error_if``), for use inside ``jit``."""
+        """Return self with value checks attached, for use inside ``jit``.
+
+        Concrete values are checked at once (``ValueError``) and returned as they are; traced
+        ones get an ``eqx.error_if`` each, a host callback that keeps the program that holds
+        it out of the persistent compilation cache (see :mod:`parasim_jax._checks`).
+        """
         leaves = {}
-        for name in ("mass", "Ixx", "Iyy", "Izz", "R_p", "l_SL", "S_ref", "c_ref", "gravity"):
+        for name in _POSITIVE_FIELDS:
             leaves[name] = check_positive(name, getattr(self, name), where="ParachuteSystem")
+        if is_concrete(list(leaves.values())):
+            return self
         return eqx.tree_at(lambda s: [getattr(s, n) for n in leaves], self, list(leaves.values()))
+
+    def valid(self) -> Array:
+        """A boolean array: every mass, inertia, area, length and radius is finite and > 0.
+
+        The callback-free form of :meth:`checked`, for programs that report a bad traced
+        system through a status (the cost functions) rather than by raising.
+        """
+        return all_positive(*(getattr(self, name) for name in _POSITIVE_FIELDS))
+
+
+#: the fields that must be finite and > 0
+_POSITIVE_FIELDS = ("mass", "Ixx", "Iyy", "Izz", "R_p", "l_SL", "S_ref", "c_ref", "gravity")
 
 
 # --- The G-12 preset -------------------------------------------------------------------
