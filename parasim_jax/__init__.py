@@ -9,6 +9,12 @@ for XLA's classic CPU kernel emitters, which compile this model's programs about
 faster at the same run time (``PARASIM_JAX_CPU_FAST_COMPILE=0`` to opt out; see
 :func:`_xla_flags`). Both only take effect if set before JAX's CPU backend starts, and
 neither overrides a flag already in ``XLA_FLAGS``.
+
+Importing parasim_jax also switches on JAX's persistent compilation cache, in
+``$XDG_CACHE_HOME/parasim_jax/jax/<machine>`` (``~/.cache/...`` by default), so that a second
+run loads its compiled programs instead of compiling them again; ``PARASIM_JAX_CACHE=0``
+before importing opts out, ``PARASIM_JAX_CACHE=/a/folder`` picks the folder, and a cache
+set up for JAX by the user is left alone (see :mod:`parasim_jax._cache`).
 """
 
 import os as _os
@@ -63,6 +69,10 @@ import jax as _jax  # noqa: E402
 
 if _os.environ.get("PARASIM_JAX_X64", "1") != "0":
     _jax.config.update("jax_enable_x64", True)
+
+from . import _cache  # noqa: E402
+
+_cache.configure()
 
 from ._interrupt import Interrupted as Interrupted
 from ._parallel import batch_vmap as batch_vmap
