@@ -1,10 +1,21 @@
-"""Shared fixtures. x64 is switched on by importing parasim_jax; seeds are fixed."""
+"""Shared fixtures. x64 is switched on by importing parasim_jax; seeds are fixed.
 
-import jax
-import numpy as np
-import pytest
+The suite's compiled programs go to a persistent compilation cache of this checkout,
+``.pytest_cache/jax`` (git-ignored), so the two xdist workers and later runs load what another
+already compiled; ``PARASIM_JAX_CACHE`` set in the environment (``0`` for none, or a folder)
+wins. It must be set before parasim_jax is imported (see ``parasim_jax/_cache.py``).
+"""
 
-import parasim_jax as ps
+import os
+from pathlib import Path
+
+os.environ.setdefault("PARASIM_JAX_CACHE", str(Path(__file__).resolve().parents[1] / ".pytest_cache" / "jax"))
+
+import jax  # noqa: E402
+import numpy as np  # noqa: E402
+import pytest  # noqa: E402
+
+import parasim_jax as ps  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
 
