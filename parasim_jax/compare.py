@@ -118,6 +118,10 @@ def main(argv: list[str] | None = None) -> int:
     missing = [c for c in args.channels if c not in data.channels]
     if missing:
         parser.error(f"--channels: the data has no channel(s) {', '.join(missing)}")
+    from .cli._common import memory_guard, study_bytes
+
+    longest = max(args.spsa_iterations, args.adam_iterations, args.lbfgs_iterations, args.lm_iterations)
+    memory_guard(parser, "--starts/--*-iterations", study_bytes(args.starts, longest, len(data)))
     system, atmosphere, _ = load_model(parser, args, data)
     config = CompareConfig(
         methods=args.methods, n_starts=args.starts, seed=args.seed, spsa_iterations=args.spsa_iterations,

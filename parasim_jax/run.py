@@ -216,6 +216,10 @@ def main(argv: list[str] | None = None) -> int:
     if missing:
         parser.error(f"--channels: the data {data_path} has no channel(s) {', '.join(missing)} "
                      f"(it has {', '.join(data.channels)})")
+    from .cli._common import memory_guard, study_bytes
+
+    memory_guard(parser, "--starts/--iterations", study_bytes(
+        args.starts, args.iterations, len(data), evaluations_at_once=2 * args.gradient_averages + 1))
     system, atmosphere, system_check = load_model(parser, args, data)
     kw = {} if args.target_step is None else {"target_step": args.target_step}
     kw.update({k: getattr(args, k) for k in ("rescale_rho", "rescale_max") if getattr(args, k) is not None})

@@ -216,7 +216,9 @@ def test_every_cli_checks_its_output_before_any_work(cli, short_data, tmp_path, 
     ("run", ["--seed", "1" + "0" * 20], ["--seed", "<="]),
     ("compare", ["--seed", "1" + "0" * 20], ["--seed", "<="]),
     ("simulate_cli", ["--duration", "1e9", "--rate", "1e9"], ["--duration", "--rate", "at most 1,000,000"]),
-], ids=["run-seed", "compare-seed", "simulate-huge"])
+    ("run", ["--starts", "1000000000"], ["--starts/--iterations", "GiB of memory"]),
+    ("compare", ["--lm-iterations", "100000000000"], ["--starts/--*-iterations", "GiB of memory"]),
+], ids=["run-seed", "compare-seed", "simulate-huge", "run-huge", "compare-huge"])
 def test_huge_requests_are_refused_before_any_work(cli, args, words, short_data, tmp_path, capsys):
     import importlib
 

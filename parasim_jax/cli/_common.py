@@ -189,3 +189,34 @@ def run_folder(parser, output, kind: str, *, option: str = "--output"):
     except ValueError as e:
         parser.error(f"{option}: {e}")
     return out
+
+
+def physical_memory_bytes() -> int | None:
+    """This machine's physical memory [bytes], or None where the system does not say."""
+    import os
+
+    try:
+        return int(os.sysconf("SC_PHYS_PAGES")) * int(os.sysconf("SC_PAGE_SIZE"))
+    except (ValueError, OSError, AttributeError):
+        return None
+
+
+def memory_guard(parser, options: str, nbytes: float) -> None:
+    """Refuse (``parser.error``, exit 2) a request whose arrays alone would need more than
+    this machine's physical memory, before any work, instead of an out-of-memory traceback
+    (or a swapping machine) later. ``options`` names what to lower, ``nbytes`` is a lower
+    estimate of what the request holds in memory."""
+    mem = physical_memory_bytes()
+    if mem is not None and nbytes > mem:
+        parser.error(f"{options}: this request needs at least {nbytes / 2**30:.3g} GiB of memory, more than this "
+                     f"machine's {mem / 2**30:.3g} GiB; ask for less")
+
+
+def study_bytes(n_starts: int, n_iterations: int, n_samples: int, n_parameters: int = 19,
+                evaluations_at_once: int = 3) -> float:
+    """A lower estimate of a multistart fit's memory [bytes]: the per-iteration history of
+    every start (its iterate and six numbers, float64) and one batch of simulations (12
+    states and 12 outputs at every sample, ``evaluations_at_once`` per start)."""
+    history = float(n_starts) * (float(n_iterations) + 1) * (n_parameters + 6) * 8
+    batch = float(n_starts) * n_samples * 24 * 8 * evaluations_at_once
+    return history + batch
