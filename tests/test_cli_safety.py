@@ -228,6 +228,21 @@ def test_huge_requests_are_refused_before_any_work(cli, args, words, short_data,
     assert not (tmp_path / "out").exists()
 
 
+@pytest.mark.parametrize("option", ["--system", "--atmosphere", "--truth"])
+@pytest.mark.parametrize("content, words", [
+    (json.dumps({"preset": "G12"}).encode("utf-16"), "not UTF-8 text"),
+    (b"[" * 200_000 + b"]" * 200_000, "nested too deeply"),
+], ids=["utf-16", "deep"])
+def test_bad_json_files_exit_2_naming_the_option_and_the_file(option, content, words, short_data, tmp_path, capsys):
+    from parasim_jax import run as cli
+
+    f = tmp_path / "bad.json"
+    f.write_bytes(content)
+    _exit_2(cli.main, ["--data", str(short_data[0]), option, str(f), "--starts", "1", "--iterations", "1", "--quiet",
+                       "--output", str(tmp_path / "out")], capsys, option, str(f), words)
+    assert not (tmp_path / "out").exists()
+
+
 # --- the study: run folder written safely ------------------------------------------------------
 
 

@@ -84,6 +84,15 @@ def add_model_options(parser: argparse.ArgumentParser) -> None:
                         "(default: the dataset's own, recorded by the ingest, else the ISA at its datum_altitude_m)")
 
 
+def _file_error(path, e: BaseException) -> str:
+    """The message of a JSON file's error, naming the file where the error does not."""
+    if isinstance(e, UnicodeDecodeError):
+        return f"{path}: not UTF-8 text (byte {e.start}); save it as UTF-8"
+    if isinstance(e, RecursionError):
+        return f"{path}: the JSON is nested too deeply"
+    return str(e)
+
+
 def load_model(parser: argparse.ArgumentParser, args, data):
     """``(system, atmosphere)`` from ``--system`` / ``--atmosphere`` (or their defaults), checked
     before any long work: a bad file exits with status 2; data that cannot be the system (its
@@ -95,12 +104,12 @@ def load_model(parser: argparse.ArgumentParser, args, data):
 
     try:
         system = read_system(args.system) if args.system is not None else G12()
-    except (ValueError, FileNotFoundError) as e:
-        parser.error(f"--system: {e}")
+    except (ValueError, FileNotFoundError, RecursionError) as e:
+        parser.error(f"--system: {_file_error(args.system, e)}")
     try:
         atmosphere = data_atmosphere(data, args.atmosphere)
-    except (ValueError, FileNotFoundError) as e:
-        parser.error(f"--atmosphere: {e}")
+    except (ValueError, FileNotFoundError, RecursionError) as e:
+        parser.error(f"--atmosphere: {_file_error(args.atmosphere, e)}")
     from ..estimate._descent import check_system
 
     try:
