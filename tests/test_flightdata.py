@@ -459,3 +459,36 @@ def test_bundled_dataset_and_its_truth():
     nominal = ps.simulate(ps.G12(), true_y0(truth), data.t, wind=data.wind(), rtol=1e-9, atol=1e-9, max_steps=100_000)
     # the nominal model is clearly distinguishable from the truth: it falls slower (C_d 0.80 vs 0.74)
     assert float(np.asarray(nominal["Z"])[-1] - clean["Z"][-1]) < -30.0
+
+
+# --- seeded random corruptions (a stand-in for property-based tests) --------------------------
+
+
+JUNK = ("abc", "nan", "inf", "-inf", "1e999", "--1", "1,5", '"', "0x10", "1 2", "\u00b0", "NaN", "1e", ".")
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_random_cell_corruptions_give_a_clear_error_or_a_valid_read(tmp_path, seed):
+    """Any one cell of a valid file replaced by junk, or emptied: the reader either returns a
+    dataset (an empty channel cell is a missing sample) or raises a ValueError that names the
+    file, the column and the row -- never another exception."""
+    rng = np.random.default_rng(seed)
+    (tmp_path / JSON_NAME).write_text(json.dumps(GOOD_SIDECAR))
+    header, *rows = GOOD_CSV.strip().split("\n")
+    cols = header.split(",")
+    for _ in range(60):
+        cells = [r.split(",") for r in rows]
+        i, j = int(rng.integers(len(cells))), int(rng.integers(len(cols)))
+        cells[i][j] = "" if rng.random() < 0.2 else str(rng.choice(JUNK))
+        (tmp_path / CSV_NAME).write_text(header + "\n" + "\n".join(",".join(c) for c in cells) + "\n")
+        try:
+            d = read_flight_data(tmp_path / CSV_NAME)
+        except ValueError as e:
+            msg = str(e)
+            assert msg.startswith(str(tmp_path / CSV_NAME)), msg
+            assert f"row {i + 1} (line {i + 2})" in msg or "ragged" in msg or "not a readable CSV" in msg, msg
+            if "ragged" not in msg and "readable" not in msg:
+                assert f"column {cols[j]!r}" in msg or "no channel value" in msg or "time" in msg, msg
+        else:  # only an emptied channel cell reads: as a missing sample
+            assert cells[i][j] == "" and cols[j] in GOOD_SIDECAR["channels"], (i, j, cells[i][j])
+            assert np.isnan(d.channels[cols[j]][i])
