@@ -144,6 +144,49 @@ def test_frozen_parameters_and_per_start_functions():
     np.testing.assert_allclose(res.z, [[0.2, 0.7], [0.5, 0.3]], atol=1e-6)
 
 
+def test_work_pool_fits_each_start_as_a_batch_would():
+    # fit_pooled runs 11 starts through 4 lanes (lanes refilled as their starts stop, each start
+    # with its own function): every start ends where fit_multistart's batches leave it, to the bit
+    from parasim_jax.estimate._gradient import fit_pooled
+
+    class Bumpy(eqx.Module):
+        centre: jnp.ndarray
+
+        def __call__(self, z):
+            return jnp.concatenate([z - self.centre, 0.3 * jnp.sin(7 * z) * z])
+
+    rng = np.random.default_rng(4)
+    n = 11
+    centre, z0 = rng.random((n, 3)), rng.random((n, 3))
+    lo, hi = np.zeros((n, 3)), np.ones((n, 3))
+    lo[3, 1] = hi[3, 1] = 0.25  # a frozen parameter
+    est = ps.LeastSquaresFit(max_iterations=30)
+    pooled = fit_pooled(est, Bumpy(centre), z0, lo, hi, fn_axes=Bumpy(0), lanes=4, chunk_size=3)
+    parts = [ps.fit_multistart(est, Bumpy(centre[i:i + 4]), z0[i:i + 4], lo[i:i + 4], hi[i:i + 4], progress=False,
+                               fn_axes=Bumpy(0)) for i in range(0, n, 4)]
+    its = np.concatenate([np.asarray(r.n_iterations) for r in parts])
+    assert len(set(its.tolist())) > 2  # the starts stop at different iterations: lanes were refilled
+    np.testing.assert_array_equal(pooled.z, np.concatenate([np.asarray(r.z) for r in parts]))
+    np.testing.assert_array_equal(pooled.cost, np.concatenate([np.asarray(r.cost) for r in parts]))
+    np.testing.assert_array_equal(pooled.n_iterations, its)
+    np.testing.assert_array_equal(pooled.stop, np.concatenate([np.asarray(r.stop) for r in parts]))
+    assert pooled.z[3, 1] == 0.25
+    # a start fed in when start 2 stops (from where it stopped, with start 5's function) joins
+    # the pool and ends where its own batch would
+    def lane_fn(rows):
+        return Bumpy(np.stack([centre[r if r < n else 5] for r in rows]))
+
+    def feed(j, z):
+        return [(z + 0.1, lo[5], hi[5])] if j == 2 else []
+
+    fed = fit_pooled(est, None, z0, lo, hi, fn_axes=Bumpy(0), lane_fn=lane_fn, feed=feed, lanes=4, chunk_size=3)
+    assert fed.z.shape == (n + 1, 3)
+    np.testing.assert_array_equal(fed.z[:n], pooled.z)
+    alone = ps.fit_multistart(est, Bumpy(centre[5:6]), (pooled.z[2] + 0.1)[None], lo[5:6], hi[5:6], progress=False,
+                              fn_axes=Bumpy(0))
+    np.testing.assert_array_equal(fed.z[n], np.asarray(alone.z)[0])
+
+
 # -- the hidden-effect scenarios -------------------------------------------------------------
 
 

@@ -29,7 +29,7 @@ import numpy as np
 from .._simulate import OUTPUT_NAMES, output_channels
 from ..data._flightdata import PAPER_CHANNELS
 from ..estimate._cost import PEMCost, make_pem_cost
-from ..estimate._gradient import LeastSquaresFit, fit_multistart
+from ..estimate._gradient import LeastSquaresFit, fit_pooled
 from ..estimate._parameters import MODEL_PARAMETER_NAMES, Parameter, ParameterSpace, paper_parameters
 from ..estimate._study import first_samples, initial_guesses
 from ..model._dynamics import body_to_ned, flight_conditions, vector_field
@@ -382,7 +382,8 @@ class CandidateModels:
         channels: fitted channels (default the paper's positions and velocities).
         system: the parachute (default ``G12()``).
         atmosphere: the day's atmosphere (default the dataset's own: :func:`~parasim_jax.data_atmosphere`).
-        batch: models fitted per compiled batch (fits are padded to it).
+        batch: models fitted at once: the lanes of the fits' work pool (one compiled program of
+            that width serves any number of models; a lane whose fit stopped takes the next).
         iterations: Levenberg-Marquardt steps per fit.
 
     Raises:
@@ -424,6 +425,11 @@ class CandidateModels:
         self.batch = int(batch)
         self.iterations = int(iterations)
         self.patience = 5
+        #: LM iterations between the work pool's collections of stopped fits
+        self.chunk_size = 5
+        #: one entry per :meth:`fit` call: its description, models, each model's LM iterations,
+        #: the lane-iterations the pool ran (lanes x iterations: the work) and seconds
+        self.fit_log: list = []
         self.sigma: np.ndarray | None = None
         self.width = self.n_base + max(len(g) for g in self.groups.values())
 
@@ -517,50 +523,70 @@ class CandidateModels:
 
     # -- fitting ----------------------------------------------------------------------------
     def fit(self, models: Sequence[tuple], *, iterations: int | None = None, progress: bool = False,
-            desc: str = "fits") -> list[ModelFit]:
-        """Fit several models at once.
+            desc: str = "fits", then=None) -> list[ModelFit]:
+        """Fit several models at once, through one work pool of :attr:`batch` lanes.
 
         Args:
             models: ``[(effects, z0, fixed), ...]``: effect labels switched on, a normalised
                 start ``(p,)`` and ``{name: physical value}`` to freeze (may be ``{}``).
             iterations: LM steps (default the search's).
+            then: called as ``then(i, theta)`` as soon as model ``i`` is fitted (``theta``
+                its estimate, physical); returns further models (same form, at most
+                :attr:`width` free parameters) that join the same pool, numbered on.
 
         Returns:
-            one :class:`ModelFit` per model (its statistics need :attr:`sigma`, else nan).
+            one :class:`ModelFit` per model, the added ones last (statistics need
+            :attr:`sigma`, else nan).
         """
         iterations = self.iterations if iterations is None else int(iterations)
         width = max([self.width] + [len(self.free_indices(e, f)) for e, _, f in models])
-        rows = []
-        for effects, z0, fixed in models:
+        models = list(models)
+        zf, idx, act = [], [], []
+
+        def row(model):
+            effects, z0, fixed = model
             lo, hi = self.box(effects, fixed)
             z_fixed = np.clip(np.asarray(z0, dtype=float), lo, hi)
             free = self.free_indices(effects, fixed)
+            if len(free) > width:
+                raise ValueError(f"a model added by `then` has {len(free)} free parameters, more than {width}")
             frozen = np.setdiff1d(np.arange(len(self.space)), free)
             pad = width - len(free)
-            idx = np.concatenate([free, np.repeat(frozen[:1], pad)]).astype(np.int32)
+            ix = np.concatenate([free, np.repeat(frozen[:1], pad)]).astype(np.int32)
             active = np.concatenate([np.ones(len(free)), np.zeros(pad)])
-            w0 = z_fixed[idx]
-            wlo = np.where(active > 0, 0.0, w0)
-            whi = np.where(active > 0, 1.0, w0)
-            rows.append((w0, wlo, whi, z_fixed, idx, active))
-        pad = (-len(rows)) % self.batch
-        rows = rows + [rows[-1]] * pad
+            zf.append(z_fixed)
+            idx.append(ix)
+            act.append(active)
+            w0 = z_fixed[ix]
+            return w0, np.where(active > 0, 0.0, w0), np.where(active > 0, 1.0, w0)
+
+        def z_of(j, w):
+            z = zf[j].copy()
+            z[idx[j][act[j] > 0]] = np.asarray(w)[act[j] > 0]
+            return z
+
+        rows = [row(m) for m in models]
+        lower, span = jnp.asarray(self.lower), jnp.asarray(self.span)
+
+        def lane_fn(r):
+            return _Reduced(self.cost, lower, span, np.stack([zf[j] for j in r]), np.stack([idx[j] for j in r]),
+                            np.stack([act[j] for j in r]))
+
+        def feed(j, w):
+            added = list(then(j, self.theta(z_of(j, w)))) if then is not None else []
+            models.extend(added)
+            return [row(m) for m in added]
+
         est = LeastSquaresFit(max_iterations=iterations, patience=self.patience)
         axes = _Reduced(cost=None, lower=None, span=None, z_fixed=0, idx=0, active=0)
-        zs = []
-        for i in range(0, len(rows), self.batch):
-            chunk = rows[i:i + self.batch]
-            w0, wlo, whi, zf, idx, act = (np.stack([r[j] for r in chunk]) for j in range(6))
-            fn = _Reduced(self.cost, jnp.asarray(self.lower), jnp.asarray(self.span), jnp.asarray(zf),
-                          jnp.asarray(idx), jnp.asarray(act))
-            res = fit_multistart(est, fn, w0, wlo, whi, chunk_size=10, progress=progress, desc=desc, fn_axes=axes)
-            w = np.asarray(res.z)
-            for zf_j, idx_j, act_j, w_j in zip(zf, idx, act, w):
-                z = zf_j.copy()
-                z[idx_j[act_j > 0]] = w_j[act_j > 0]
-                zs.append(z)
-        zs = np.stack(zs)[: len(models)]
-        thetas = self.theta(zs)
+        w0, wlo, whi = (np.stack([r[j] for r in rows]) for j in range(3))
+        t0 = time.perf_counter()
+        res = fit_pooled(est, None, w0, wlo, whi, fn_axes=axes, lane_fn=lane_fn, feed=feed, lanes=self.batch,
+                         chunk_size=self.chunk_size, progress=progress, desc=desc)
+        self.fit_log.append({"desc": desc, "n_models": len(models), "iterations": [int(v) for v in res.n_iterations],
+                             "lane_iterations": self.batch * sum(n for n, _ in res.chunk_times),
+                             "seconds": time.perf_counter() - t0})
+        thetas = self.theta(np.stack([z_of(j, w) for j, w in enumerate(np.asarray(res.z))]))
         return self.summarise([m[0] for m in models], thetas, [m[2] for m in models])
 
     def summarise(self, effects_list, thetas, fixed_list=None) -> list[ModelFit]:
@@ -864,10 +890,31 @@ def diagnose(
     z_est[:nb] = np.clip(z_est[:nb], 0.02, 0.98)
     z_start = search.refit_start(theta0)
     starts = [z_start] + ([z_est] if also_from_estimate else [])
-    polished = search.fit([((), z, {}) for z in starts], progress=progress, desc="nominal polish")
     first = search.summarise([()], theta0[None])[0]
-    nominal = min(polished + [first], key=lambda f: f.chi2)
-    refit_candidates(search, results, chosen, nominal, [z_start], level=level, m=m, progress=progress)
+    # One pool: the polish and the candidates' refits from z_start (which do not depend on it)
+    # start at once; when the polish ends, the refits from its optimum join the same pool.
+    n_pol = len(starts)
+    polish: dict = {}
+    plan: dict = {}
+
+    def then(i, theta):
+        if i >= n_pol:
+            return []
+        polish[i] = theta
+        if len(polish) < n_pol:
+            return []
+        polished = search.summarise([()] * n_pol, np.stack([polish[k] for k in range(n_pol)]))
+        plan["nominal"] = min(polished + [first], key=lambda f: f.chi2)
+        plan["jobs"] = _refit_jobs(search, chosen, plan["nominal"], [z_start])
+        return [((lab,), z, {}) for lab, k, z in plan["jobs"] if k != 1]
+
+    out = search.fit([((), z, {}) for z in starts] + [((lab,), z_start, {}) for lab in chosen], then=then,
+                     progress=progress, desc="nominal polish and refits")
+    nominal = plan["nominal"]
+    early = dict(zip(chosen, out[n_pol:n_pol + len(chosen)]))
+    later = iter(out[n_pol + len(chosen):])
+    fits = [early[lab] if k == 1 else next(later) for lab, k, _ in plan["jobs"]]
+    _judge_best(search, results, chosen, plan["jobs"], fits, nominal, level=level, m=m)
     timings["refits"] = time.perf_counter() - t0
 
     # 4. forward selection: the best claimable effect, then the best addition to it, ...
@@ -1010,6 +1057,24 @@ def _pct(x: float) -> str:
     return f"{x:.2g} %" if x < 1 else f"{x:.1f} %"
 
 
+def _refit_jobs(search: "CandidateModels", chosen: Sequence[str], nominal: ModelFit,
+                starts: Sequence[np.ndarray]) -> list[tuple]:
+    """``[(label, k, z)]``: each candidate's starts in order, ``k`` 0 the nominal optimum,
+    ``1..len(starts)`` the ``starts``, then its extra starts from the nominal optimum."""
+    z_nom = search.z(nominal.theta)
+    return [(lab, k, z) for lab in chosen
+            for k, z in enumerate([z_nom, *starts, *search.extra_starts(lab, z_nom)])]
+
+
+def _judge_best(search, results, chosen, jobs, fits, nominal, *, level, m) -> None:
+    best: dict = {}
+    for (lab, _, _), f in zip(jobs, fits):
+        if lab not in best or f.chi2 < best[lab].chi2:
+            best[lab] = f
+    for lab in chosen:
+        judge(search, results[lab], best[lab], nominal, (lab,), level=level, m=m)
+
+
 def refit_candidates(search: "CandidateModels", results: dict, chosen: Sequence[str], nominal: ModelFit,
                      starts: Sequence[np.ndarray], *, level: float, m: int, progress: bool = False) -> None:
     """Refit each ``chosen`` candidate (nominal + it) and judge it against ``nominal``.
@@ -1018,20 +1083,12 @@ def refit_candidates(search: "CandidateModels", results: dict, chosen: Sequence[
     refit can never end worse than the nominal fit: the LM accepts only steps that lower
     the cost) and from each of ``starts`` (other basins), plus the effect's own extra starts
     (:meth:`CandidateModels.extra_starts`, e.g. a layer's centre across the heights); the
-    best by chi-squared is kept.
+    best by chi-squared is kept (the first of equals, in that order). (:func:`diagnose`
+    does the same, with the refits from ``starts`` in the pool of the nominal polish.)
     """
-    z_nom = search.z(nominal.theta)
-    jobs = []
-    for lab in chosen:
-        for z in [z_nom, *starts, *search.extra_starts(lab, z_nom)]:
-            jobs.append((lab, z))
-    fits = search.fit([((lab,), z, {}) for lab, z in jobs], progress=progress, desc="refits")
-    best: dict = {}
-    for (lab, _), f in zip(jobs, fits):
-        if lab not in best or f.chi2 < best[lab].chi2:
-            best[lab] = f
-    for lab in chosen:
-        judge(search, results[lab], best[lab], nominal, (lab,), level=level, m=m)
+    jobs = _refit_jobs(search, chosen, nominal, starts)
+    fits = search.fit([((lab,), z, {}) for lab, _, z in jobs], progress=progress, desc="refits")
+    _judge_best(search, results, chosen, jobs, fits, nominal, level=level, m=m)
 
 
 @dataclasses.dataclass

@@ -551,6 +551,146 @@ def fit_multistart(
     return result
 
 
+@eqx.filter_jit
+def _merge_lanes(take, new, old):
+    """``new`` where ``take`` (one bool per lane), else ``old``, leaf by leaf (exact)."""
+    def pick(a, b):
+        m = jnp.reshape(take, (-1,) + (1,) * (jnp.ndim(a) - 1))
+        return jnp.where(m, a, b)
+
+    return jax.tree.map(pick, new, old)
+
+
+def _take_lanes(fn, fn_axes, rows):
+    """The per-start leaves of ``fn`` (those ``fn_axes`` marks 0) at ``rows``; the others as they are."""
+    return jax.tree.map(lambda ax, leaf: leaf if ax is None else np.asarray(leaf)[rows], fn_axes, fn,
+                        is_leaf=lambda x: x is None)
+
+
+def fit_pooled(
+    estimator: AbstractEstimator,
+    fn,
+    z0s: ArrayLike,
+    lower: ArrayLike,
+    upper: ArrayLike,
+    *,
+    fn_axes,
+    lane_fn: Callable | None = None,
+    lanes: int = 4,
+    chunk_size: int = 5,
+    feed: Callable | None = None,
+    progress: bool = False,
+    desc: str | None = None,
+) -> FitResult:
+    """:func:`fit_multistart` of many starts through a fixed number of ``lanes`` (a work pool).
+
+    Each lane runs one start; after every compiled chunk of ``chunk_size`` iterations the
+    starts that stopped are collected and their lanes take the next starts waiting (a fresh
+    ``init``, merged into the lane). Each start follows exactly the iterates it would follow
+    in :func:`fit_multistart` (a stopped start's steps are discarded there too; its own
+    iteration count and stopping rules travel with its state), so the results agree, while
+    the work is the sum of the starts' own iterations instead of ``n_starts / lanes``
+    batches each as long as its slowest start, and one compiled program of ``lanes`` lanes
+    serves any number of starts.
+
+    Args:
+        estimator, z0s, lower, upper: as :func:`fit_multistart` (``lower``/``upper`` of shape
+            ``(n_starts, p)``).
+        fn: the function with a leading ``n_starts`` axis on the leaves ``fn_axes`` marks 0
+            (``fn_axes`` as :func:`fit_multistart`'s; required); or None with ``lane_fn``.
+        lane_fn: instead of ``fn``, ``lane_fn(rows)`` returns the function of the starts
+            ``rows`` (an int array, one start per lane, its leaves stacked in that order):
+            what lets ``feed`` add starts.
+        lanes: starts run at once (the vmapped width).
+        chunk_size: iterations between collections.
+        feed: called as ``feed(j, z)`` with each start ``j`` as it stops and its best point
+            ``z``; returns further starts ``[(z0, lower, upper), ...]`` (numbered on from the
+            starts so far, in order; ``lane_fn(rows)`` must know them) that join the queue, e.g.
+            fits that depend on one that just ended.
+        progress, desc: a tqdm bar of the finished starts.
+
+    Returns:
+        :class:`FitResult` with a leading axis over every start, the fed ones last;
+        ``history`` holds only each start's final row (``(n_starts, 1)`` leaves);
+        ``chunk_times`` the ``(iterations, seconds)`` of each compiled chunk the pool ran.
+    """
+    z0s = np.asarray(z0s, dtype=float)
+    if z0s.ndim != 2 or z0s.shape[0] < 1:
+        raise ValueError(f"z0s must have shape (n_starts, p) with n_starts >= 1, got {z0s.shape}")
+    lower = np.broadcast_to(np.asarray(lower, dtype=float), z0s.shape)
+    upper = np.broadcast_to(np.asarray(upper, dtype=float), z0s.shape)
+    if lanes < 1 or chunk_size < 1:
+        raise ValueError(f"lanes and chunk_size must be >= 1, got {lanes}, {chunk_size}")
+    starts = [(z0s[j], lower[j], upper[j]) for j in range(z0s.shape[0])]
+    if lane_fn is None:
+        if fn is None:
+            raise ValueError("give fn (with its per-start leaves stacked) or lane_fn")
+        lane_fn = lambda rows: _take_lanes(fn, fn_axes, rows)  # noqa: E731
+    queue = list(range(len(starts)))
+    lane_job = np.full(lanes, -1)
+    rows = np.zeros(lanes, dtype=int)  # the start whose data each lane holds
+    out: dict = {}
+    states = fn_l = None
+    keys = ("best_z", "best_cost", "iteration", "n_cost", "n_grad", "n_jac", "stop", "done")
+    times = []
+    bar = None
+    if progress:
+        from tqdm.auto import tqdm
+
+        bar = tqdm(total=len(starts), desc=f"{desc or type(estimator).__name__} ({lanes} lanes)", unit="fit")
+    try:
+        while True:
+            free = np.flatnonzero(lane_job < 0)
+            if queue and free.size:
+                take = np.zeros(lanes, dtype=bool)
+                new = queue[: free.size]
+                del queue[: free.size]
+                for lane, job in zip(free, new):
+                    lane_job[lane], rows[lane], take[lane] = job, job, True
+                if states is None:  # first fill: idle lanes repeat the last start (as padding did)
+                    rows[lane_job < 0] = new[-1]
+                for z, lo, hi in (starts[j] for j in new):
+                    if z.shape != starts[0][0].shape or not np.all(hi >= lo):
+                        raise ValueError("every start must have the first one's shape, and upper >= lower")
+                fn_l = lane_fn(rows.copy())
+                z_l, lo_l, hi_l = (jnp.asarray(np.stack([starts[j][i] for j in rows])) for i in range(3))
+                fresh, _ = _init_batch(estimator, fn_l, z_l, lo_l, hi_l, fn_axes)
+                states = fresh if states is None else _merge_lanes(jnp.asarray(take), fresh, states)
+            done = np.asarray(states.done)
+            ready = np.flatnonzero((lane_job >= 0) & done)
+            if ready.size:
+                got = {k: np.asarray(getattr(states, k)) for k in keys}
+                for lane in ready:
+                    j = int(lane_job[lane])
+                    out[j] = {k: got[k][lane] for k in keys}
+                    lane_job[lane] = -1
+                    for z, lo, hi in (feed(j, out[j]["best_z"]) if feed is not None else []):
+                        starts.append((np.asarray(z, dtype=float), np.asarray(lo, dtype=float),
+                                       np.asarray(hi, dtype=float)))
+                        queue.append(len(starts) - 1)
+                        if bar is not None:
+                            bar.total += 1
+                if bar is not None:
+                    bar.update(int(ready.size))
+                if queue:
+                    continue
+            if not queue and np.all(lane_job < 0):
+                break
+            t0 = time.perf_counter()
+            states, _ = _chunk_batch(estimator, fn_l, states, lo_l, hi_l, chunk_size, fn_axes)
+            jax.block_until_ready(states.z)
+            times.append((chunk_size, time.perf_counter() - t0))
+    finally:
+        if bar is not None:
+            bar.close()
+    col = {k: np.stack([out[j][k] for j in range(len(starts))]) for k in keys}
+    stop = np.where(col["stop"] == STOP_RUNNING, STOP_MAX_ITERATIONS, col["stop"])
+    history = FitHistory(cost=col["best_cost"][:, None], z=col["best_z"][:, None], n_cost=col["n_cost"][:, None],
+                         n_grad=col["n_grad"][:, None], n_jac=col["n_jac"][:, None], done=col["done"][:, None])
+    return FitResult(z=col["best_z"], cost=col["best_cost"], n_iterations=col["iteration"], n_cost=col["n_cost"],
+                     n_grad=col["n_grad"], n_jac=col["n_jac"], stop=stop, history=history, chunk_times=tuple(times))
+
+
 def fit(estimator: AbstractEstimator, fn: Callable, z0: ArrayLike, lower: ArrayLike = 0.0,
         upper: ArrayLike = 1.0, **kwargs) -> FitResult:
     """One start of :func:`fit_multistart` (same arguments; leaves without the start axis)."""
