@@ -187,6 +187,27 @@ def test_work_pool_fits_each_start_as_a_batch_would():
     np.testing.assert_array_equal(fed.z[n], np.asarray(alone.z)[0])
 
 
+def test_spectral_peak_null_is_cached_per_sample_times():
+    # the white-noise peaks are simulated once per (times, frequencies, n_sim, seed): a second
+    # series on the same times reuses them, other times get their own, and the p-values are
+    # those of a fresh simulation
+    from parasim_jax.diagnose import _periodic
+
+    rng = np.random.default_rng(5)
+    t1, t2 = np.arange(200.0), np.sort(rng.uniform(0, 150, 180))
+    xs = [(t1, np.sin(t1 / 3) * 0.3 + rng.standard_normal(200)), (t1, rng.standard_normal(200)),
+          (t2, np.cos(t2 / 5) * 0.4 + rng.standard_normal(180))]
+    _periodic._NULL_PEAKS.clear()
+    cached = [_periodic.spectral_peak(t, x, n_sim=199) for t, x in xs]
+    assert len(_periodic._NULL_PEAKS) == 2
+    fresh = []
+    for t, x in xs:
+        _periodic._NULL_PEAKS.clear()
+        fresh.append(_periodic.spectral_peak(t, x, n_sim=199))
+    assert cached == fresh
+    assert cached[0]["p_value"] != cached[1]["p_value"]
+
+
 # -- the hidden-effect scenarios -------------------------------------------------------------
 
 

@@ -47,6 +47,30 @@ def _periodogram(t, X, f):
 MIN_PERIOD = 2.0
 
 
+#: The simulated white-noise peaks per (sample times, frequencies, n_sim, seed, chunk): they do
+#: not depend on the series, and a diagnosis asks for the same times many times (every
+#: channel of single-rate data, every fit). At most 64 entries.
+_NULL_PEAKS: dict = {}
+
+
+def _null_peaks(t, f, n_sim, seed, chunk):
+    import hashlib
+
+    key = (hashlib.sha1(t.tobytes()).hexdigest(), hashlib.sha1(f.tobytes()).hexdigest(), int(n_sim), seed, int(chunk))
+    hit = _NULL_PEAKS.get(key) if isinstance(seed, (int, np.integer)) else None
+    if hit is None:
+        rng = np.random.default_rng(seed)
+        hit = np.concatenate([np.max(_periodogram(t, rng.normal(size=(t.size, min(chunk, n_sim - i))), f), axis=0)
+                              for i in range(0, n_sim, chunk)])
+        hit.setflags(write=False)
+        if not isinstance(seed, (int, np.integer)):
+            return hit
+        if len(_NULL_PEAKS) >= 64:
+            _NULL_PEAKS.pop(next(iter(_NULL_PEAKS)))
+        _NULL_PEAKS[key] = hit
+    return hit
+
+
 def spectral_peak(t, x, *, min_period: float | None = MIN_PERIOD, max_period: float | None = None, n_sim: int = 999,
                   seed: int = 0, chunk: int = 100) -> dict | None:
     """The strongest periodic component of ``x(t)`` (NaN samples are dropped).
@@ -71,9 +95,7 @@ def spectral_peak(t, x, *, min_period: float | None = MIN_PERIOD, max_period: fl
     w = 2 * np.pi * f[k]
     A = np.stack([np.ones_like(t), np.cos(w * t), np.sin(w * t)], axis=1)
     coef = np.linalg.lstsq(A, x, rcond=None)[0]
-    rng = np.random.default_rng(seed)
-    peak_sim = np.concatenate([np.max(_periodogram(t, rng.normal(size=(t.size, min(chunk, n_sim - i))), f), axis=0)
-                               for i in range(0, n_sim, chunk)])
+    peak_sim = _null_peaks(t, f, n_sim, seed, chunk)
     p = (1 + int(np.sum(peak_sim >= P[k]))) / (n_sim + 1)
     return {"period_s": float(1.0 / f[k]), "amplitude": float(np.hypot(coef[1], coef[2])), "power": float(P[k]),
             "p_value": p, "n_sim": int(n_sim), "n_samples": int(t.size)}
