@@ -208,6 +208,49 @@ def test_spectral_peak_null_is_cached_per_sample_times():
     assert cached[0]["p_value"] != cached[1]["p_value"]
 
 
+def test_forward_selection_considers_every_refitted_candidate(monkeypatch):
+    # "b" was refitted but not significant alone; on top of "a" it is what is missing. The
+    # selection must try it (with its extra starts) and add it.
+    from parasim_jax.diagnose import _search
+
+    def mfit(effects, chi2):
+        return _search.ModelFit(effects=tuple(effects), free=(), theta=np.array([chi2]), pem_cost=chi2, chi2=chi2,
+                                n_params=len(effects), aic=chi2, bic=chi2, residuals=Passes(chi2 < 2), status=0)
+
+    class Passes:
+        def __init__(self, ok):
+            self.passes = ok
+
+    class Search:
+        def z(self, theta):
+            return np.asarray(theta)
+
+        def extra_starts(self, label, z):
+            return [np.array([-1.0])] if label == "b" else []
+
+        def fit(self, models, **kw):
+            # "b" on top of "a" is found only from its extra start
+            return [mfit(e, 1.0 if (e == ("a", "b") and z[0] < 0) else 5.0) for e, z, _ in models]
+
+    def fake_judge(search, r, fit, reference, effects, *, level, m):
+        r.refit = fit
+        r.claimable = fit.chi2 < reference.chi2
+        r.reasons = [] if r.claimable else ["no better"]
+        r.lr, r.lr_p, r.wald_p, r.cost_reduction, r.estimates = reference.chi2 - fit.chi2, 0.0, 0.0, 0.5, {}
+        return r
+
+    monkeypatch.setattr(_search, "judge", fake_judge)
+    base = dict(description="", parameters=("x",), score=0.0, score_dof=1, score_p=1.0, distinguishability=1.0,
+                mimicked_by=())
+    results = {"a": _search.CandidateResult(label="a", **base, refit=mfit(("a",), 5.0), significant=True,
+                                            claimable=True),
+               "b": _search.CandidateResult(label="b", **base, refit=mfit(("b",), 9.9), significant=False,
+                                            claimable=False, reasons=["not significant"])}
+    steps = _search.forward_selection(Search(), results, mfit((), 10.0), level=0.01, m=2, max_effects=3)
+    assert [s.added for s in steps] == [None, "a", "b"]
+    assert steps[-1].fit.chi2 == 1.0  # from b's extra start
+
+
 # -- the hidden-effect scenarios -------------------------------------------------------------
 
 

@@ -1124,8 +1124,9 @@ class SelectionStep:
 def forward_selection(search: "CandidateModels", results: dict, nominal: ModelFit, *, level: float, m: int,
                       max_effects: int = 3, progress: bool = False) -> list[SelectionStep]:
     """Forward selection over the refitted candidates: start from the claimable one with the
-    lowest AIC, then refit each other candidate whose own refit was significant on top of the
-    current model (from its optimum, so never worse) and add the best claimable one (judged
+    lowest AIC, then refit every other refitted candidate on top of the current model (from
+    its optimum, so never worse, and from the candidate's extra starts,
+    :meth:`CandidateModels.extra_starts`) and add the best claimable one (judged
     against the current model by :func:`judge`), until none is, ``max_effects`` are in, or
     the current model's residuals pass the tests.
 
@@ -1142,13 +1143,23 @@ def forward_selection(search: "CandidateModels", results: dict, nominal: ModelFi
     r0 = results[k0]
     steps.append(SelectionStep(effects=(k0,), added=k0, fit=r0.refit, lr=r0.lr, lr_p=r0.lr_p, wald_p=r0.wald_p,
                                cost_reduction=r0.cost_reduction, estimates=r0.estimates, explained=r0.explained))
-    pool = [k for k, r in results.items() if r.refit is not None and r.significant and k != k0]
+    # every refitted candidate, not only those significant alone: an effect can matter only
+    # once another is in (its signature hidden under the larger one's misfit)
+    pool = [k for k, r in results.items() if r.refit is not None and k != k0]
     # stop once the model's residuals pass: nothing more is missing that these data can see
     while len(steps) - 1 < max_effects and pool and not steps[-1].fit.residuals.passes:
         cur = steps[-1]
         z_cur = search.z(cur.fit.theta)
-        models = [(cur.effects + (k,), z_cur, {}) for k in pool]
-        fits = search.fit(models, progress=progress, desc=f"selection step {len(steps)}")
+        # from the current optimum with the effect off (so never worse), and from the
+        # effect's own extra starts (a layer's centre across the heights), as its refit had
+        jobs = [(k, z) for k in pool for z in [z_cur, *search.extra_starts(k, z_cur)]]
+        out = search.fit([(cur.effects + (k,), z, {}) for k, z in jobs], progress=progress,
+                         desc=f"selection step {len(steps)}")
+        best: dict = {}
+        for (k, _), f in zip(jobs, out):
+            if k not in best or f.chi2 < best[k].chi2:
+                best[k] = f
+        fits = [best[k] for k in pool]
         trial = {}
         for k, f in zip(pool, fits):
             base = results[k]
