@@ -28,7 +28,7 @@ from ._interrupt import interrupt_on_calls
 REPO = Path(__file__).resolve().parents[1]
 DATA = REPO / "data" / "synthetic_g12.csv"
 TRUTH = REPO / "data" / "synthetic_g12.truth.json"
-OPTIONS = ("--data", "--truth", "--output", "--starts", "--iterations", "--seed", "--a", "--c", "--A", "--alpha",
+OPTIONS = ("--data", "--truth", "--output", "--paper", "--starts", "--iterations", "--seed", "--a", "--c", "--A", "--alpha",
            "--gamma", "--no-blocking", "--calibrate", "--target-step", "--averaging", "--channels", "--chunk-size",
            "--yaw-rate-bound", "--block-tolerance", "--polish", "--pool-slots", "--gradient-averages", "--rescale-every",
            "--rescale-rho", "--rescale-max", "--quiet")
@@ -218,9 +218,11 @@ def test_cli_prints_where_and_summary(cli_run):
     out, stdout, stderr = cli_run
     lines = stdout.strip().splitlines()
     assert lines[0] == f"wrote {out.resolve()}"
-    assert len(lines) == 6, stdout  # the folder + a 5-line summary
-    assert "4 x 6 iterations" in lines[1] and "outliers" in lines[2] and "noise floor" in lines[3]
-    assert "effective C_d" in lines[4] and "truth" in lines[4] and "compile" in lines[5]
+    assert len(lines) == 8, stdout  # the folder + a 7-line summary (the default polishes: SPSA's own end too)
+    assert "4 x 6 iterations" in lines[1] and lines[2] == "  settings: custom"  # TINY's gradient averages and rescaling
+    assert "SPSA alone ended at a median" in lines[3] and "realised floor" in lines[3]
+    assert "outliers" in lines[4] and "expected noise floor" in lines[5] and "realised floor" in lines[5]
+    assert "effective C_d" in lines[6] and "truth" in lines[6] and "compile" in lines[7] and "polish" in lines[7]
     assert "SPSA x4" not in stderr  # --quiet: no progress bar
 
 
@@ -234,7 +236,8 @@ def test_cli_run_folder(cli_run):
     assert box["r0"] == (-0.05, 0.05) and box["q0"] == (-0.3, 0.3)  # --yaw-rate-bound 0.05
     assert s["data"]["path"] == str(DATA.resolve()) and s["data"]["name"] == "synthetic_g12"
     cfg = s["config"]
-    assert set(cfg) == set(StudyConfig.__dataclass_fields__)
+    assert set(cfg) == set(StudyConfig.__dataclass_fields__) | {"preset"}
+    assert cfg["preset"] == "custom"  # TINY's gradient averages and rescaling are neither preset's
     assert (cfg["n_starts"], cfg["n_iterations"], cfg["chunk_size"], cfg["calibrate"]) == (4, 6, 3, True)
     assert cfg["block_tolerance"] == 0.0 and cfg["gradient_averages"] == 2
     assert cfg["rescale_every"] == 4 and cfg["rescale_rho"] == 1.0 and cfg["rescale_max"] == 10.0

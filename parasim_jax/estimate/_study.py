@@ -43,7 +43,13 @@ PAPER_TABLE1 = {
 
 @dataclasses.dataclass(frozen=True)
 class StudyConfig:
-    """Settings of the multistart study (defaults: the paper's).
+    """Settings of the multistart study.
+
+    Two presets: :meth:`StudyConfig.paper` (the same as ``StudyConfig()``: the paper's literal
+    gains and nothing after SPSA) and :meth:`StudyConfig.recommended` (the default of
+    :func:`run_study` and of ``python -m parasim_jax.run``: Spall's calibrated gain and a short
+    Levenberg-Marquardt polish, which takes the starts to the noise floor; see
+    ``docs/study.md``). Keyword arguments of either override single fields.
 
     Attributes:
         n_starts: number of SPSA starts (40).
@@ -114,6 +120,34 @@ class StudyConfig:
         check_gradient_averages(self.gradient_averages)
         check_rescale(self.rescale_every, self.rescale_rho, self.rescale_max, blocking=self.blocking)
 
+    @classmethod
+    def paper(cls, **overrides) -> "StudyConfig":
+        """The paper's literal settings (Kothandaraman & Rotea 2005): 40 starts x 100 iterations,
+        a = 1, c = 0.01, A = 10, alpha = 0.602, gamma = 0.101, blocking, no calibration, no
+        polish. With a = 1 in normalised units most steps are blocked, so the starts end far
+        above the noise floor (about 14 x on the bundled flight; ``docs/study.md``)."""
+        return cls(**overrides)
+
+    @classmethod
+    def recommended(cls, **overrides) -> "StudyConfig":
+        """The paper's study as this library runs it by default: the same 40 starts x 100 SPSA
+        iterations with Spall's gain calibration (``a`` set so the first step is 0.1 long in
+        normalised units, :data:`RECOMMENDED`) and then at most 5 Levenberg-Marquardt
+        iterations from every SPSA end point (:func:`polish_study`). On the bundled flight the
+        median start ends within 2 % of the realised noise floor and the effective C_d within
+        1 % of the truth (``benchmarks/results/default_study.md``)."""
+        return cls(**{**RECOMMENDED, **overrides})
+
+    def preset(self) -> str:
+        """``"paper"`` or ``"recommended"`` when every SPSA and polish setting is that preset's
+        (the number of starts, iterations, seed, channels and chunking aside), else ``"custom"``."""
+        keep = {"n_starts", "n_iterations", "seed", "channels", "chunk_size", "pool_slots", "outlier_factor"}
+        mine = {k: v for k, v in dataclasses.asdict(self).items() if k not in keep}
+        for name, ref in (("paper", StudyConfig()), ("recommended", StudyConfig(**RECOMMENDED))):
+            if mine == {k: v for k, v in dataclasses.asdict(ref).items() if k not in keep}:
+                return name
+        return "custom"
+
     def spsa(self) -> SPSA:
         return SPSA(
             gains=GainSchedule(a=self.a, c=self.c, A=self.A, alpha=self.alpha, gamma=self.gamma),
@@ -123,6 +157,12 @@ class StudyConfig:
             rescale_every=None if self.rescale_every is None else int(self.rescale_every),
             rescale_rho=float(self.rescale_rho), rescale_max=float(self.rescale_max),
         )
+
+
+#: What :meth:`StudyConfig.recommended` changes from the paper's settings. Measured on the
+#: bundled flight, seeds 0-2 (``benchmarks/default_study.py``); the paper's gain a = 1 is kept
+#: as the starting value that calibration replaces.
+RECOMMENDED = dict(calibrate=True, target_step=0.1, A=100.0, polish_iterations=5)
 
 
 @dataclasses.dataclass
@@ -255,7 +295,7 @@ def study_setup(data, channels, n_starts: int, seed: int, *, space=None, system=
 
 def run_study(
     data,
-    config: StudyConfig = StudyConfig(),
+    config: StudyConfig | None = None,
     *,
     space: ParameterSpace | None = None,
     system: ParachuteSystem | None = None,
@@ -269,7 +309,9 @@ def run_study(
 
     Args:
         data: :class:`~parasim_jax.data.FlightData` with the cost's channels and wind inputs.
-        config: :class:`StudyConfig` (the paper's settings by default).
+        config: :class:`StudyConfig` (default :meth:`StudyConfig.recommended`: calibrated
+            SPSA and a short Levenberg-Marquardt polish; :meth:`StudyConfig.paper` for the
+            paper's literal settings).
         space: the estimated parameters (default :func:`paper_parameters` from the first sample).
         system: the parachute (default ``G12()``).
         atmosphere: the day's atmosphere (default the dataset's own, :func:`~parasim_jax.data_atmosphere`:
@@ -281,6 +323,10 @@ def run_study(
         Interrupted: on Ctrl-C between chunks of iterations, carrying the :class:`StudyResult`
             of the iterations done (``completed_iterations``), outliers and all.
     """
+    if config is None:
+        config = StudyConfig.recommended()
+    if not isinstance(config, StudyConfig):
+        raise ValueError(f"config must be a StudyConfig, got {type(config).__name__}")
     t_start = time.perf_counter()
     space, cost, z0, keys = study_setup(data, config.channels, config.n_starts, config.seed, space=space, system=system,
                                         atmosphere=atmosphere, pool_slots=config.pool_slots)

@@ -681,7 +681,9 @@ def _paper_table1() -> dict:
 
 def _config_dict(config) -> dict:
     d = dataclasses.asdict(config)
-    return {k: (list(v) if isinstance(v, tuple) else v) for k, v in d.items()}
+    out = {k: (list(v) if isinstance(v, tuple) else v) for k, v in d.items()}
+    out["preset"] = config.preset()  # "recommended" (the default), "paper" (--paper) or "custom"
+    return out
 
 
 def _fmt(x, p=4):
@@ -697,10 +699,32 @@ def _gain_diagnosis(s: dict) -> list[str]:
     line = (f"- blocked steps: {100 * blocked.mean():.0f} % of all iterations on average; "
             f"{int((blocked >= 0.99).sum())} of {blocked.size} starts never moved")
     if blocked.mean() > 0.5:
-        return [line, "", "**Most steps were rejected by blocking: the gain `a` is too large for this cost in "
-                "normalised units, so the starts barely move and the estimates mostly repeat the initial guesses. "
-                "Rerun with `--calibrate` (Spall's rule: `a` from the initial gradient magnitude).**"]
+        words = ("**Most steps were rejected by blocking: the gain `a` is too large for this cost in normalised "
+                 "units, so the starts barely move and SPSA's estimates mostly repeat the initial guesses.")
+        if s["config"].get("calibrate"):
+            return [line, "", words + " Calibration was on: a shorter `--target-step` gives a smaller `a`.**"]
+        if s.get("polish") is not None:
+            return [line, "", words + " The Levenberg-Marquardt polish after SPSA did the descent (below).**"]
+        return [line, "", words + " Rerun without `--paper` (the default calibrates `a` by Spall's rule and "
+                "polishes every start by Levenberg-Marquardt), or add `--calibrate`.**"]
     return [line]
+
+
+_PRESET_WORDS = {
+    "recommended": "the recommended settings (the default): the paper's 40 starts x 100 SPSA iterations with Spall's "
+                   "calibrated gain instead of the paper's a = 1, then a short Levenberg-Marquardt polish of every start. "
+                   "`--paper` runs the paper's literal settings (a = 1, no calibration, no polish), whose steps are "
+                   "mostly blocked on this cost so that the starts end far above the noise floor; SPSA's own end point "
+                   "is reported beside the polished one below",
+    "paper": "the paper's literal settings (`--paper`). Without `--paper` the default calibrates the gain and "
+             "polishes every start by Levenberg-Marquardt, which takes the starts to the noise floor",
+    "custom": "custom settings (neither the default nor `--paper`)",
+}
+
+
+def _preset_line(s: dict) -> list[str]:
+    preset = s["config"].get("preset")
+    return [] if preset is None else [f"- settings: {_PRESET_WORDS[preset]}"]
 
 
 def _polish_dict(result: StudyResult, nums: dict) -> dict | None:
@@ -785,6 +809,7 @@ def _report_text(s: dict, figures: dict) -> str:
            if cfg.get("gradient_averages", 1) > 1 else "")
         + (f"; diagonal curvature scaling every {cfg['rescale_every']} iterations (rho = {cfg['rescale_rho']:g}, "
            f"scales at most {cfg['rescale_max']:g})" if cfg.get("rescale_every") else ""),
+        *_preset_line(s),
         f"- {s['n_evaluations_total']} cost evaluations (simulations) in all",
         f"- time: {s['wall_s']:.1f} s wall, of which about {s['compile_s']:.1f} s compiling and "
         f"{s['run_s']:.1f} s running SPSA",
