@@ -2,8 +2,12 @@
 
 With no options it estimates the 19 unknowns of Eqn 19 of the G-12 model from the bundled
 synthetic flight test ``data/synthetic_g12.csv`` by constrained SPSA from 40 random starts
-x 100 iterations (the paper's settings, :class:`parasim_jax.estimate._study.StudyConfig`),
-shows a progress bar, and writes a run folder (default ``runs/<UTC timestamp>-study``):
+x 100 iterations, the paper's study, with Spall's calibrated gain and then at most 5
+Levenberg-Marquardt iterations from every SPSA end point (``StudyConfig.recommended()``,
+which reaches the noise floor); ``--paper`` runs the paper's literal settings instead
+(``StudyConfig.paper()``: a = 1, no calibration, no polish, which stay far above the floor
+on this flight). It shows a progress bar and writes a run folder (default
+``runs/<UTC timestamp>-study``):
 
 * ``summary.json`` -- every number, stable keys (``report._study_report.SUMMARY_KEYS``);
 * ``table1.csv`` -- Table 1, ours beside the paper's; ``starts.csv`` -- one row per start;
@@ -90,13 +94,16 @@ def build_parser() -> argparse.ArgumentParser:
             "scales and the 12 initial states) from flight-test data by constrained SPSA from many random starts, "
             "as in Kothandaraman & Rotea (2005), and write a run folder with summary.json, table1.csv, starts.csv, "
             "figures/*.png (Figs 9-24) and report.md. With no options it runs the paper's study (40 starts x 100 "
-            "iterations) on the bundled synthetic dataset.", width=88),
+            "iterations) on the bundled synthetic dataset with the recommended settings: Spall's calibrated gain, "
+            "then at most 5 Levenberg-Marquardt iterations from every SPSA end point. --paper runs the paper's "
+            "literal settings instead (a = 1, no calibration, no polish).", width=88),
         epilog="\n".join(textwrap.fill(t, width=88) for t in (
             "Exit status: 0 on success; 1 when no start reached a finite cost (the run folder is still written); "
             "2 for bad options, a bad data/truth file or an --output that cannot be a folder (all checked before "
             "the work); 130 when Ctrl-C or SIGTERM stopped the iterations (the run folder is still written, with "
             "the estimates after the iterations done, status 'interrupted').",
-            "Gains are in normalised units: each parameter is mapped to [0, 1] over its bounds.",
+            "Gains are in normalised units: each parameter is mapped to [0, 1] over its bounds. An SPSA or polish "
+            "option left out takes the preset's value (the default's, or --paper's).",
         )),
         formatter_class=_HelpFormatter,
         allow_abbrev=False,
@@ -112,6 +119,10 @@ def build_parser() -> argparse.ArgumentParser:
                     "(default: runs/<YYYYmmdd-HHMMSSZ>-study in the current directory, UTC time)")
     add_model_options(p)
     st = p.add_argument_group("study")
+    st.add_argument("--paper", action="store_true",
+                    help="the paper's literal settings (a = 1, c = 0.01, A = 10, alpha = 0.602, gamma = 0.101, "
+                    "no calibration, no polish) instead of the recommended ones (calibration with a first step "
+                    "of 0.1, A = 100, then at most 5 Levenberg-Marquardt iterations per start)")
     st.add_argument("--starts", type=_number(int, minimum=1), default=40, metavar="N",
                     help="number of SPSA starts, each from random theta_1..7 in their bounds")
     st.add_argument("--iterations", type=_number(int, minimum=0), default=100, metavar="N",
@@ -127,37 +138,38 @@ def build_parser() -> argparse.ArgumentParser:
                     "the 0.3 of p0 and q0). The model conserves r, so r0 is a spin for the whole descent, "
                     "and SPSA iterates that wander to a large spin tend to stall above the floor (SPSA is slow along the "
                     "directions the spin couples; --polish finishes them)")
-    st.add_argument("--polish", type=_number(int, minimum=0), default=0, metavar="N",
+    st.add_argument("--polish", type=_number(int, minimum=0), default=None, metavar="N",
                     help="after SPSA, refine every start by at most N Levenberg-Marquardt iterations with exact "
                     "Jacobians (autodiff), to finish the descent along directions where SPSA is slow; 0: SPSA's "
-                    "estimates as they are")
+                    "estimates as they are (default: 5; with --paper 0)")
     st.add_argument("--pool-slots", type=_number(int, minimum=0), default=None, metavar="N",
                     help="solver lanes per device that integrate SPSA's batches, each taking a new simulation "
                     "as soon as its own ends (default: a fifth of the batch, 2 to 8); 0: plain vmap, where a "
                     "batch waits for its slowest simulation. The estimates are the same")
     st.add_argument("--quiet", action="store_true", help="no progress bar")
     g = p.add_argument_group("SPSA gains (a_k = a / (A + k)^alpha, c_k = c / k^gamma)")
-    g.add_argument("--a", type=_number(float, minimum=0, strict=True), default=1.0, metavar="A_GAIN",
-                   help="step-size numerator a")
-    g.add_argument("--c", type=_number(float, minimum=0, strict=True), default=0.01, metavar="C",
-                   help="perturbation size numerator c [normalised units]")
-    g.add_argument("--A", type=_number(float, minimum=0), default=10.0, metavar="A_STAB",
-                   help="stability constant A [iterations]")
-    g.add_argument("--alpha", type=_number(float, minimum=0, strict=True), default=0.602,
-                   metavar="ALPHA", help="step-size decay exponent alpha")
-    g.add_argument("--gamma", type=_number(float, minimum=0, strict=True), default=0.101,
-                   metavar="GAMMA", help="perturbation decay exponent gamma")
+    g.add_argument("--a", type=_number(float, minimum=0, strict=True), default=None, metavar="A_GAIN",
+                   help="step-size numerator a, used without calibration (the paper's: 1)")
+    g.add_argument("--c", type=_number(float, minimum=0, strict=True), default=None, metavar="C",
+                   help="perturbation size numerator c [normalised units] (default 0.01)")
+    g.add_argument("--A", type=_number(float, minimum=0), default=None, metavar="A_STAB",
+                   help="stability constant A [iterations] (default 100; with --paper 10)")
+    g.add_argument("--alpha", type=_number(float, minimum=0, strict=True), default=None,
+                   metavar="ALPHA", help="step-size decay exponent alpha (default 0.602)")
+    g.add_argument("--gamma", type=_number(float, minimum=0, strict=True), default=None,
+                   metavar="GAMMA", help="perturbation decay exponent gamma (default 0.101)")
     g.add_argument("--no-blocking", action="store_true",
                    help="turn off blocking (by default a step that raises the cost is rejected: the paper's "
                    "third cost evaluation per iteration)")
     g.add_argument("--block-tolerance", type=_number(float, minimum=0), default=0.0, metavar="H",
                    help="with blocking: accept a step that raises the cost by at most H [cost units] "
                    "(default 0: reject every increase)")
-    g.add_argument("--calibrate", action="store_true",
+    g.add_argument("--calibrate", action=argparse.BooleanOptionalAction, default=None,
                    help="calibrate a from the initial gradient magnitude (Spall 1998) so the first step is "
-                   "--target-step long (default: off, a as given)")
+                   "--target-step long (default: on; with --paper off, a as given)")
     g.add_argument("--target-step", type=_number(float, minimum=0, strict=True), default=None,
-                   metavar="STEP", help="with --calibrate: the first step size [normalised units] (default 0.05)")
+                   metavar="STEP", help="with calibration: the first step size [normalised units] (default 0.1; "
+                   "with --paper --calibrate 0.05)")
     g.add_argument("--averaging", choices=("none", "tail"), default="none",
                    help="iterate averaging: none, or the average of the last iterates")
     g.add_argument("--gradient-averages", type=_number(int, minimum=1), default=1, metavar="Q",
@@ -192,11 +204,39 @@ def _fmt_cd(eff: dict, truth: dict | None) -> str:
     return s
 
 
+def study_config(parser: argparse.ArgumentParser, args: argparse.Namespace):
+    """The :class:`StudyConfig` the options ask for: ``--paper``'s or the recommended preset,
+    with every option given on the command line overriding its field. Options that would be
+    ignored (``--a`` under calibration, ``--target-step`` without it) exit 2."""
+    from .estimate._study import StudyConfig
+
+    preset = StudyConfig.paper if args.paper else StudyConfig.recommended
+    given = {field: value for field, value in (
+        ("a", args.a), ("c", args.c), ("A", args.A), ("alpha", args.alpha), ("gamma", args.gamma),
+        ("calibrate", args.calibrate), ("target_step", args.target_step), ("polish_iterations", args.polish),
+        ("rescale_rho", args.rescale_rho), ("rescale_max", args.rescale_max)) if value is not None}
+    calibrate = given.get("calibrate", preset().calibrate)
+    which = "--paper's" if args.paper else "the default's"
+    if args.target_step is not None and not calibrate:
+        parser.error(f"--target-step only acts with calibration, which is off here (add --calibrate or drop "
+                     f"--target-step)")
+    if args.a is not None and calibrate:
+        parser.error(f"--a is replaced by the calibration, which is on here ({which} setting): add --no-calibrate "
+                     f"to use a = {args.a:g}, or drop --a")
+    try:
+        return preset(
+            n_starts=args.starts, n_iterations=args.iterations, seed=args.seed, blocking=not args.no_blocking,
+            block_tolerance=args.block_tolerance, averaging=None if args.averaging == "none" else args.averaging,
+            channels=tuple(args.channels), chunk_size=args.chunk_size, pool_slots=args.pool_slots,
+            gradient_averages=args.gradient_averages, rescale_every=args.rescale_every, **given,
+        )
+    except ValueError as e:
+        parser.error(str(e))
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
-    if args.target_step is not None and not args.calibrate:
-        parser.error("--target-step only acts with --calibrate (add --calibrate or drop --target-step)")
     if args.block_tolerance > 0 and args.no_blocking:
         parser.error("--block-tolerance only acts with blocking (drop --no-blocking or --block-tolerance)")
     if args.rescale_every is not None and args.no_blocking:
@@ -205,12 +245,13 @@ def main(argv: list[str] | None = None) -> int:
         if getattr(args, opt) is not None and args.rescale_every is None:
             flag = "--" + opt.replace("_", "-")
             parser.error(f"{flag} only acts with --rescale-every (add --rescale-every N or drop {flag})")
+    config = study_config(parser, args)
     from .cli._common import run_folder
 
     out_dir = run_folder(parser, args.output, "study")  # before any work: a bad folder exits 2 now
     data_path = Path(args.data)
     from ._interrupt import Interrupted, StopSignals
-    from .estimate._study import StudyConfig, run_study
+    from .estimate._study import run_study
     from .report._study_report import RUN_FILES, outlier_threshold, write_study_run
 
     data, truth_path = load_data_and_truth(parser, data_path, args.truth)
@@ -223,19 +264,6 @@ def main(argv: list[str] | None = None) -> int:
     memory_guard(parser, "--starts/--iterations", study_bytes(
         args.starts, args.iterations, len(data), evaluations_at_once=2 * args.gradient_averages + 1))
     system, atmosphere, system_check = load_model(parser, args, data)
-    kw = {} if args.target_step is None else {"target_step": args.target_step}
-    kw.update({k: getattr(args, k) for k in ("rescale_rho", "rescale_max") if getattr(args, k) is not None})
-    try:
-        config = StudyConfig(
-            n_starts=args.starts, n_iterations=args.iterations, seed=args.seed, a=args.a, c=args.c, A=args.A,
-            alpha=args.alpha, gamma=args.gamma, blocking=not args.no_blocking,
-            block_tolerance=args.block_tolerance, calibrate=args.calibrate,
-            averaging=None if args.averaging == "none" else args.averaging, channels=tuple(args.channels),
-            chunk_size=args.chunk_size, polish_iterations=args.polish, pool_slots=args.pool_slots,
-            gradient_averages=args.gradient_averages, rescale_every=args.rescale_every, **kw,
-        )
-    except ValueError as e:
-        parser.error(str(e))
     space = None
     if args.yaw_rate_bound is not None:
         from .estimate._parameters import paper_parameters
@@ -292,7 +320,10 @@ def main(argv: list[str] | None = None) -> int:
     nf = s["noise_floor"]
     cost_line = f"median final cost {med:.4g} (inliers)" if med is not None else "no inlier reached a finite cost"
     if nf is not None and med is not None:
-        cost_line += f" = {med / nf['value']:.3g} x the noise floor {nf['value']:.4g}"
+        cost_line += f" = {med / nf['value']:.3g} x the expected noise floor {nf['value']:.4g}"
+        if nf.get("realised"):
+            cost_line += (f", {med / nf['realised']['value']:.3g} x the realised floor {nf['realised']['value']:.4g} "
+                          "(the true model's cost on this record)")
     elif med is not None:
         cost_line += ", noise floor unknown (no truth file)"
     print(f"wrote {out.resolve()}")
@@ -300,6 +331,15 @@ def main(argv: list[str] | None = None) -> int:
           + (f" (interrupted; {config.n_iterations} asked)" if result.completed_iterations < config.n_iterations else "")
           + f", {len(s['parameter_space'])} parameters, "
           f"{s['n_evaluations_total']} cost evaluations")
+    preset = s["config"].get("preset")
+    print("  settings: " + {"recommended": "recommended (Spall's calibrated gain, then a Levenberg-Marquardt polish); "
+                            "--paper runs the paper's literal settings",
+                            "paper": "the paper's literal settings (--paper); the default calibrates and polishes",
+                            "custom": "custom"}.get(preset, str(preset)))
+    pol_ratio = ((s.get("polish") or {}).get("spsa_final_cost_ratio") or {}).get("realised")
+    if pol_ratio is not None:
+        print(f"  SPSA alone ended at a median {pol_ratio['median']:.3g} x the realised floor; the polish took it to "
+              "the numbers below")
     thr = outlier_threshold([c for c in finite], config.outlier_factor)
     rule = "a non-finite cost" + ("" if thr is None else f" or a final cost above {thr:.4g}")
     print(f"  outliers: {s['n_outliers']} of {n} removed ({rule}; rule in summary.json)")
