@@ -15,7 +15,7 @@ import pytest
 import parasim_jax as ps
 from parasim_jax.cli import ingest as ingest_cli
 from parasim_jax.logs import IngestOptions, ingest, read_altos, read_generic, read_raw_log
-from parasim_jax.logs._signal import change_point, local_slope, spikes
+from parasim_jax._signal import change_point, local_slope, spikes
 
 from . import _synthetic_log as syn
 

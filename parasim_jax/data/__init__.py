@@ -10,6 +10,12 @@ from ._flightdata import (
     read_flight_data as read_flight_data,
     write_flight_data as write_flight_data,
 )
+from ._plausibility import (
+    Finding as Finding,
+    PlausibilityReport as PlausibilityReport,
+    check_plausibility as check_plausibility,
+    mask_spikes as mask_spikes,
+)
 from ._synthetic import (
     GENERATOR_VERSION as GENERATOR_VERSION,
     INITIAL_STATE_NAMES as INITIAL_STATE_NAMES,

@@ -25,7 +25,7 @@ def ingest_figure(ing) -> Figure:
     st, sv = ing.spikes
     if st.size:
         ax.plot(st, np.interp(st, t, h), "x", color="tab:red", ms=6, label=f"removed spikes ({st.size})")
-    from ._signal import local_slope
+    from .._signal import local_slope
 
     v = local_slope(t, h, 1.0)
     axs["v"].plot(t, v, lw=1, color="k")

@@ -48,7 +48,7 @@ import numpy as np
 
 from ..data._flightdata import FlightData
 from ._readers import RawLog, Sensor, read_raw_log
-from ._signal import MAD_TO_SIGMA, change_point, local_slope, spikes
+from .._signal import MAD_TO_SIGMA, change_point, local_slope, spikes
 
 LAPSE_RATE = -0.0065  # K/m
 _T_REF = 288.15  # K, any reference: the baro height is proportional to the mean temperature
@@ -199,7 +199,7 @@ def ingest(log: RawLog | str | Path, options: IngestOptions | None = None, *, ma
     else:
         x = baro.values.get("baro_height", baro.values.get("baro_altitude"))
         floor = 0.05  # m
-    from ._signal import rolling_median
+    from .._signal import rolling_median
 
     sign = -1.0 if "pressure" in baro.values else 1.0  # pressure falls as the height rises
     top = int(np.argmax(sign * rolling_median(x, 5)))

@@ -1,4 +1,4 @@
-"""Small, documented signal rules used on logs: robust spikes, local derivatives, change points.
+"""Small, documented signal rules shared by the log reader and the dataset checks: robust spikes, local derivatives, change points.
 
 Each works on one sensor's own (possibly irregular) time stamps, in O(n) memory, so a 1e6-row
 log never allocates anything of size n x n.
