@@ -78,6 +78,13 @@ class ParachuteSystem(eqx.Module):
         ones get an ``eqx.error_if`` each, a host callback that keeps the program that holds
         it out of the persistent compilation cache (see :mod:`parasim_jax._checks`).
         """
+        values = [getattr(self, name) for name in _POSITIVE_FIELDS]
+        if is_concrete(values):  # the fast path (simulate calls this on every call): all good?
+            arr = [np.asarray(v) for v in values]
+            if all(a.shape == () for a in arr):
+                arr = np.array(arr, dtype=float)
+                if np.all(np.isfinite(arr) & (arr > 0)):
+                    return self
         leaves = {}
         for name in _POSITIVE_FIELDS:
             leaves[name] = check_positive(name, getattr(self, name), where="ParachuteSystem")
