@@ -114,6 +114,11 @@ def build_parser() -> argparse.ArgumentParser:
     io.add_argument("--truth", type=Path, default=None, metavar="PATH",
                     help="synthetic truth file for the noise floor and the truth comparison (default: "
                     "<stem>.truth.json next to the data, when it exists; real data have none)")
+    io.add_argument("--resume", type=Path, default=None, metavar="RUN_DIR",
+                    help="continue the interrupted (Ctrl-C, SIGTERM, or even killed) run in RUN_DIR from its last "
+                    "checkpoint, with the options it was started with (only --quiet may be added); the result is "
+                    "the same, bit for bit, as a run that was never stopped. Every run saves SPSA's state to "
+                    "RUN_DIR/checkpoint.npz after each chunk and removes it when it completes")
     io.add_argument("--output", type=Path, default=None, metavar="DIR",
                     help="run folder to write (created if missing; the files of an earlier study there are replaced) "
                     "(default: runs/<YYYYmmdd-HHMMSSZ>-study in the current directory, UTC time)")
@@ -234,9 +239,47 @@ def study_config(parser: argparse.ArgumentParser, args: argparse.Namespace):
         parser.error(str(e))
 
 
+CHECKPOINT = "checkpoint.npz"  # SPSA's state after the last finished chunk (removed when the run completes)
+CHECKPOINT_ARGS = "checkpoint.json"  # the options the run was started with, for --resume
+
+
+def _resumed_argv(parser: argparse.ArgumentParser, argv: list[str], run_dir: Path) -> list[str]:
+    """The options of the run in ``run_dir`` (from its checkpoint.json), with ``--output
+    run_dir`` and ``--quiet`` if it is given now; anything else given with ``--resume`` exits 2."""
+    extra = [a for a in argv if a not in ("--quiet",)]
+    i = extra.index("--resume") if "--resume" in extra else None
+    rest = extra[:i] + extra[i + 2:] if i is not None else [a for a in extra if not a.startswith("--resume=")]
+    if rest:
+        parser.error(f"--resume continues a run with its own options; drop {' '.join(rest)} (only --quiet may be added)")
+    meta = Path(run_dir) / CHECKPOINT_ARGS
+    if not (Path(run_dir) / CHECKPOINT).is_file() or not meta.is_file():
+        parser.error(f"--resume: {run_dir} holds no checkpoint of an unfinished run ({CHECKPOINT} and "
+                     f"{CHECKPOINT_ARGS}); a run that completed removes them")
+    try:
+        old = json.loads(meta.read_text())["argv"]
+        if not (isinstance(old, list) and all(isinstance(a, str) for a in old)):
+            raise ValueError("argv is not a list of strings")
+    except (ValueError, KeyError, TypeError, OSError) as e:
+        parser.error(f"--resume: {meta} is not readable ({e})")
+    keep, skip = [], False
+    for a in old:  # the folder is where it is now
+        if skip:
+            skip = False
+        elif a == "--output":
+            skip = True
+        elif not a.startswith("--output=") and a != "--quiet":
+            keep.append(a)
+    return keep + ["--output", str(run_dir)] + (["--quiet"] if "--quiet" in argv else [])
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
+    argv = list(sys.argv[1:] if argv is None else argv)
     args = parser.parse_args(argv)
+    resume = args.resume is not None
+    if resume:
+        argv = _resumed_argv(parser, argv, args.resume)
+        args = parser.parse_args(argv)
     if args.block_tolerance > 0 and args.no_blocking:
         parser.error("--block-tolerance only acts with blocking (drop --no-blocking or --block-tolerance)")
     if args.rescale_every is not None and args.no_blocking:
@@ -274,15 +317,19 @@ def main(argv: list[str] | None = None) -> int:
             parser.error(f"--yaw-rate-bound: {e}")
 
     tool = "python -m parasim_jax.run"
-    extra = {"argv": list(sys.argv[1:] if argv is None else argv), "system_check": system_check,
+    extra = {"argv": argv, "resumed": resume, "system_check": system_check,
              "truth_path": None if truth_path is None else str(Path(truth_path).resolve())}
     wall0 = time.perf_counter()
     # SIGTERM acts like Ctrl-C for the run; a second signal never stops the writing of the numbers
     with StopSignals() as signals:
         status, reason = "complete", None
         try:
+            out_dir.mkdir(parents=True, exist_ok=True)
+            if not resume:  # a new run: its own options, and no checkpoint of an earlier one
+                (out_dir / CHECKPOINT).unlink(missing_ok=True)
+                (out_dir / CHECKPOINT_ARGS).write_text(json.dumps({"argv": argv}) + "\n")
             result = run_study(data, config, space=space, system=system, atmosphere=atmosphere,
-                               progress=not args.quiet)
+                               progress=not args.quiet, checkpoint=out_dir / CHECKPOINT, resume=resume)
         except ValueError as e:  # e.g. a nominal prediction that fails on this data
             parser.error(f"the study cannot start on {data_path}: {e}")
         except Interrupted as stop:  # keep the iterations done
@@ -307,6 +354,11 @@ def main(argv: list[str] | None = None) -> int:
         out = write_study_run(result, data, out_dir, truth=truth_path, extra=extra, data_path=data_path, tool=tool,
                               status=status, status_reason=reason, signals=signals)
     s = json.loads((out / "summary.json").read_text())
+    if s["status"] == "complete":  # nothing left to resume
+        for name in (CHECKPOINT, CHECKPOINT_ARGS):
+            (out / name).unlink(missing_ok=True)
+    elif (out / CHECKPOINT).is_file():
+        print(f"  the run can be continued: python -m parasim_jax.run --resume {out}", file=sys.stderr)
     total = time.perf_counter() - wall0
     if s["effective_cd"] is None:  # the statistics failed; the per-start numbers are written
         print(f"wrote {out.resolve()}")

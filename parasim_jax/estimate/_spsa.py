@@ -804,11 +804,16 @@ def _concat(rows: list[SPSAHistory], axis: int) -> SPSAHistory:
     return jax.tree.map(lambda *xs: jnp.concatenate(xs, axis=axis), *rows)
 
 
-def _drive(spsa, cost, state, first_row, chunk_fn, chunk_size, progress, desc, axis, chunk_times=None):
+def _drive(spsa, cost, state, first_row, chunk_fn, chunk_size, progress, desc, axis, chunk_times=None, *,
+           completed=0, on_chunk=None):
     """Run ``spsa.num_iterations`` in chunks from Python, with an optional tqdm bar.
 
     ``chunk_times``, if a list, receives ``(n_iterations, seconds)`` per chunk (the first one
     includes compilation), for callers that report compile and run time separately.
+    ``completed`` > 0 resumes a run: ``state`` is its state after that many iterations and
+    ``first_row`` its history so far. ``on_chunk(state, history, completed)``, if given, is
+    called after every finished chunk (a checkpoint); an ``OSError`` in it is reported once
+    as a warning and the run goes on.
 
     Returns ``(state, history, completed)``: the state after the last chunk that finished,
     the history up to it, and the iterations done. A ``KeyboardInterrupt`` (Ctrl-C) stops
@@ -819,12 +824,13 @@ def _drive(spsa, cost, state, first_row, chunk_fn, chunk_size, progress, desc, a
     if chunk_size < 1:
         raise ValueError(f"chunk_size must be >= 1, got {chunk_size}")
     rows = [first_row]
-    completed = n_chunks = 0
+    n_chunks = 0
+    checkpoint_failed = False
     bar = None
     if progress:
         from tqdm.auto import tqdm
 
-        bar = tqdm(total=spsa.num_iterations, desc=desc, unit="it")
+        bar = tqdm(total=spsa.num_iterations, initial=completed, desc=desc, unit="it")
     try:
         while completed < spsa.num_iterations:
             n = min(chunk_size, spsa.num_iterations - completed)
@@ -844,6 +850,14 @@ def _drive(spsa, cost, state, first_row, chunk_fn, chunk_size, progress, desc, a
                         post["median"] = f"{float(jnp.median(costs)):.5g}"
                     bar.set_postfix(post, refresh=False)
                 bar.update(n)
+            if on_chunk is not None and not checkpoint_failed:
+                try:
+                    on_chunk(state, _concat(rows, axis), completed)
+                except OSError as e:  # a full disk must not stop the run: say it once
+                    import warnings
+
+                    warnings.warn(f"could not write the checkpoint ({e}); the run goes on without one", stacklevel=2)
+                    checkpoint_failed = True
     except KeyboardInterrupt:
         del rows[1 + n_chunks:]  # a chunk appended but not committed when the interrupt came
     finally:

@@ -3,8 +3,12 @@
 from __future__ import annotations
 
 import dataclasses
+import hashlib
+import json
 import math
+import os
 import time
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -301,6 +305,8 @@ def run_study(
     system: ParachuteSystem | None = None,
     atmosphere=None,
     progress: bool = True,
+    checkpoint: str | os.PathLike | None = None,
+    resume: bool = False,
 ) -> StudyResult:
     """Estimate the parachute parameters from ``data`` by multistart constrained SPSA.
 
@@ -318,8 +324,14 @@ def run_study(
             ``metadata["atmosphere"]`` if recorded, else the ISA with the datum at
             ``metadata["datum_altitude_m"]``).
         progress: show the progress bar.
+        checkpoint: a file (``.npz``) to save SPSA's state to after every chunk of
+            iterations (written atomically: a kill leaves the previous chunk's); ``None``: none.
+        resume: continue from ``checkpoint`` if it exists (it must come from the same
+            settings, parameter box, model and data, else ``ValueError`` naming what differs).
+            The result is the same, bit for bit, as a run that was never stopped.
 
     Raises:
+        ValueError: ``resume`` without ``checkpoint``, or a checkpoint of another study.
         Interrupted: on Ctrl-C between chunks of iterations, carrying the :class:`StudyResult`
             of the iterations done (``completed_iterations``), outliers and all.
     """
@@ -339,8 +351,17 @@ def run_study(
     jax.block_until_ready(states.theta)
     t_init = time.perf_counter() - t0
     chunk_times: list = []
+    on_chunk, done = None, 0
+    if checkpoint is not None:
+        fingerprint = study_fingerprint(config, space, cost, data)
+        if resume and Path(checkpoint).is_file():
+            states, row0, done = load_checkpoint(checkpoint, fingerprint, states, row0)
+        on_chunk = lambda st, hist, n: save_checkpoint(checkpoint, st, hist, n, fingerprint)  # noqa: E731
+    elif resume:
+        raise ValueError("resume=True needs the checkpoint file to resume from (checkpoint=PATH)")
     states, history, completed = _drive(spsa, objective, states, row0, _chunk_batch, config.chunk_size, progress,
-                                        f"SPSA x{config.n_starts}", axis=1, chunk_times=chunk_times)
+                                        f"SPSA x{config.n_starts}", axis=1, chunk_times=chunk_times,
+                                        completed=done, on_chunk=on_chunk)
     t0 = time.perf_counter()
     result = _finalise_batch(spsa, objective, states, history)
     jax.block_until_ready(result.theta)
@@ -368,6 +389,94 @@ def run_study(
     )
     study = _interrupted_if_short(study, completed, config.n_iterations)
     return polish_study(study, config.polish_iterations, progress=progress) if config.polish_iterations else study
+
+
+CHECKPOINT_FORMAT = "parasim_jax.study_checkpoint"
+CHECKPOINT_VERSION = 1
+
+
+def study_fingerprint(config: StudyConfig, space: ParameterSpace, cost: PEMCost, data) -> dict:
+    """What a checkpoint must match to be resumed: every setting (the chunk size too: the
+    iterations are grouped the same way), the parameter box, and SHA-256 hashes of the data's
+    arrays and of the model's (system, atmosphere, wind) arrays."""
+    import equinox as eqx
+
+    def digest(arrays) -> str:
+        h = hashlib.sha256()
+        for a in arrays:
+            a = np.ascontiguousarray(np.asarray(a))
+            h.update(str((a.dtype.str, a.shape)).encode())
+            h.update(a.tobytes())
+        return h.hexdigest()
+
+    cfg = {k: (list(v) if isinstance(v, tuple) else v) for k, v in dataclasses.asdict(config).items()}
+    cfg.pop("polish_iterations")  # the polish runs after SPSA: another value may resume
+    return {
+        "config": cfg,
+        "space": {"names": list(space.names), "lower": np.asarray(space.lower).tolist(),
+                  "upper": np.asarray(space.upper).tolist()},
+        "data_sha256": digest([data.t, *data.channels.values(), *data.inputs.values()]),
+        "model_sha256": digest(jax.tree.leaves(eqx.filter((cost.system, cost.atmosphere, cost.wind), eqx.is_array))),
+    }
+
+
+def save_checkpoint(path, states, history, completed: int, fingerprint: dict) -> None:
+    """SPSA's batch state and history after ``completed`` iterations, as ``.npz`` (arrays
+    only, no pickle), written to a temporary name and renamed."""
+    import equinox as eqx
+
+    path = Path(path)
+    arrays = {f"state_{i}": np.asarray(x) for i, x in enumerate(jax.tree.leaves(eqx.filter(states, eqx.is_array)))}
+    arrays.update({f"history_{i}": np.asarray(x) for i, x in enumerate(jax.tree.leaves(history))})
+    meta = {"format": CHECKPOINT_FORMAT, "version": CHECKPOINT_VERSION, "completed": int(completed),
+            "fingerprint": fingerprint}
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "wb") as f:
+        np.savez(f, meta=np.array(json.dumps(meta)), **arrays)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def load_checkpoint(path, fingerprint: dict, states, history):
+    """``(states, history, completed)`` from a :func:`save_checkpoint` file, with ``states``
+    and ``history`` (a fresh run's) as the templates of their structure.
+
+    Raises:
+        ValueError: not a study checkpoint, or one of another study (naming what differs).
+    """
+    import equinox as eqx
+
+    path = Path(path)
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            meta = json.loads(str(z["meta"]))
+            saved = {k: z[k] for k in z.files if k != "meta"}
+    except (OSError, ValueError, KeyError) as e:
+        raise ValueError(f"{path}: not a readable study checkpoint ({e})") from None
+    if meta.get("format") != CHECKPOINT_FORMAT or meta.get("version") != CHECKPOINT_VERSION:
+        raise ValueError(f"{path}: not a {CHECKPOINT_FORMAT} version {CHECKPOINT_VERSION} file")
+    old = meta["fingerprint"]
+    differ = [k for k in fingerprint if old.get(k) != fingerprint[k]]
+    if differ:
+        detail = ""
+        if "config" in differ:
+            keys = sorted(k for k in fingerprint["config"] if old["config"].get(k) != fingerprint["config"][k])
+            detail = f" (settings {', '.join(keys)})"
+        raise ValueError(f"{path}: the checkpoint is of another study: its {', '.join(differ)} differ{detail}")
+
+    def fill(template, prefix):
+        arrays, static = eqx.partition(template, eqx.is_array)
+        leaves, treedef = jax.tree.flatten(arrays)
+        new = []
+        for i, leaf in enumerate(leaves):
+            a = saved.get(f"{prefix}_{i}")
+            if a is None or a.dtype != np.asarray(leaf).dtype or (prefix == "state" and a.shape != leaf.shape):
+                raise ValueError(f"{path}: the checkpoint's {prefix} does not fit this study (array {i})")
+            new.append(jnp.asarray(a))
+        return eqx.combine(jax.tree.unflatten(treedef, new), static)
+
+    return fill(states, "state"), fill(history, "history"), int(meta["completed"])
 
 
 #: Polishing starts this far inside the box [normalised units]: Levenberg-Marquardt works on
