@@ -20,8 +20,8 @@ import textwrap
 from pathlib import Path
 
 from .estimate._compare import METHODS
-from .cli._common import EXIT_INTERRUPTED, MAX_SEED, add_model_options, load_model
-from .run import DEFAULT_DATA, _HelpFormatter, _channels, _number, comma_list, load_data_and_truth
+from .cli._common import EXIT_INTERRUPTED, MAX_SEED, add_data_check_options, add_model_options, check_data, load_model
+from .cli._common import DEFAULT_DATA, _channels, _HelpFormatter, _number, comma_list, load_data_and_truth
 
 _methods = comma_list(METHODS, "method")
 
@@ -49,6 +49,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--output", type=Path, default=None, metavar="DIR",
                    help="run folder (default: runs/<YYYYmmdd-HHMMSSZ>-compare, UTC)")
     add_model_options(p)
+    add_data_check_options(p)
     p.add_argument("--methods", type=_methods, default=",".join(METHODS), metavar="M1,M2",
                    help=f"comma-separated methods from {','.join(METHODS)}")
     p.add_argument("--starts", type=_number(int, minimum=1), default=40, metavar="N", help="number of starts")
@@ -131,7 +132,8 @@ def main(argv: list[str] | None = None) -> int:
         chunk_size=args.chunk_size, channels=tuple(args.channels),
     )
     tool = "python -m parasim_jax.compare"
-    extra = {"argv": list(sys.argv[1:] if argv is None else argv)}
+    data, data_check = check_data(data, data_path, args.spikes)
+    extra = {"argv": list(sys.argv[1:] if argv is None else argv), "data_check": data_check}
     with StopSignals() as signals:  # SIGTERM acts like Ctrl-C; a second signal never stops the numbers
         try:
             result, not_run = compare_keeping_finished(data, config, system=system, atmosphere=atmosphere,

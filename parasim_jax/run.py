@@ -39,51 +39,12 @@ import time
 from pathlib import Path
 
 from ._io import write_stopped_run
-from .cli._common import MAX_SEED, _HelpFormatter, _number, add_model_options, comma_list, load_model  # noqa: F401 (re-exported for compare, diagnose)
+from .cli._common import (  # noqa: F401 (DATA_DIR .. load_data_and_truth: their old home, kept importable)
+    CHANNELS, DATA_DIR, DEFAULT_DATA, MAX_SEED, _channels, _HelpFormatter, _number, add_data_check_options,
+    add_model_options, check_data, comma_list, load_data_and_truth, load_model, truth_path_for,
+)
 
-DATA_DIR = Path(__file__).resolve().parents[1] / "data"
-DEFAULT_DATA = DATA_DIR / "synthetic_g12.csv"
-CHANNELS = ("X", "Y", "Z", "Xdot", "Ydot", "Zdot")
 EXIT_INTERRUPTED = 130  # the shell's code for a run stopped by Ctrl-C (128 + SIGINT)
-
-
-
-def truth_path_for(data_path: Path) -> Path:
-    """``<dir>/<stem>.truth.json`` next to ``<dir>/<stem>.csv`` (where synthetic truth is kept)."""
-    return Path(data_path).with_suffix(".truth.json")
-
-
-_channels = comma_list(CHANNELS, "channel")
-
-
-def load_data_and_truth(parser: argparse.ArgumentParser, data_path, truth_path):
-    """Read and check ``--data`` and ``--truth`` (default: the truth file next to the data,
-    if any) before any long work; bad files exit through ``parser.error`` (status 2).
-
-    Returns:
-        ``(FlightData, truth path or None)``.
-    """
-    data_path = Path(data_path)
-    if not data_path.is_file():
-        parser.error(f"--data: the data file {str(data_path)!r} does not exist")
-    if truth_path is not None and not Path(truth_path).is_file():
-        parser.error(f"--truth: the truth file {str(truth_path)!r} does not exist")
-    from .data import read_flight_data, read_truth
-
-    from .cli._common import _file_error
-
-    try:
-        data = read_flight_data(data_path)
-    except (ValueError, FileNotFoundError) as e:
-        parser.error(f"--data: {e}")
-    if truth_path is None and truth_path_for(data_path).is_file():
-        truth_path = truth_path_for(data_path)
-    if truth_path is not None:
-        try:
-            read_truth(truth_path)  # check it now rather than after the long run
-        except (ValueError, FileNotFoundError, RecursionError) as e:
-            parser.error(f"--truth: {_file_error(truth_path, e)}")
-    return data, truth_path
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -123,6 +84,7 @@ def build_parser() -> argparse.ArgumentParser:
                     help="run folder to write (created if missing; the files of an earlier study there are replaced) "
                     "(default: runs/<YYYYmmdd-HHMMSSZ>-study in the current directory, UTC time)")
     add_model_options(p)
+    add_data_check_options(io)
     st = p.add_argument_group("study")
     st.add_argument("--paper", action="store_true",
                     help="the paper's literal settings (a = 1, c = 0.01, A = 10, alpha = 0.602, gamma = 0.101, "
@@ -317,7 +279,8 @@ def main(argv: list[str] | None = None) -> int:
             parser.error(f"--yaw-rate-bound: {e}")
 
     tool = "python -m parasim_jax.run"
-    extra = {"argv": argv, "resumed": resume, "system_check": system_check,
+    data, data_check = check_data(data, data_path, args.spikes)
+    extra = {"argv": argv, "resumed": resume, "system_check": system_check, "data_check": data_check,
              "truth_path": None if truth_path is None else str(Path(truth_path).resolve())}
     wall0 = time.perf_counter()
     # SIGTERM acts like Ctrl-C for the run; a second signal never stops the writing of the numbers

@@ -125,3 +125,50 @@ def test_false_alarms_and_power_by_simulation(clean_flights):
         found += i in check_plausibility(spiked).spikes.get("Z", ())
     assert found >= 54, found
     assert SPIKE_THRESHOLD == 8.0  # the threshold these rates are stated for (docs, benchmark)
+
+
+def test_the_clis_check_the_data_before_fitting(base, tmp_path):
+    """A spike in a file given to the study CLI is named (file, column, row) before the work,
+    masked, and recorded in summary.json; --spikes keep keeps it."""
+    import json
+    import os
+    import subprocess
+    import sys
+
+    d = _changed(base, Z=lambda z: z + 500.0 * (np.arange(z.size) == 56))
+    csv, _ = ps.write_flight_data(d, tmp_path / "spiked.csv")
+    env = dict(os.environ, MPLBACKEND="Agg")
+    for action in ("mask", "keep"):
+        out = tmp_path / action
+        proc = subprocess.run([sys.executable, "-m", "parasim_jax.run", "--data", str(csv), "--starts", "2",
+                               "--iterations", "2", "--chunk-size", "2", "--polish", "0", "--spikes", action,
+                               "--quiet", "--output", str(out)], cwd=REPO, env=env, capture_output=True, text=True,
+                              timeout=600)
+        assert proc.returncode == 0, proc.stderr
+        assert f"{csv}: column 'Z': a spike at row 57" in proc.stderr
+        assert ("masked 1 spike" if action == "mask" else "kept 1 spike") in proc.stderr
+        s = json.loads((out / "summary.json").read_text())
+        dc = s["extra"]["data_check"]
+        assert dc["spikes"] == {"Z": [56]} and dc["spikes_action"] == ("masked" if action == "mask" else "kept")
+        assert s["data"]["n_samples"] == d.t.size
+
+
+def test_diagnose_cli_interrupted_keeps_a_summary(tmp_path, monkeypatch):
+    """Ctrl-C or SIGTERM during a diagnosis: exit 130 and a summary.json that says so."""
+    import importlib
+    import json
+
+    from parasim_jax.cli import diagnose as cli
+
+    search = importlib.import_module("parasim_jax.diagnose._search")
+
+    def stop(*a, **k):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(search, "diagnose", stop)
+    out = tmp_path / "diag"
+    assert cli.main(["--data", str(DATA), "--quiet", "--output", str(out)]) == 130
+    for name in ("summary.json", "diagnosis.json"):
+        s = json.loads((out / name).read_text())
+        assert s["status"] == "interrupted" and s["results"] is None
+        assert s["extra"]["data_check"]["ok"] is True

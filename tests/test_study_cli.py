@@ -28,7 +28,7 @@ from ._interrupt import interrupt_on_calls
 REPO = Path(__file__).resolve().parents[1]
 DATA = REPO / "data" / "synthetic_g12.csv"
 TRUTH = REPO / "data" / "synthetic_g12.truth.json"
-OPTIONS = ("--data", "--truth", "--output", "--paper", "--starts", "--iterations", "--seed", "--a", "--c", "--A", "--alpha",
+OPTIONS = ("--data", "--truth", "--resume", "--output", "--spikes", "--paper", "--starts", "--iterations", "--seed", "--a", "--c", "--A", "--alpha",
            "--gamma", "--no-blocking", "--calibrate", "--target-step", "--averaging", "--channels", "--chunk-size",
            "--yaw-rate-bound", "--block-tolerance", "--polish", "--pool-slots", "--gradient-averages", "--rescale-every",
            "--rescale-rho", "--rescale-max", "--quiet")

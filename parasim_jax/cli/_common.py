@@ -7,6 +7,13 @@ from __future__ import annotations
 
 import argparse
 import math
+from pathlib import Path
+
+#: The bundled datasets (the repository's data/ folder beside the package).
+DATA_DIR = Path(__file__).resolve().parents[2] / "data"
+DEFAULT_DATA = DATA_DIR / "synthetic_g12.csv"
+CHANNELS = ("X", "Y", "Z", "Xdot", "Ydot", "Zdot")
+
 
 EXIT_BAD_INPUT = 2  # argparse's own status for a usage error
 EXIT_INTERRUPTED = 130  # the shell's code for a run stopped by Ctrl-C (128 + SIGINT)
@@ -229,3 +236,78 @@ def study_bytes(n_starts: int, n_iterations: int, n_samples: int, n_parameters: 
     history = float(n_starts) * (float(n_iterations) + 1) * (n_parameters + 6) * 8
     batch = float(n_starts) * n_samples * 24 * 8 * evaluations_at_once
     return history + batch
+
+
+def truth_path_for(data_path: Path) -> Path:
+    """``<dir>/<stem>.truth.json`` next to ``<dir>/<stem>.csv`` (where synthetic truth is kept)."""
+    return Path(data_path).with_suffix(".truth.json")
+
+
+_channels = comma_list(CHANNELS, "channel")
+
+
+def load_data_and_truth(parser: argparse.ArgumentParser, data_path, truth_path):
+    """Read and check ``--data`` and ``--truth`` (default: the truth file next to the data,
+    if any) before any long work; bad files exit through ``parser.error`` (status 2).
+
+    Returns:
+        ``(FlightData, truth path or None)``.
+    """
+    data_path = Path(data_path)
+    if not data_path.is_file():
+        parser.error(f"--data: the data file {str(data_path)!r} does not exist")
+    if truth_path is not None and not Path(truth_path).is_file():
+        parser.error(f"--truth: the truth file {str(truth_path)!r} does not exist")
+    from ..data import read_flight_data, read_truth
+
+    try:
+        data = read_flight_data(data_path)
+    except (ValueError, FileNotFoundError) as e:
+        parser.error(f"--data: {e}")
+    if truth_path is None and truth_path_for(data_path).is_file():
+        truth_path = truth_path_for(data_path)
+    if truth_path is not None:
+        try:
+            read_truth(truth_path)  # check it now rather than after the long run
+        except (ValueError, FileNotFoundError, RecursionError) as e:
+            parser.error(f"--truth: {_file_error(truth_path, e)}")
+    return data, truth_path
+
+
+def add_data_check_options(parser: argparse.ArgumentParser) -> None:
+    """``--spikes {mask,keep}``: what to do with the spikes the plausibility check finds."""
+    parser.add_argument("--spikes", choices=("mask", "keep"), default="mask",
+                        help="the data are checked before any fitting (spikes, impossible values, dead channels, a "
+                        "flight below the datum, feet/ms/sign/wind-convention mistakes; printed and recorded in the "
+                        "summary): mask the spikes it finds (they count as not sampled) or keep them")
+
+
+def check_data(data, path, spikes: str = "mask", *, quiet: bool = False):
+    """The plausibility check of a CLI's dataset (:func:`parasim_jax.data.check_plausibility`),
+    before the long work: every finding printed to stderr, the spikes masked (``"mask"``) or
+    kept (``"keep"``).
+
+    Returns:
+        ``(data, record)``: the data to fit, and the JSON-ready record for the run's summary
+        (the report, and ``spikes: "masked" | "kept"``).
+    """
+    import sys
+
+    from ..data import check_plausibility, mask_spikes
+
+    report = check_plausibility(data, source=str(path))
+    record = {**report.to_dict(), "spikes_action": None}
+    if report.ok:
+        return data, record
+    if not quiet:
+        print(f"data check of {path}: {len(report.findings)} finding(s):\n{report.summary()}", file=sys.stderr)
+    if report.spikes:
+        record["spikes_action"] = "masked" if spikes == "mask" else "kept"
+        if spikes == "mask":
+            data = mask_spikes(data, report)
+            if not quiet:
+                print(f"  masked {report.n_spikes} spike(s) (not sampled from here on; --spikes keep keeps them)",
+                      file=sys.stderr)
+        elif not quiet:
+            print(f"  kept {report.n_spikes} spike(s) (--spikes keep)", file=sys.stderr)
+    return data, record

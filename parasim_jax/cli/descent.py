@@ -49,6 +49,9 @@ def build_parser():
     p.add_argument("--output", type=Path, default=None, metavar="DIR",
                    help="run folder (default: runs/<YYYYmmdd-HHMMSSZ>-descent)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
+    from ._common import add_data_check_options
+
+    add_data_check_options(p)
     return p
 
 
@@ -82,6 +85,9 @@ def main(argv=None) -> int:
     except (ValueError, FileNotFoundError) as e:
         parser.error(f"--system: {e}")
     data, _ = load_data(parser, args.data, args.window)
+    from ._common import check_data
+
+    data, data_check = check_data(data, args.data, args.spikes)
     try:
         atmosphere = data_atmosphere(data, args.atmosphere)
     except (ValueError, FileNotFoundError) as e:
@@ -101,7 +107,8 @@ def main(argv=None) -> int:
             return EXIT_BAD_INPUT
     for w in caught:
         print(f"WARNING: {w.message}", file=sys.stderr)
-    write_descent_run(fit, out, command=" ".join(["python -m parasim_jax.descent", *(argv or sys.argv[1:])]))
+    write_descent_run(fit, out, command=" ".join(["python -m parasim_jax.descent", *(argv or sys.argv[1:])]),
+                      extra={"data_check": data_check})
     print(f"wrote {Path(out).resolve()}")
     print(fit.summary())
     return 0

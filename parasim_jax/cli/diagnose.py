@@ -20,8 +20,8 @@ import textwrap
 from pathlib import Path
 
 from ..model._library import EFFECT_LIBRARY
-from ._common import add_model_options, load_effects_file, load_model
-from ..run import _HelpFormatter, _channels, _number, comma_list, load_data_and_truth
+from ._common import EXIT_INTERRUPTED, add_data_check_options, add_model_options, check_data, load_effects_file, load_model
+from ._common import _channels, _HelpFormatter, _number, comma_list, load_data_and_truth
 
 DEFAULT_DATA = Path(__file__).resolve().parents[2] / "data" / "hidden_effects" / "wind_shear.csv"
 _effects = comma_list(tuple(EFFECT_LIBRARY), "effect")
@@ -49,6 +49,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--output", type=Path, default=None, metavar="DIR",
                    help="run folder (default: runs/<YYYYmmdd-HHMMSSZ>-diagnose, UTC)")
     add_model_options(p)
+    add_data_check_options(p)
     p.add_argument("--add", action="append", default=[], metavar="EFFECT",
                    help="switch this effect on (repeatable; in order) and write the cost ladder")
     p.add_argument("--effects", type=Path, action="append", default=[], metavar="FILE.py",
@@ -124,16 +125,31 @@ def main(argv: list[str] | None = None) -> int:
             parser.error(f"--estimate: cannot read {args.estimate}: {e}")
         if not isinstance(theta, dict) or not all(isinstance(v, (int, float)) for v in theta.values()):
             parser.error("--estimate: expected a JSON object {parameter name: number}")
+    from .._interrupt import StopSignals
+    from .._io import write_stopped_run
     from ..diagnose._search import diagnose
-    from ..report._diagnose_report import write_diagnosis_run
+    from ..report._diagnose_report import RUN_FILES, write_diagnosis_run
 
-    try:
-        diag = diagnose(data, candidates, theta=theta, channels=tuple(args.channels),
-                        top=args.top, refit_all_significant=not args.only_top, add=args.add,
-                        n_starts=args.starts, iterations=args.iterations, seed=args.seed, progress=not args.quiet,
-                        system=system, atmosphere=atmosphere, max_effects=args.max_effects)
-    except (ValueError, KeyError) as e:
-        parser.error(f"the diagnosis cannot run on {args.data}: {e}")
+    data, data_check = check_data(data, args.data, args.spikes)
+    extra = {"argv": list(sys.argv[1:] if argv is None else argv), "data_check": data_check}
+    tool = "python -m parasim_jax.diagnose"
+    with StopSignals() as signals:  # SIGTERM like Ctrl-C
+        try:
+            diag = diagnose(data, candidates, theta=theta, channels=tuple(args.channels),
+                            top=args.top, refit_all_significant=not args.only_top, add=args.add,
+                            n_starts=args.starts, iterations=args.iterations, seed=args.seed, progress=not args.quiet,
+                            system=system, atmosphere=atmosphere, max_effects=args.max_effects)
+        except (ValueError, KeyError) as e:
+            parser.error(f"the diagnosis cannot run on {args.data}: {e}")
+        except KeyboardInterrupt:
+            how = signals.received[0] if signals.received else "KeyboardInterrupt"
+            with signals.hold():
+                write_stopped_run(out_dir, "interrupted", f"{how} during the diagnosis (a diagnosis has no partial "
+                                  "result: run it again)", tool=tool, files=RUN_FILES, extra=extra,
+                                  summary_names=("diagnosis.json", "summary.json"))
+            print(f"interrupted ({how}); wrote {Path(out_dir).resolve()}/summary.json (status interrupted)",
+                  file=sys.stderr)
+            return EXIT_INTERRUPTED
     profiles = []
     for name in args.profile:
         if name not in diag.search.base.names:
@@ -142,7 +158,7 @@ def main(argv: list[str] | None = None) -> int:
         import numpy as np
 
         profiles.append(diag.search.profile(diag.nominal.theta, name, np.linspace(p.lower, p.upper, 8)))
-    s = write_diagnosis_run(diag, out_dir, truth=truth_path)
+    s = write_diagnosis_run(diag, out_dir, truth=truth_path, extra=extra)
     if profiles:
         s["profiles"] = profiles
         for nm in ("diagnosis.json", "summary.json"):

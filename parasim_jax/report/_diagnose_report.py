@@ -301,12 +301,13 @@ RUN_FILES = ("diagnosis.json", "summary.json", "ranking.csv", "report.md",
                                              "ladder", "force_hint", "localisation", "air_profile")))
 
 
-def write_diagnosis_run(diag, out_dir, truth=None, status: str = "complete") -> dict:
+def write_diagnosis_run(diag, out_dir, truth=None, status: str = "complete", extra=None) -> dict:
     """Write a diagnosis run folder: the numbers first -- ``diagnosis.json`` (also as
     ``summary.json``) and ``ranking.csv`` -- then ``figures/*.png`` and ``report.md``. Every
     file is written under a temporary name and renamed; the files of an earlier run in the
     same folder are removed first; a figure that fails is listed under ``figures_failed``
-    (the numbers are kept). Returns the JSON dict (with ``status``)."""
+    (the numbers are kept). ``extra`` (JSON-ready: the command line, the data check) is kept
+    under ``extra``. Returns the JSON dict (with ``status``)."""
     import io
 
     from .._io import atomic_write_text, clear_run_folder
@@ -319,6 +320,8 @@ def write_diagnosis_run(diag, out_dir, truth=None, status: str = "complete") -> 
     truth_dict = read_truth(truth) if isinstance(truth, (str, Path)) else truth
     s = diag.to_dict()
     s["status"] = status
+    if extra is not None:
+        s["extra"] = dict(extra)
     ts = truth_check(diag, truth_dict) if truth_dict is not None else None
     if ts is not None:
         s["truth"] = ts
