@@ -28,8 +28,8 @@ set it through JAX's environment variable):
 
 * ``jax_persistent_cache_min_compile_time_secs = 0``: every program is written. JAX's default
   (1 s) keeps only the largest: in the study, 85 of 88 programs compile in under 1 s and add
-  up to about 4.5 s on this project's 2-core machine, while reading one back takes a few ms.
-  The entries are small (about 1 MB for the whole study).
+  up to about 4.5 s on this project's 2-core machine, while loading a small one back takes
+  about 10 ms. The entries are small (about 1 MB for the whole study).
 * ``jax_persistent_cache_min_entry_size_bytes = -1``: no size floor (JAX's 0 lets it pick one
   for the file system).
 * The folder is kept under ``PARASIM_JAX_CACHE_MAX_MB`` (default 1024): at import, if it holds
