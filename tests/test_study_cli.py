@@ -205,12 +205,24 @@ def test_cli_help_lists_every_option():
         "negative-block-tolerance", "block-tolerance-without-blocking", "negative-polish", "negative-pool-slots",
         "zero-gradient-averages", "zero-rescale-every", "rescale-without-blocking", "rescale-rho-alone",
         "rescale-max-below-one"])
-def test_cli_bad_inputs_exit_2(args, fragments, tmp_path):
-    proc = _run_cli(*args, "--quiet", "--output", tmp_path / "out")
-    assert proc.returncode == 2, (proc.returncode, proc.stderr)
-    msg = proc.stderr.strip().splitlines()[-1]
+def test_cli_bad_inputs_exit_2(args, fragments, tmp_path, capsys):
+    # in-process (every check happens before any work); test_cli_bad_input_exit_status_of_the_process
+    # checks the status a shell sees
+    from parasim_jax import run as cli
+
+    with pytest.raises(SystemExit) as e:
+        cli.main([*args, "--quiet", "--output", str(tmp_path / "out")])
+    assert e.value.code == 2
+    msg = capsys.readouterr().err.strip().splitlines()[-1]
     for frag in fragments:
         assert frag in msg, f"{frag!r} not in {msg!r}"
+    assert not (tmp_path / "out").exists()
+
+
+def test_cli_bad_input_exit_status_of_the_process(tmp_path):
+    proc = _run_cli("--starts", "0", "--quiet", "--output", tmp_path / "out")
+    assert proc.returncode == 2, (proc.returncode, proc.stderr)
+    assert "--starts" in proc.stderr.strip().splitlines()[-1]
     assert not (tmp_path / "out").exists()
 
 
