@@ -31,7 +31,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import statistics
 import sys
 import textwrap
@@ -185,8 +184,8 @@ def study_config(parser: argparse.ArgumentParser, args: argparse.Namespace):
     calibrate = given.get("calibrate", preset().calibrate)
     which = "--paper's" if args.paper else "the default's"
     if args.target_step is not None and not calibrate:
-        parser.error(f"--target-step only acts with calibration, which is off here (add --calibrate or drop "
-                     f"--target-step)")
+        parser.error("--target-step only acts with calibration, which is off here (add --calibrate or drop "
+                     "--target-step)")
     if args.a is not None and calibrate:
         parser.error(f"--a is replaced by the calibration, which is on here ({which} setting): add --no-calibrate "
                      f"to use a = {args.a:g}, or drop --a")

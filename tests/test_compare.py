@@ -116,7 +116,6 @@ def test_run_folder_and_summary(tiny_run):
 @pytest.mark.slow  # a compare run of every method
 def test_lm_is_ahead_of_spsa_after_four_iterations(tiny_run):
     out, _ = tiny_run
-    s = json.loads((out / "compare.json").read_text())
     costs = {}
     with open(out / "costs.csv", newline="") as f:
         for row in csv.DictReader(f):

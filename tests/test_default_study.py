@@ -9,7 +9,6 @@ the effective C_d within 2 %.
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import os
 import subprocess

@@ -21,7 +21,7 @@ from ._fd import central_fd
 from ._interrupt import interrupt_on_calls
 from parasim_jax.estimate import _gradient as G
 from parasim_jax.estimate._gradient import (
-    STOP_FAILED, STOP_FTOL, STOP_GTOL, STOP_MAX_ITERATIONS, STOP_SOLVER, BoundedLBFGS, LeastSquaresFit,
+    STOP_FAILED, STOP_FTOL, STOP_GTOL, STOP_SOLVER, BoundedLBFGS, LeastSquaresFit,
     ProjectedAdam, fit, fit_multistart,
 )
 

@@ -155,7 +155,7 @@ def test_coning_oscillates_at_its_period_with_the_first_order_amplitude(g12, con
         an, bn, ae, be = CONING_CASES[name]
         xn, xe = np.asarray(tr["Xdot"])[sel], np.asarray(tr["Ydot"])[sel]
         assert _dominant_period(t, (xn, xe), np.arange(8.0, 50.0, 0.05)) == pytest.approx(PERIOD, rel=0.01)
-        (amp_n, ph_n, rms_n), (amp_e, ph_e, rms_e) = _sinusoid(t, xn, PERIOD), _sinusoid(t, xe, PERIOD)
+        (amp_n, ph_n, rms_n), (amp_e, _, rms_e) = _sinusoid(t, xn, PERIOD), _sinusoid(t, xe, PERIOD)
         expected = [gain * np.hypot(an, bn), gain * np.hypot(ae, be)]
         np.testing.assert_allclose([amp_n, amp_e], expected, rtol=0.03, err_msg=name)  # measured -0.6 % .. -1.4 %
         np.testing.assert_allclose(eff.velocity_amplitude(V0, cd0, tau_h), expected, rtol=1e-12)

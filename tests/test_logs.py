@@ -6,7 +6,6 @@ TeleMetrum log against the logger's own state record and the flight's published 
 """
 
 import json
-import math
 from pathlib import Path
 
 import numpy as np

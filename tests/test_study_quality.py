@@ -23,7 +23,7 @@ import pytest
 
 pytestmark = pytest.mark.slow  # 12 starts x 600 SPSA iterations and the polish
 
-import parasim_jax as ps
+import parasim_jax as ps  # noqa: E402  (after the marker, as the file reads)
 
 DATA = Path(__file__).resolve().parents[1] / "data" / "synthetic_g12.csv"
 N_STARTS, N_ITER = 12, 600

@@ -287,7 +287,6 @@ class _ProfileBase:
 
     def _functionals(self, weights_h: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """``sum_h w_h profile(h)`` for every component ``(n_c,)`` and its covariance ``(n_c, n_c)``."""
-        K = self.knots.size
         a = weights_h @ _hat_basis(self._grid, self.knots)  # (K,)
         nc = len(self.components)
         Aa = np.kron(np.eye(nc), a[None, :])  # (n_c, K n_c), component-major

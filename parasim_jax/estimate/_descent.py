@@ -32,7 +32,6 @@ import math
 import warnings
 from typing import Sequence
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -41,7 +40,7 @@ from ..model._library import WindBias, WindProfile
 from ..model._system import expected_descent_rate
 from ._cost import make_pem_cost
 from ._gradient import LeastSquaresFit, fit_multistart
-from ._parameters import INITIAL_STATE_NAMES, Parameter, ParameterSpace, _STATE_UNITS
+from ._parameters import Parameter, ParameterSpace
 from ._uncertainty import Uncertainty, effective_cd, parameter_uncertainty
 
 WIND_BOUND = 15.0  # m/s

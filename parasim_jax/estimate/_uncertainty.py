@@ -29,9 +29,9 @@ def bartlett_meat(g: np.ndarray, lag: int) -> np.ndarray:
     kernel) estimate of the covariance of the sum of the scores ``g (m, p)`` (one row per
     sample, in time order); positive semi-definite for any lag."""
     S = g.T @ g
-    for l in range(1, int(lag) + 1):
-        G = g[l:].T @ g[:-l]
-        S = S + (1.0 - l / (lag + 1.0)) * (G + G.T)
+    for lg in range(1, int(lag) + 1):
+        G = g[lg:].T @ g[:-lg]
+        S = S + (1.0 - lg / (lag + 1.0)) * (G + G.T)
     return S
 
 

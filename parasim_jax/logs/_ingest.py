@@ -42,12 +42,11 @@ from __future__ import annotations
 import dataclasses
 import math
 from pathlib import Path
-from typing import Mapping, Sequence
 
 import numpy as np
 
 from ..data._flightdata import FlightData
-from ._readers import RawLog, Sensor, read_raw_log
+from ._readers import RawLog, read_raw_log
 from .._signal import MAD_TO_SIGMA, change_point, local_slope, spikes
 
 LAPSE_RATE = -0.0065  # K/m
