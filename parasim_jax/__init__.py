@@ -199,7 +199,7 @@ from .estimate._descent import (
 )
 from .estimate._uncertainty import Uncertainty as Uncertainty, effective_cd as effective_cd, parameter_uncertainty as parameter_uncertainty
 from .logs import IngestOptions as IngestOptions, Ingested as Ingested, read_log as read_log
-from .logs import ingest as ingest_log, write_ingest as write_ingest
+from .logs import ingest as ingest_log, write_ingest as write_ingest  # noqa: F401 (public: ps.ingest_log)
 
 from .diagnose import (
     AirProfile as AirProfile,
