@@ -12,7 +12,12 @@ JAX refused to write because they hold host callbacks. The study's own ``summary
 
 Order: (a) cold, a new empty cache folder; (b) warm, the same folder; (c) off,
 ``PARASIM_JAX_CACHE=0``; with ``--repeat 2`` (b) and (c) run twice (the machine is shared,
-timings are noisy).
+timings are noisy). Then the same three for one test file (``--test-file``, default
+``tests/test_study.py``; ``pytest -n 0``, the folder given through ``PARASIM_JAX_CACHE``, as
+``tests/conftest.py`` does with ``.pytest_cache/jax``); ``--test-file ''`` skips it.
+
+Both presets are run: the default (calibrated SPSA and the Levenberg-Marquardt polish) and
+``--paper`` (``--presets`` picks).
 
 Usage: ``python benchmarks/compile_cache.py [--starts 40 --iterations 100] [--quick]``
 -> ``results/compile_cache.{json,md}`` (``--quick``: 4 x 10, ``compile_cache_quick.*``).
@@ -72,14 +77,14 @@ with open(sys.argv[1], "w") as f:
 """
 
 
-def run_once(label: str, cache: str, args, work: Path) -> dict:
-    out_dir = work / f"run-{label}"
-    events = work / f"events-{label}.json"
+def run_once(label: str, cache: str, args, work: Path, extra=()) -> dict:
+    out_dir = work / f"run-{label.replace(' ', '-')}"
+    events = work / f"events-{label.replace(' ', '-')}.json"
     env = dict(os.environ)
     env.pop("JAX_COMPILATION_CACHE_DIR", None)
     env["PARASIM_JAX_CACHE"] = cache
     cmd = [sys.executable, "-c", _WRAPPER, str(events), "--starts", str(args.starts), "--iterations",
-           str(args.iterations), "--quiet", "--output", str(out_dir)]
+           str(args.iterations), *extra, "--quiet", "--output", str(out_dir)]
     t0 = time.perf_counter()
     p = subprocess.run(cmd, env=env, cwd=ROOT, capture_output=True, text=True)
     wall = time.perf_counter() - t0
@@ -99,45 +104,75 @@ def run_once(label: str, cache: str, args, work: Path) -> dict:
     return row
 
 
+def time_tests(test_file: str, work: Path) -> list[dict]:
+    """``pytest -n 0 <test_file>`` with an empty cache, the filled one, and none."""
+    rows = []
+    cache = work / "test-cache"
+    for label, setting in (("cold", str(cache)), ("warm", str(cache)), ("off", "0")):
+        env = dict(os.environ, PARASIM_JAX_CACHE=setting)
+        env.pop("JAX_COMPILATION_CACHE_DIR", None)
+        t0 = time.perf_counter()
+        p = subprocess.run([sys.executable, "-m", "pytest", "-n", "0", "-p", "no:cacheprovider", "-q", test_file],
+                           env=env, cwd=ROOT, capture_output=True, text=True)
+        wall = time.perf_counter() - t0
+        last = (p.stdout.strip().splitlines() or [""])[-1]
+        rows.append(dict(label=label, rc=p.returncode, wall_s=wall, pytest=last, load_average_1=os.getloadavg()[0]))
+        print(f"{test_file} {label}: {wall:.1f} s ({last})", flush=True)
+    return rows
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--starts", type=int, default=40)
     ap.add_argument("--iterations", type=int, default=100)
     ap.add_argument("--repeat", type=int, default=1, help="runs of the warm and the off case each")
     ap.add_argument("--quick", action="store_true", help="4 starts x 10 iterations (results *_quick.*)")
+    ap.add_argument("--presets", default="default,paper", help="comma list of default, paper")
+    ap.add_argument("--test-file", default="tests/test_study.py", help="a test file timed cold/warm/off ('': none)")
     args = ap.parse_args()
     if args.quick:
         args.starts, args.iterations = 4, 10
+    presets = {"default": (), "paper": ("--paper",)}
+    chosen = [c for c in args.presets.split(",") if c]
     with tempfile.TemporaryDirectory(prefix="parasim-cc-") as tmp:
         work = Path(tmp)
-        cache = work / "cache"
-        rows = [run_once("cold", str(cache), args, work)]
-        n_files = sum(1 for p in cache.rglob("*") if p.is_file())
-        n_bytes = sum(p.stat().st_size for p in cache.rglob("*") if p.is_file())
-        for i in range(args.repeat):
-            rows.append(run_once(f"warm{i + 1 if args.repeat > 1 else ''}", str(cache), args, work))
-        for i in range(args.repeat):
-            rows.append(run_once(f"off{i + 1 if args.repeat > 1 else ''}", "0", args, work))
-    ref = rows[0]
-    identical = all(r["files"] == ref["files"] and r["summary_numbers"] == ref["summary_numbers"] for r in rows)
-    for r in rows:
-        del r["files"], r["summary_numbers"]
-    warm = [r for r in rows if r["label"].startswith("warm")]
+        groups = {}
+        for name in chosen:
+            cache = work / f"cache-{name}"
+            rows = [run_once(f"{name} cold", str(cache), args, work, presets[name])]
+            files = [p for p in cache.rglob("*") if p.is_file()]
+            for i in range(args.repeat):
+                rows.append(run_once(f"{name} warm{i + 1 if args.repeat > 1 else ''}", str(cache), args, work,
+                                     presets[name]))
+            for i in range(args.repeat):
+                rows.append(run_once(f"{name} off{i + 1 if args.repeat > 1 else ''}", "0", args, work, presets[name]))
+            ref = rows[0]
+            identical = all(r["files"] == ref["files"] and r["summary_numbers"] == ref["summary_numbers"] for r in rows)
+            for r in rows:
+                del r["files"], r["summary_numbers"]
+            warm = [r for r in rows if " warm" in r["label"]]
+            groups[name] = {
+                "command": f"python -m parasim_jax.run --starts {args.starts} --iterations {args.iterations} "
+                           f"{' '.join(presets[name])} --quiet --output <tmp>".replace("  ", " "),
+                "runs": rows, "cache_after_cold": {"files": len(files), "bytes": sum(p.stat().st_size for p in files)},
+                "results_bit_identical": identical,
+                "target_met": all(r["xla_compile_s"] <= TARGET_WARM_COMPILE_S for r in warm),
+            }
+        tests = time_tests(args.test_file, work) if args.test_file else []
     res = {
-        "command": f"python -m parasim_jax.run --starts {args.starts} --iterations {args.iterations} --quiet "
-                   f"--output <tmp> (its main() in a fresh process, under a compile-event wrapper)",
+        "how": "each command's main() in a fresh process, under a compile-event wrapper",
         "machine": machine_info(),
-        "runs": rows,
-        "cache_after_cold": {"files": n_files, "bytes": n_bytes},
-        "results_bit_identical": identical,
+        "presets": groups,
         "target_warm_xla_compile_s": TARGET_WARM_COMPILE_S,
-        "target_met": all(r["xla_compile_s"] <= TARGET_WARM_COMPILE_S for r in warm),
+        "test_file": {"file": args.test_file, "runs": tests},
     }
     m = res["machine"]
     lines = [
         "# Persistent compilation cache: the study cold, warm and without the cache",
         "",
-        f"`{res['command']}`; each run a fresh process. Machine: {m['platform']}, {m['cpu_count']} CPUs, "
+        f"`python -m parasim_jax.run` (its main() in a fresh process each, under a wrapper that counts JAX's "
+        f"compile events), {args.starts} starts x {args.iterations} iterations: the default (calibrated SPSA, then "
+        f"the Levenberg-Marquardt polish) and `--paper`. Machine: {m['platform']}, {m['cpu_count']} CPUs, "
         f"jax {m['jax']}, commit `{m['git_commit'][:10]}`{' (parasim_jax dirty)' if m['git_dirty'] else ''}, "
         f"{m['date']}. The machine is shared: the 1-min load average at the end of each run is given.",
         "",
@@ -145,25 +180,36 @@ def main() -> None:
         "| process [s] | load |",
         "|---|---|---|---|---|---|---|---|---|",
     ]
-    for r in rows:
-        lines.append(
-            f"| {r['label']} | {r['xla_compile_s']:.2f} | {r['programs']} | {r['cache_hits']} | "
-            f"{r['trace_s'] + r['lower_s']:.2f} | {r['study_compile_s']:.1f} | {r['study_wall_s']:.1f} | "
-            f"{r['process_wall_s']:.1f} | {r['load_average_1']:.1f} |")
-    refused = sorted({n for r in rows for n in r["refused_for_host_callbacks"]})
+    for g in groups.values():
+        for r in g["runs"]:
+            lines.append(
+                f"| {r['label']} | {r['xla_compile_s']:.2f} | {r['programs']} | {r['cache_hits']} | "
+                f"{r['trace_s'] + r['lower_s']:.2f} | {r['study_compile_s']:.1f} | {r['study_wall_s']:.1f} | "
+                f"{r['process_wall_s']:.1f} | {r['load_average_1']:.1f} |")
+    refused = sorted({n for g in groups.values() for r in g["runs"] for n in r["refused_for_host_callbacks"]})
     lines += [
         "",
         "- XLA compile: the sum of JAX's `backend_compile_duration` events; on a cache hit it is the time to "
         "load the program. Trace + lower: JAX's tracing and lowering, which the cache does not save. "
         "`compile_s` is the study's own estimate in summary.json (first chunk minus the steady ones: "
         "tracing included).",
-        f"- The cold run left {n_files} files, {n_bytes / 2**20:.1f} MiB, in the cache.",
         f"- Programs refused by the cache for holding host callbacks: {', '.join(refused) if refused else 'none'}.",
-        f"- starts.csv, table1.csv and every number of summary.json except the times: "
-        f"{'bit-identical in all runs' if identical else 'NOT identical across the runs'}.",
-        f"- Target (issue 20): the second run compiles in <= {TARGET_WARM_COMPILE_S:.0f} s of XLA time: "
-        f"{'met' if res['target_met'] else 'NOT met'} "
-        f"({', '.join('%.2f s' % r['xla_compile_s'] for r in warm)}).",
+    ]
+    for name, g in groups.items():
+        warm = [r for r in g["runs"] if " warm" in r["label"]]
+        lines += [
+            f"- {name} (`{g['command']}`): the cold run left {g['cache_after_cold']['files']} files, "
+            f"{g['cache_after_cold']['bytes'] / 2**20:.1f} MiB; starts.csv, table1.csv and every number of "
+            f"summary.json except the times {'bit-identical in all runs' if g['results_bit_identical'] else 'NOT identical'}; "
+            f"target (issue 20: the second run compiles in <= {TARGET_WARM_COMPILE_S:.0f} s of XLA time) "
+            f"{'met' if g['target_met'] else 'NOT met'} ({', '.join('%.2f s' % r['xla_compile_s'] for r in warm)}).",
+        ]
+    if tests:
+        lines += ["", f"`pytest -n 0 {args.test_file}` in a fresh process each (the cache folder through "
+                  "`PARASIM_JAX_CACHE`, as tests/conftest.py sets `.pytest_cache/jax`):", "",
+                  "| run | wall [s] | pytest | load |", "|---|---|---|---|"]
+        lines += [f"| {t['label']} | {t['wall_s']:.1f} | {t['pytest']} | {t['load_average_1']:.1f} |" for t in tests]
+    lines += [
         "",
         "Reproduce: `python benchmarks/compile_cache.py` (`--quick` for 4 x 10, `--repeat 2` for two warm and "
         "two off runs).",
