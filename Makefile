@@ -16,6 +16,7 @@ run: $(STAMP)
 	$(PY) -m parasim_jax.run
 
 test: $(STAMP)
+	$(PY) -m ruff check .
 	$(PY) -m pytest
 
 # the default suite plus the long scenario runs marked `slow`

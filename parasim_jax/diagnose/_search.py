@@ -4,8 +4,10 @@ One augmented model holds the base parameters (the paper's 19) and every candida
 effect's parameters; a model "without" an effect freezes that effect's parameters at their
 "no effect" values (a degenerate box, ``lower == upper``). So the nominal model, each
 augmented model, profile likelihoods and the cost ladder are all the same compiled
-least-squares program, run as one vmapped batch -- and datasets of the same shape share it
-too (the parameter bounds are traced, not baked in).
+least-squares program, run through one work pool of vmapped lanes
+(:func:`~parasim_jax.estimate._gradient.fit_pooled`: a lane whose fit stopped takes the next
+model) -- and datasets of the same shape share it too (the parameter bounds are traced, not
+baked in), so a second diagnosis in the same process compiles nothing.
 
 Statistics use whitened residuals ``rho = e / sigma_c``, with the per-channel noise
 ``sigma_c`` estimated robustly from the nominal fit's residual differences (so that a
@@ -26,7 +28,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .._simulate import OUTPUT_NAMES, output_channels
+from .._simulate import output_channels
 from ..data._flightdata import PAPER_CHANNELS
 from ..estimate._cost import PEMCost, make_pem_cost
 from ..estimate._gradient import LeastSquaresFit, fit_pooled
@@ -1281,9 +1283,6 @@ def _hint(search: CandidateModels, fit: ModelFit) -> ForceHint | None:
                                             jnp.asarray(pos_full), jnp.asarray(v_full)))
         return a[rows]
 
-    from ._hint import savgol_derivative
-
-    v_s = np.stack([savgol_derivative(vel[:, i], t, smooth=True) for i in range(3)], axis=1)
     span = max(t[-1] - t[0], 1e-9)
     pos, vm = pos_full[rows], vm_full[rows]
     features = {
