@@ -20,6 +20,7 @@ from typing import Mapping, Sequence
 
 import numpy as np
 
+from ..data._flightdata import MIN_SAMPLES
 from ._stats import acf, ccf, ccf_max_p, ljung_box, ljung_box_p, noise_sigma, norm_isf
 
 #: Regressors the residuals are cross-correlated with (besides the wind inputs).
@@ -198,9 +199,10 @@ def analyse_residuals(
         raise ValueError("analyse_residuals: the measurements or the prediction contain NaN or inf "
                          "(did the simulation fail? for multi-rate data pass mask=data.masks(channels))")
     counts = mask.sum(axis=0)
-    short = {c: int(m) for c, m in zip(channels, counts) if m < 10}
+    short = {c: int(m) for c, m in zip(channels, counts) if m < MIN_SAMPLES}
     if short:
-        raise ValueError(f"analyse_residuals needs at least 10 samples per channel, got {short}")
+        raise ValueError(f"analyse_residuals needs at least {MIN_SAMPLES} samples per channel (the flight-data "
+                         f"reader's minimum), got {short}")
     regressors = {k: np.asarray(v, dtype=float) for k, v in (regressors or {}).items()}
     for k, v in regressors.items():
         if v.shape != (n,):

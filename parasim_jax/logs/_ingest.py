@@ -45,7 +45,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..data._flightdata import FlightData
+from ..data._flightdata import MIN_SAMPLES, FlightData
 from ._readers import RawLog, read_raw_log
 from .._signal import MAD_TO_SIGMA, change_point, local_slope, spikes
 
@@ -411,9 +411,10 @@ def ingest(log: RawLog | str | Path, options: IngestOptions | None = None, *, ma
         ok = np.isfinite(vc)
         col[np.searchsorted(grid, tc[ok])] = vc[ok]
         counts[c] = int(np.isfinite(col).sum())
-        if counts[c] < 3:
-            raise ValueError(f"{path}: the window {w0:.2f}..{w1:.2f} s holds {counts[c]} sample(s) of {c}; at least 3 "
-                             "are needed (a wrong window, or a sensor that stopped?)")
+        if counts[c] < MIN_SAMPLES:
+            raise ValueError(f"{path}: the window {w0:.2f}..{w1:.2f} s holds {counts[c]} sample(s) of {c}; a "
+                             f"flight-data file needs at least {MIN_SAMPLES} per channel (a wrong or too short window, "
+                             "or a sensor that stopped?)")
         channels[c] = col
     t_first = grid[0]
     report["channels"] = {c: {"samples": counts[c], "source": derived[c]} for c in channels}

@@ -23,6 +23,8 @@ from typing import Mapping
 
 import numpy as np
 
+from ..data._flightdata import read_text
+
 #: AltOS writes this integer (2^31 - 1) where a GPS value is not available.
 ALTOS_NO_VALUE = 2147483647.0
 #: AltOS flight states by number (ao_flight_state), for logs without a state_name column.
@@ -91,14 +93,10 @@ class RawLog:
 
 
 def _open_text(path: Path) -> str:
-    """The file's text; a UTF-8 BOM (Excel's "CSV UTF-8") is accepted, other encodings named."""
-    raw = path.read_bytes()
-    if raw.startswith(b"\xff\xfe") or raw.startswith(b"\xfe\xff"):
-        raise ValueError(f"{path}: the file is UTF-16 encoded; save it as UTF-8 (or ASCII) CSV")
-    try:
-        return raw.decode("utf-8-sig")
-    except UnicodeDecodeError as e:
-        raise ValueError(f"{path}: not a UTF-8 text file (byte {e.start}: {raw[e.start:e.start + 1]!r})") from None
+    """The file's text through the shared reader (:func:`parasim_jax.data._flightdata.read_text`):
+    a UTF-8 BOM (Excel's "CSV UTF-8") is accepted; UTF-16/UTF-32, other bytes that are not
+    UTF-8 and NUL bytes are refused with a ValueError naming the file."""
+    return read_text(path, "file")
 
 
 def _header(path: Path, first_line: str, delimiter: str = ",") -> list[str]:
