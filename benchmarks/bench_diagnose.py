@@ -1,26 +1,29 @@
-"""The whole diagnosis of one dataset, timed: target <= 60 s on the 2-core machine.
+"""The default diagnosis, timed against the code of an earlier commit in the same run.
 
-Each configuration runs in a fresh Python process, so its wall time includes every compile:
+For each dataset, each code version runs in a fresh Python process that calls
+``ps.diagnose(data)`` (the defaults of ``python -m parasim_jax.diagnose``) twice: the first
+call is *cold* (every compile included), the second *warm* (the same process, every compiled
+program reused). Both versions are ``git worktree``s of ``--new`` (default HEAD), imported through
+``PYTHONPATH``; in the old one the diagnosis files (:data:`OWN_FILES`) are those of
+``--old-files-from`` (default 3b8c1f4, before the work pool), so the rest of the library is the
+same in both and the ratio is the diagnosis's own. The
+versions alternate per dataset (old, then new) so that both see the machine in about the same
+state; the load average is recorded beside each run. Each child also reports its XLA
+compilations (count and seconds, from ``jax.monitoring``) and the answers (claims, verdict,
+chi2 of the nominal and best models, estimates), compared between the versions.
 
-* ``issue`` -- what the target names: residual analysis, identifiability, score tests of all
-  eleven library effects and refits of the top 3 (``refit_all_significant=False``), starting
-  from a fitted nominal estimate (passed in, as a user with a fitted model would);
-* ``default`` -- ``python -m parasim_jax.diagnose``'s defaults from nothing: the nominal fit
-  from four starts, then refits of the top 3 and of every other significant, distinguishable
-  candidate, and the hint;
-* ``baseline`` -- the same as ``issue`` but refitting every candidate (no score-test
-  screening), the ratio's baseline.
+Targets (issue 18): <= 60 s cold and <= 20 s warm for the default diagnosis.
 
-Dataset: ``data/hidden_effects/wind_shear.csv`` (121 samples, 6 channels). The nominal
-estimate for ``issue``/``baseline`` comes from a first process (timed too, reported apart).
-
-Usage: ``.venv/bin/python benchmarks/bench_diagnose.py`` (about 5 min).
-Writes ``benchmarks/results/diagnose.json`` and ``diagnose.md``.
+Usage: ``.venv/bin/python benchmarks/bench_diagnose.py [--data control layer real_log] [--cached-process]``
+(about 15 min per dataset on the loaded 2-core machine). Writes ``benchmarks/results/diagnose.json``
+and ``diagnose.md``.
 """
 
 from __future__ import annotations
 
+import argparse
 import json
+import os
 import subprocess
 import sys
 import tempfile
@@ -30,68 +33,174 @@ from pathlib import Path
 from _common import RESULTS_DIR, machine_info
 
 REPO = Path(__file__).resolve().parents[1]
-DATA = REPO / "data" / "hidden_effects" / "wind_shear.csv"
-TARGET_S = 60.0
+TARGET_COLD_S = 60.0
+TARGET_WARM_S = 20.0
+#: the commit before the work pool; its versions of OWN_FILES are the old code
+OLD_FILES_FROM = "3b8c1f4"
+#: the files of the diagnosis this benchmark is about (the rest of the library is the same in both versions)
+OWN_FILES = ("parasim_jax/diagnose/_search.py", "parasim_jax/diagnose/_periodic.py", "parasim_jax/diagnose/_stats.py",
+             "parasim_jax/diagnose/_residuals.py", "parasim_jax/diagnose/_localise.py", "parasim_jax/diagnose/_hint.py",
+             "parasim_jax/diagnose/_identifiability.py", "parasim_jax/estimate/_gradient.py")
+DATASETS = {
+    "control": "data/discovery/control.csv",
+    "layer": "data/discovery/layer.csv",
+    "wind_shear": "data/hidden_effects/wind_shear.csv",
+    "real_log": "data/logs/prometheus_2022_telemetrum.csv",
+}
 
 CHILD = textwrap.dedent("""
-    import json, sys, time
+    import json, os, sys, time
     t0 = time.perf_counter()
+    import jax
+    comp = {"n": 0, "s": 0.0}
+    def on_event(event, duration, **kw):
+        if event.startswith("/jax/core/compile/"):
+            comp["s"] += duration
+            comp["n"] += event.endswith("backend_compile_duration")
+    jax.monitoring.register_event_duration_secs_listener(on_event)
+    import numpy as np
     import parasim_jax as ps
-    cfg = json.loads(sys.argv[1])
-    data = ps.read_flight_data(cfg["data"])
-    theta = cfg.get("theta")
-    t1 = time.perf_counter()
-    diag = ps.diagnose(data, theta=theta, top=cfg["top"], refit_all_significant=cfg["all_significant"],
-                       progress=False)
-    t2 = time.perf_counter()
-    base = diag.search.base.names
-    print(json.dumps({"import_s": t1 - t0, "diagnose_s": t2 - t1, "wall_s": t2 - t0, "timings": diag.timings,
-                      "found": diag.found, "n_refits": sum(r.refit is not None for r in diag.candidates.values()),
-                      "theta": dict(zip(base, map(float, diag.nominal.theta[:len(base)]))),
-                      "nominal_pem": diag.nominal.pem_cost}))
+    name, path = sys.argv[1], sys.argv[2]
+    kw = {}
+    if name == "real_log":  # as notebooks/real_flight_log.ipynb: the ingested log with its system
+        data = ps.ingest_log(path).flight
+        kw["system"] = ps.read_system(path.replace("telemetrum.csv", "system.json"))
+    else:
+        data = ps.read_flight_data(path)
+    t_import = time.perf_counter() - t0
+    calls = []
+    for rep in range(int(sys.argv[3])):
+        c0 = dict(comp)
+        t1 = time.perf_counter()
+        diag = ps.diagnose(data, progress=False, **kw)
+        wall = time.perf_counter() - t1
+        best = diag.best_fit
+        ests = {}
+        for st in diag.selection[1:]:
+            ests.update({k: v[0] for k, v in st.estimates.items()})
+        calls.append({
+            "wall_s": wall, "compiles": comp["n"] - c0["n"], "compile_s": comp["s"] - c0["s"],
+            "timings": diag.timings, "load": os.getloadavg()[0], "found": list(diag.found),
+            "partial": list(diag.partial), "ranking": list(diag.ranking), "verdict": diag.verdict,
+            "nominal_chi2": diag.nominal.chi2, "best_chi2": best.chi2, "best_passes": best.residuals.passes,
+            "estimates": ests,
+            "refits": {k: r.refit.chi2 for k, r in diag.candidates.items() if r.refit is not None},
+            "nominal_theta": [float(v) for v in diag.nominal.theta[: diag.search.n_base]],
+        })
+    print("RESULT " + json.dumps({"import_s": t_import, "calls": calls}, default=float))
 """)
 
 
-def run(cfg: dict) -> dict:
-    out = subprocess.run([sys.executable, "-c", CHILD, json.dumps(cfg)], capture_output=True, text=True, cwd=REPO)
+def run_child(code_dir: Path, name: str, path: Path, cache: Path, calls: int = 2) -> dict:
+    env = dict(os.environ)
+    env["PYTHONPATH"] = str(code_dir)
+    env["PARASIM_JAX_CACHE"] = str(cache)  # parasim_jax's persistent compilation cache: empty = cold
+    load0 = os.getloadavg()[0]
+    out = subprocess.run([sys.executable, "-c", CHILD, name, str(path), str(calls)], capture_output=True, text=True,
+                         cwd=code_dir, env=env)
     if out.returncode != 0:
         raise RuntimeError(out.stderr[-3000:])
-    return json.loads(out.stdout.strip().splitlines()[-1])
+    line = [ln for ln in out.stdout.splitlines() if ln.startswith("RESULT ")][-1]
+    res = json.loads(line[len("RESULT "):])
+    res["load_before"] = load0
+    return res
+
+
+def git(*args, cwd=REPO) -> str:
+    return subprocess.run(["git", *args], cwd=cwd, capture_output=True, text=True, check=True).stdout.strip()
+
+
+def same_answers(a: dict, b: dict) -> dict:
+    """What moved between two calls' answers (relative differences of the numbers)."""
+    def rel(x, y):
+        return abs(x - y) / max(abs(x), abs(y), 1e-300)
+
+    keys = sorted(set(a["refits"]) | set(b["refits"]))
+    return {
+        "found_same": a["found"] == b["found"], "partial_same": a["partial"] == b["partial"],
+        "verdict_same": a["verdict"] == b["verdict"],
+        "nominal_chi2_rel": rel(a["nominal_chi2"], b["nominal_chi2"]),
+        "best_chi2_rel": rel(a["best_chi2"], b["best_chi2"]),
+        "refits_only_old": [k for k in keys if k not in b["refits"]],
+        "refits_only_new": [k for k in keys if k not in a["refits"]],
+        "refit_chi2_max_rel": max([rel(a["refits"][k], b["refits"][k]) for k in keys
+                                   if k in a["refits"] and k in b["refits"]] or [0.0]),
+    }
 
 
 def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--data", nargs="*", default=["control"], choices=sorted(DATASETS))
+    ap.add_argument("--new", default="HEAD", help="the commit timed as the new code")
+    ap.add_argument("--old-files-from", default=OLD_FILES_FROM,
+                    help="the old code: --new with the diagnosis files (OWN_FILES) of this commit")
+    ap.add_argument("--out-name", default="diagnose", help="results file stem under benchmarks/results")
+    ap.add_argument("--cached-process", action="store_true",
+                    help="also time a fresh process reading the persistent cache the first one filled")
+    args = ap.parse_args()
     info = machine_info()
-    default = run({"data": str(DATA), "top": 3, "all_significant": True})
-    theta = default["theta"]
-    issue = run({"data": str(DATA), "top": 3, "all_significant": False, "theta": theta})
-    baseline = run({"data": str(DATA), "top": 11, "all_significant": False, "theta": theta})
-    res = {
-        "dataset": str(DATA.relative_to(REPO)),
-        "target_s": TARGET_S,
-        "issue": issue,
-        "default": default,
-        "baseline_refit_all": baseline,
-        "ratio_issue_over_baseline": issue["wall_s"] / baseline["wall_s"],
-        "target_met": issue["wall_s"] <= TARGET_S,
-        "default_within_target": default["wall_s"] <= TARGET_S,
-        "machine": info,
-    }
+    base_commit = git("rev-parse", args.new)
+    old_from = git("rev-parse", args.old_files_from)
+    rows = {}
+    with tempfile.TemporaryDirectory() as tmp:
+        old_dir, new_dir = Path(tmp) / "old", Path(tmp) / "new"
+        git("worktree", "add", "--detach", str(new_dir), base_commit)
+        git("worktree", "add", "--detach", str(old_dir), base_commit)
+        git("checkout", old_from, "--", *OWN_FILES, cwd=old_dir)
+        try:
+            for i, name in enumerate(args.data):
+                path = DATASETS[name]
+                run = {}
+                for v, code in (("old", old_dir), ("new", new_dir)):
+                    cache = Path(tmp) / f"cache-{v}-{name}"
+                    run[v] = run_child(code, name, code / path, cache)
+                    if i == 0 and args.cached_process:  # a fresh process reading the cache the first one filled
+                        run[v]["cached_process"] = run_child(code, name, code / path, cache, calls=1)["calls"][0]
+                    c = run[v]["calls"]
+                    print(f"{name} {v}: cold {c[0]['wall_s']:.1f} s, warm {c[1]['wall_s']:.1f} s"
+                          + (f", fresh process with the disk cache {run[v]['cached_process']['wall_s']:.1f} s"
+                             if "cached_process" in run[v] else ""), flush=True)
+                old, new = run["old"], run["new"]
+                rows[name] = {"old": old, "new": new,
+                              "ratio_cold": old["calls"][0]["wall_s"] / new["calls"][0]["wall_s"],
+                              "ratio_warm": old["calls"][1]["wall_s"] / new["calls"][1]["wall_s"],
+                              "answers": same_answers(old["calls"][0], new["calls"][0]),
+                              "warm_repeats_cold": {"old": same_answers(old["calls"][0], old["calls"][1]),
+                                                    "new": same_answers(new["calls"][0], new["calls"][1])}}
+        finally:
+            git("worktree", "remove", "--force", str(old_dir))
+            git("worktree", "remove", "--force", str(new_dir))
+    new_commit = base_commit
+    res = {"benchmark": "diagnose", "new_commit": new_commit, "old_files_from": old_from, "old_files": list(OWN_FILES), "targets_s": {"cold": TARGET_COLD_S, "warm": TARGET_WARM_S},
+           "datasets": {k: DATASETS[k] for k in rows}, "results": rows, "machine": info,
+           "command": "python benchmarks/bench_diagnose.py --data " + " ".join(args.data)
+                      + (" --cached-process" if args.cached_process else "")}
     RESULTS_DIR.mkdir(exist_ok=True)
-    (RESULTS_DIR / "diagnose.json").write_text(json.dumps(res, indent=2) + "\n")
-    rows = [("issue: estimate given, score tests + refits of the top 3", issue),
-            ("default CLI: nominal fit + top 3 + significant ones", default),
-            ("baseline: estimate given, refit all 11", baseline)]
-    md = ["# Diagnosis timing", "", f"Dataset `{res['dataset']}`; each row a fresh process (compiles included); "
-          f"{info.get('cpu_count', '?')} CPUs, {info.get('date', '')}, commit {info.get('git_commit', '')}.", "",
-          "| configuration | wall [s] | of which diagnose [s] | refits | found | stages [s] |", "|---|---|---|---|---|---|"]
-    for label, r in rows:
-        st = ", ".join(f"{k} {v:.1f}" for k, v in r["timings"].items() if k != "total")
-        md.append(f"| {label} | {r['wall_s']:.1f} | {r['diagnose_s']:.1f} | {r['n_refits']} | {', '.join(r['found'])} | {st} |")
-    md += ["", f"Target <= {TARGET_S:.0f} s for the issue's configuration: "
-           f"{'met' if res['target_met'] else 'MISSED'} ({issue['wall_s']:.1f} s); ratio against refitting every "
-           f"candidate: {res['ratio_issue_over_baseline']:.2f}. The default CLI run from nothing: "
-           f"{default['wall_s']:.1f} s ({'within' if res['default_within_target'] else 'over'} the target).", ""]
-    (RESULTS_DIR / "diagnose.md").write_text("\n".join(md))
+    (RESULTS_DIR / f"{args.out_name}.json").write_text(json.dumps(res, indent=2, default=float) + "\n")
+    md = ["# Default diagnosis: old code against new, same run", "",
+          f"Machine: {info.get('platform', '')}, {info.get('cpu_count')} cores; commit {info.get('git_commit', '')[:10]} "
+          f"(dirty: {info.get('git_dirty')}); new code {new_commit[:10]}, old code the same commit with the "
+          f"diagnosis files of {old_from[:10]} ({', '.join(f.split('/')[-1] for f in OWN_FILES)}); "
+          f"{info.get('date', '')}. "
+          f"Command: `{res['command']}`. Each version in a fresh process: call 1 cold (compiles included), call 2 "
+          "warm (same process); an empty persistent compilation cache per version (`PARASIM_JAX_CACHE`), and for the "
+          "first dataset a further fresh process reading the cache the first one filled. Load: the 1-minute load "
+          "average at the end of the call (2 cores; other jobs share the machine). Speed-up: old time / new time.", "",
+          "| dataset | version | cold s | compiles (s) | warm s | fresh process, disk cache s | load | found | "
+          "speed-up cold / warm |", "|---|---|---|---|---|---|---|---|---|"]
+    for name, r in rows.items():
+        for v in ("old", "new"):
+            c, w = r[v]["calls"]
+            ratio = f"{r['ratio_cold']:.2f} / {r['ratio_warm']:.2f}" if v == "new" else ""
+            cp = r[v].get("cached_process")
+            cached = f"{cp['wall_s']:.1f}" if cp else "—"
+            md.append(f"| {name} | {v} | {c['wall_s']:.1f} | {c['compiles']} ({c['compile_s']:.0f}) | {w['wall_s']:.1f} | "
+                      f"{cached} | {c['load']:.1f} | {', '.join(c['found']) or 'nothing'} | {ratio} |")
+    md += ["", "Targets: cold <= 60 s, warm <= 20 s.", "", "## Answers, old against new (cold calls)", ""]
+    for name, r in rows.items():
+        md.append(f"- {name}: {json.dumps(r['answers'])}")
+    md.append("")
+    (RESULTS_DIR / f"{args.out_name}.md").write_text("\n".join(md))
     print("\n".join(md))
 
 
