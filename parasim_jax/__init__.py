@@ -214,4 +214,6 @@ from .diagnose import (
     localise as localise,
 )
 
+from . import datasets as datasets  # the bundled data files: ps.datasets.path("synthetic_g12.csv")
+
 __version__ = "0.1.0"

@@ -25,10 +25,11 @@ from pathlib import Path
 
 import numpy as np
 
+from . import datasets
 from .cli._common import EXIT_INTERRUPTED, number
 
-DATA_DIR = Path(__file__).resolve().parents[1] / "data"
-DEFAULT_WIND = DATA_DIR / "default_wind.csv"
+DATA_DIR = datasets.root()  # the bundled datasets (parasim_jax.datasets)
+DEFAULT_WIND = datasets.path("default_wind.csv")
 DEFAULT_DURATION = 120.0
 DEFAULT_RATE = 10.0
 DEFAULT_ALTITUDE = 1000.0

@@ -9,9 +9,12 @@ import argparse
 import math
 from pathlib import Path
 
-#: The bundled datasets (the repository's data/ folder beside the package).
-DATA_DIR = Path(__file__).resolve().parents[2] / "data"
-DEFAULT_DATA = DATA_DIR / "synthetic_g12.csv"
+from .. import datasets
+
+#: The bundled datasets (:mod:`parasim_jax.datasets`: the package data of an installed
+#: parasim_jax, or the repository's data/ folder in a checkout).
+DATA_DIR = datasets.root()
+DEFAULT_DATA = datasets.path("synthetic_g12.csv")
 CHANNELS = ("X", "Y", "Z", "Xdot", "Ydot", "Zdot")
 
 

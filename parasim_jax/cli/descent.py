@@ -14,12 +14,13 @@ import sys
 import textwrap
 from pathlib import Path
 
+from .. import datasets
 from ._common import EXIT_BAD_INPUT, HelpFormatter, number
 from .ingest import _window
 
-LOG_DIR = Path(__file__).resolve().parents[2] / "data" / "logs"
-DEFAULT_LOG = LOG_DIR / "prometheus_2022_telemetrum.csv"
-DEFAULT_SYSTEM = LOG_DIR / "prometheus_2022_system.json"
+LOG_DIR = datasets.root() / "logs"  # the bundled real log (parasim_jax.datasets)
+DEFAULT_LOG = datasets.path("logs/prometheus_2022_telemetrum.csv")
+DEFAULT_SYSTEM = datasets.path("logs/prometheus_2022_system.json")
 
 
 def build_parser():

@@ -19,11 +19,12 @@ import sys
 import textwrap
 from pathlib import Path
 
+from .. import datasets
 from ..model._library import EFFECT_LIBRARY
 from ._common import EXIT_INTERRUPTED, add_data_check_options, add_model_options, check_data, load_effects_file, load_model
 from ._common import _channels, _HelpFormatter, _number, comma_list, load_data_and_truth
 
-DEFAULT_DATA = Path(__file__).resolve().parents[2] / "data" / "hidden_effects" / "wind_shear.csv"
+DEFAULT_DATA = datasets.path("hidden_effects/wind_shear.csv")  # bundled (parasim_jax.datasets)
 _effects = comma_list(tuple(EFFECT_LIBRARY), "effect")
 
 
