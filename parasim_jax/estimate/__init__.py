@@ -34,6 +34,7 @@ from ._study import (
     table1 as table1,
 )
 from ._gradient import (
+    LOSSES as LOSSES,
     STOP_MESSAGES as STOP_MESSAGES,
     AbstractEstimator as AbstractEstimator,
     BoundedLBFGS as BoundedLBFGS,
@@ -42,8 +43,10 @@ from ._gradient import (
     FitState as FitState,
     LeastSquaresFit as LeastSquaresFit,
     ProjectedAdam as ProjectedAdam,
+    active_mask as active_mask,
     fit as fit,
     fit_multistart as fit_multistart,
+    robust_cost as robust_cost,
 )
 from ._compare import (
     METHODS as METHODS,

@@ -32,11 +32,21 @@ reaches the other starts of a batch.
 
 Every state carries cumulative evaluation counts (``n_cost``, ``n_grad``, ``n_jac``) so a
 comparison can convert them into measured simulation-equivalents.
+
+Robust losses (``loss=`` of :class:`LeastSquaresFit`, :func:`fit`, :func:`fit_multistart`,
+:func:`fit_pooled`) follow ``scipy.optimize.least_squares``: with ``z_i = (r_i / f_scale)^2``
+the cost is ``H = f_scale^2 sum_i rho(z_i)`` (``= r . r`` for ``"linear"``; scipy's ``cost``
+is half of it), and each Levenberg-Marquardt step solves the Gauss-Newton model of the
+residuals and Jacobian rescaled as scipy's ``scale_for_robust_loss_function`` does (see
+:func:`robust_rescale`). Every result also says which parameters ended on a bound
+(``FitResult.active_mask``, as scipy's).
 """
 
 from __future__ import annotations
 
 import abc
+import dataclasses
+import math
 import time
 from typing import Callable, ClassVar
 
@@ -50,6 +60,7 @@ import optimistix as optx
 from .._interrupt import Interrupted
 from .._parallel import batch_vmap
 from .._types import Array, ArrayLike, Bool, Float, Int
+from ._uncertainty import BOUND_TOLERANCE
 
 STOP_RUNNING = 0
 STOP_FTOL = 1
@@ -69,6 +80,110 @@ STOP_MESSAGES = {
 }
 
 
+# -- robust losses (scipy.optimize.least_squares' definitions) --------------------------------
+
+#: The losses of :class:`LeastSquaresFit` (``loss=``), as ``scipy.optimize.least_squares``
+#: names them; ``rho(z)`` of ``z = (r / f_scale)^2``:
+#:
+#: * ``"linear"``: ``z`` (ordinary least squares);
+#: * ``"soft_l1"``: ``2 (sqrt(1 + z) - 1)`` (a smooth L1: quadratic near 0, linear in ``|r|``
+#:   far out);
+#: * ``"huber"``: ``z`` for ``z <= 1``, else ``2 sqrt(z) - 1``;
+#: * ``"cauchy"``: ``log(1 + z)`` (an outlier's pull decays to 0);
+#: * ``"arctan"``: ``arctan(z)`` (bounded: an outlier's cost tends to a constant).
+LOSSES = ("linear", "soft_l1", "huber", "cauchy", "arctan")
+
+#: The longest step of the robust Levenberg-Marquardt iteration in the transformed
+#: coordinates ``u`` [rad] (``u`` is ``2 pi``-periodic; a longer step is shortened to it).
+MAX_ROBUST_STEP = 1.0
+
+#: The smallest curvature weight ``rho' + 2 rho'' z`` of :func:`robust_rescale` (scipy's
+#: ``EPS``, the float64 machine epsilon).
+_CURVATURE_FLOOR = float(np.finfo(np.float64).eps)
+
+
+def check_loss(loss, f_scale) -> tuple[str, float]:
+    """Validate a robust-loss choice; returns ``(loss, float(f_scale))``.
+
+    Raises:
+        ValueError: ``loss`` not one of :data:`LOSSES` (they are listed), or ``f_scale`` not
+            a finite number ``> 0``.
+    """
+    if not isinstance(loss, str) or loss not in LOSSES:
+        raise ValueError(f"unknown loss {loss!r}; choose one of {', '.join(repr(n) for n in LOSSES)}")
+    try:
+        f = float(f_scale)
+    except (TypeError, ValueError):
+        raise ValueError(f"f_scale must be a finite number > 0, got {f_scale!r}") from None
+    if isinstance(f_scale, bool) or not (math.isfinite(f) and f > 0):
+        raise ValueError(f"f_scale must be a finite number > 0, got {f_scale!r}")
+    return loss, f
+
+
+def _rho(loss: str, z):
+    """``(rho(z), rho'(z), rho''(z))`` of ``loss`` at ``z >= 0`` (scipy's definitions)."""
+    if loss == "linear":
+        return z, jnp.ones_like(z), jnp.zeros_like(z)
+    if loss == "soft_l1":
+        t = 1.0 + z
+        return 2.0 * (jnp.sqrt(t) - 1.0), t**-0.5, -0.5 * t**-1.5
+    if loss == "huber":
+        inner = z <= 1.0
+        zs = jnp.where(inner, 1.0, z)  # keeps the unused branch finite at z = 0
+        return (jnp.where(inner, z, 2.0 * jnp.sqrt(zs) - 1.0), jnp.where(inner, 1.0, zs**-0.5),
+                jnp.where(inner, 0.0, -0.5 * zs**-1.5))
+    if loss == "cauchy":
+        t = 1.0 + z
+        return jnp.log1p(z), 1.0 / t, -1.0 / t**2
+    if loss == "arctan":
+        t = 1.0 + z * z
+        return jnp.arctan(z), 1.0 / t, -2.0 * z / t**2
+    raise ValueError(f"unknown loss {loss!r}; choose one of {LOSSES}")
+
+
+def robust_cost(r: ArrayLike, loss: str = "linear", f_scale: float = 1.0) -> Array:
+    """The robust cost ``H = f_scale^2 sum_i rho((r_i / f_scale)^2)`` of residuals ``r``.
+
+    In the units of :class:`~parasim_jax.estimate.PEMCost` (``H = r . r`` for
+    ``loss="linear"``, bit for bit); ``scipy.optimize.least_squares`` reports half of it as
+    ``cost``. A non-finite residual gives ``+inf``.
+
+    Args:
+        r: weighted residuals (any shape), e.g. ``cost.normalised_residuals(z)`` [noise
+            sigmas when the cost is weighted by ``1 / sigma^2``].
+        loss: one of :data:`LOSSES`.
+        f_scale: the residual size where the loss departs from least squares, in the units
+            of ``r`` (``> 0``).
+    """
+    loss, f_scale = check_loss(loss, f_scale)
+    r = jnp.asarray(r)
+    if loss == "linear":
+        return jnp.sum(r * r)
+    rho = _rho(loss, (r / f_scale) ** 2)[0]
+    return jnp.where(jnp.all(jnp.isfinite(r)), f_scale**2 * jnp.sum(rho), jnp.inf)
+
+
+def robust_rescale(r: Array, jac: Array, loss: str, f_scale: float) -> tuple[Array, Array]:
+    """scipy's IRLS-style rescaling (``scale_for_robust_loss_function``) for one Gauss-Newton step.
+
+    With ``z = (r / f_scale)^2``, ``w = max(rho'(z) + 2 rho''(z) z, eps)``: the residuals
+    become ``rho'(z) r / sqrt(w)`` and the Jacobian rows ``sqrt(w) J``, so that the
+    rescaled ``J^T r`` is half the gradient of :func:`robust_cost` and ``J^T J`` its
+    Gauss-Newton Hessian (the residuals' second derivatives dropped, ``rho''`` kept).
+
+    Args:
+        r: residuals ``(m,)``; jac: their Jacobian ``(m, p)``; loss, f_scale: as
+            :func:`robust_cost` (not validated here: traced code).
+
+    Returns:
+        ``(r_scaled (m,), jac_scaled (m, p))``.
+    """
+    _, d1, d2 = _rho(loss, (r / f_scale) ** 2)
+    w = d1 + 2.0 * (d2 / f_scale**2) * r * r
+    w = jnp.sqrt(jnp.where(w < _CURVATURE_FLOOR, _CURVATURE_FLOOR, w))
+    return d1 * r / w, w[:, None] * jac
+
+
 class FitState(eqx.Module):
     """What every estimator's state has (one start; a leading axis under vmap).
 
@@ -78,6 +193,8 @@ class FitState(eqx.Module):
         iteration: completed iterations; ``done``: stopped; ``stop``: ``STOP_*`` code.
         n_cost, n_grad, n_jac: cumulative cost evaluations, gradients, Jacobians.
         inner: the optimiser's own state (optax / optimistix).
+        best_plain: with a robust loss, the plain sum of squares ``r . r`` at ``best_z``
+            (``best_cost`` is then the robust cost); ``None`` otherwise (``best_cost`` is it).
     """
 
     z: Float[Array, " p"]
@@ -92,6 +209,7 @@ class FitState(eqx.Module):
     n_jac: Int[Array, ""]
     scale: Float[Array, ""]
     inner: object
+    best_plain: Float[Array, ""] | None = None
 
 
 class FitHistory(eqx.Module):
@@ -109,13 +227,23 @@ class FitResult(eqx.Module):
     """The outcome of a fit (leaves have a leading ``n_starts`` axis for a multistart).
 
     Attributes:
-        z: the best point [normalised units]; ``cost``: its cost (``inf`` if it failed).
+        z: the best point [normalised units]; ``cost``: its cost (``inf`` if it failed):
+            the minimised objective, i.e. the robust cost ``f_scale^2 sum rho((r /
+            f_scale)^2)`` with a robust ``loss`` (see :func:`robust_cost`).
         n_iterations, n_cost, n_grad, n_jac: work done.
         stop: ``STOP_*`` code (:data:`STOP_MESSAGES`); ``failed``: the start never had a
             finite cost.
         history: :class:`FitHistory`, ``iterations + 1`` rows (row 0 is the start).
         chunk_times: ``(iterations, seconds)`` of each compiled chunk (the first includes
             compilation), for wall-time curves.
+        plain_cost: the plain cost at ``z`` (``r . r`` for a residual fit, ``H`` for the
+            scalar-cost estimators): equal to ``cost`` for ``loss="linear"``.
+        active_mask: per parameter, ``-1`` where ``z`` ended within ``bound_tol`` (a
+            fraction of the box's width) of its lower bound, ``+1`` of its upper bound, ``0``
+            free (also for a frozen parameter, ``lower == upper``), as scipy's
+            ``least_squares`` reports it; shape of ``z``.
+        loss, f_scale: the loss that was minimised (:data:`LOSSES`) and its scale [units
+            of the residuals; noise sigmas for a cost weighted by ``1 / sigma^2``].
     """
 
     z: Array
@@ -127,6 +255,10 @@ class FitResult(eqx.Module):
     stop: Array
     history: FitHistory
     chunk_times: tuple = eqx.field(static=True, default=())
+    plain_cost: Array | None = None
+    active_mask: Array | None = None
+    loss: str = eqx.field(static=True, default="linear")
+    f_scale: float = eqx.field(static=True, default=1.0)
 
     @property
     def failed(self) -> Array:
@@ -137,6 +269,42 @@ class FitResult(eqx.Module):
         if s.ndim == 0:
             return STOP_MESSAGES[int(s)]
         return [STOP_MESSAGES[int(v)] for v in s.ravel()]
+
+    def on_bounds(self, names=None) -> list[dict[str, str]] | dict[str, str]:
+        """The parameters that ended on a bound: ``{name: "lower" | "upper"}`` (per start for a
+        multistart: a list). ``names`` (e.g. ``cost.space.names``) labels them; default
+        ``"z[i]"``. Empty where ``active_mask`` is not known."""
+        if self.active_mask is None:
+            return {} if np.ndim(self.z) == 1 else [{} for _ in range(np.shape(self.z)[0])]
+        mask = np.asarray(self.active_mask)
+
+        def one(m):
+            labels = names if names is not None else [f"z[{i}]" for i in range(m.size)]
+            return {labels[i]: ("lower" if v < 0 else "upper") for i, v in enumerate(m.tolist()) if v != 0}
+
+        return one(mask) if mask.ndim == 1 else [one(m) for m in mask]
+
+    def summary(self, names=None) -> str:
+        """Plain text: per start, the cost (robust and plain), the loss, the work, why it
+        stopped and the parameters on a bound (``names`` as :meth:`on_bounds`)."""
+        cost, stop, its = np.atleast_1d(np.asarray(self.cost)), np.atleast_1d(np.asarray(self.stop)), \
+            np.atleast_1d(np.asarray(self.n_iterations))
+        plain = cost if self.plain_cost is None else np.atleast_1d(np.asarray(self.plain_cost))
+        bounds = self.on_bounds(names)
+        bounds = [bounds] if isinstance(bounds, dict) else bounds
+        head = "least squares (loss='linear')" if self.loss == "linear" else \
+            f"robust loss {self.loss!r}, f_scale = {self.f_scale:g}"
+        lines = [f"fit of {cost.size} start(s), {head}"]
+        for j in range(cost.size):
+            c = f"cost {cost[j]:.8g}" if self.loss == "linear" else \
+                f"robust cost {cost[j]:.8g}, plain sum of squares {plain[j]:.8g}"
+            b = ", ".join(f"{k} ({v})" for k, v in bounds[j].items()) if bounds[j] else "none"
+            lines.append(f"  start {j}: {c}; {int(its[j])} iterations, {STOP_MESSAGES[int(stop[j])]}; "
+                         f"on a bound: {b}")
+        return "\n".join(lines)
+
+    def __str__(self) -> str:
+        return self.summary()
 
 
 def _box_map(lower, upper):
@@ -339,6 +507,18 @@ class BoundedLBFGS(AbstractEstimator):
         return self._stop_if_stalled(state)
 
 
+class _RobustLMState(eqx.Module):
+    """The robust Levenberg-Marquardt iteration's state: the accepted point ``u``, its
+    residuals and Jacobian ``dr/du``, the damping ``lam`` and its growth factor ``nu``
+    (Nielsen's rule)."""
+
+    u: Array
+    r: Array
+    jac: Array
+    lam: Array
+    nu: Array
+
+
 class LeastSquaresFit(AbstractEstimator):
     """An optimistix least-squares solver on ``r(lower + (upper - lower) (1 + sin u) / 2)``.
 
@@ -350,14 +530,44 @@ class LeastSquaresFit(AbstractEstimator):
         ftol, patience: also stop when the cost improved by less than ``ftol`` (relative)
             over ``patience`` steps (the flat directions of an unidentifiable parameter
             otherwise keep the step-size test from firing).
+        loss: ``"linear"`` (default: ordinary least squares by ``solver``, the same steps
+            as without the option) or a robust loss of :data:`LOSSES` (``"soft_l1"``,
+            ``"huber"``, ``"cauchy"``, ``"arctan"``), minimising :func:`robust_cost` by a
+            Levenberg-Marquardt iteration written here (optimistix's solvers accept a step
+            on the plain sum of squares): each step rescales the residuals and Jacobian at
+            the current point as :func:`robust_rescale` (scipy's IRLS-style rule), solves
+            ``(J^T J + lam I) du = -J^T r`` in ``u`` (the damping of optimistix's
+            Levenberg-Marquardt; ``du`` cut to at most :data:`MAX_ROBUST_STEP` rad, the
+            period of ``u`` being ``2 pi``), accepts it when the robust cost falls, and
+            updates ``lam`` by Nielsen's rule from the ratio of the actual to the predicted
+            reduction; ``lam`` starts at ``max(1e-3 max diag(J^T J), |J^T r|_inf)`` (so
+            that the first step is at most about 1 rad where every residual is an outlier
+            and ``J^T J`` nearly vanishes).
+            It stops (``STOP_SOLVER``) at an accepted step with ``|du|_inf < atol + rtol
+            |u|_inf`` and a cost change below ``atol + rtol H`` (``rtol``, ``atol`` of
+            ``solver``), or by ``ftol``/``patience``. One Jacobian per step and one at the
+            start.
+        f_scale: the residual size where a robust loss departs from least squares, in the
+            units of the residuals (noise sigmas for a cost weighted by ``1 / sigma^2``,
+            ``weights="noise"`` or given sigmas); default 1 (as scipy's). Ignored by
+            ``"linear"``.
+
+    Raises:
+        ValueError: an unknown ``loss`` (the known ones are listed) or an ``f_scale`` that
+            is not a finite number ``> 0``.
     """
 
     solver: optx.AbstractLeastSquaresSolver = optx.LevenbergMarquardt(rtol=1e-6, atol=1e-9)
     max_iterations: int = eqx.field(static=True, default=40)
     ftol: float = 1e-6
     patience: int = eqx.field(static=True, default=5)
+    loss: str = eqx.field(static=True, default="linear")
+    f_scale: float = eqx.field(static=True, default=1.0)
     shardable: ClassVar[bool] = False  # lineax's QR rejects shard_map's vma metadata
     objective: ClassVar[str] = "residuals"
+
+    def __check_init__(self):
+        check_loss(self.loss, self.f_scale)
 
     def _fn(self, fn, lower, upper):
         to_box, _ = _box_map(lower, upper)
@@ -373,6 +583,8 @@ class LeastSquaresFit(AbstractEstimator):
         return eqx.combine(arrays, eqx.filter(fresh, eqx.is_array, inverse=True))
 
     def init(self, fn, z0, lower, upper):
+        if self.loss != "linear":
+            return self._robust_init(fn, z0, lower, upper)
         to_box, from_box = _box_map(lower, upper)
         u0 = from_box(z0)
         f = self._fn(fn, lower, upper)
@@ -382,6 +594,8 @@ class LeastSquaresFit(AbstractEstimator):
         return _common_init(to_box(u0), jnp.sum(r0 * r0), inner, n_cost=1)
 
     def step(self, fn, state, lower, upper):
+        if self.loss != "linear":
+            return self._robust_step(fn, state, lower, upper)
         to_box, _ = _box_map(lower, upper)
         f = self._fn(fn, lower, upper)
         u, arrays = state.inner
@@ -400,6 +614,79 @@ class LeastSquaresFit(AbstractEstimator):
             n_jac=state.n_jac + 1, scale=state.scale, inner=(u_new, eqx.filter(sstate, eqx.is_array)),
         )
         state = self._finish(state, converged & (state.iteration > 1), STOP_SOLVER)
+        return self._stop_if_stalled(state)
+
+    # -- robust losses: Levenberg-Marquardt on scipy's rescaled residuals -------------------
+    def _residuals_and_jacobian(self, fn, to_box, u):
+        """``r(u)`` and ``dr/du`` (forward mode, one tangent per parameter); a non-finite
+        residual or Jacobian entry makes the residuals ``+inf`` (a failed point)."""
+        def g(v):
+            r = fn(to_box(v))
+            return r, r
+
+        jac, r = jax.jacfwd(g, has_aux=True)(u)
+        ok = jnp.all(jnp.isfinite(r)) & jnp.all(jnp.isfinite(jac))
+        return jnp.where(ok, r, jnp.inf), jnp.where(ok, jac, 0.0), ok
+
+    def _robust_h(self, r, ok):
+        rho = _rho(self.loss, (jnp.where(ok, r, 0.0) / self.f_scale) ** 2)[0]
+        return jnp.where(ok, self.f_scale**2 * jnp.sum(rho), jnp.inf)
+
+    def _robust_model(self, r, jac):
+        rs, js = robust_rescale(r, jac, self.loss, self.f_scale)
+        return js.T @ js, js.T @ rs
+
+    def _robust_init(self, fn, z0, lower, upper):
+        to_box, from_box = _box_map(lower, upper)
+        u0 = from_box(z0)
+        r0, j0, ok = self._residuals_and_jacobian(fn, to_box, u0)
+        A, g = self._robust_model(jnp.where(ok, r0, 0.0), j0)
+        # Madsen-Nielsen's 1e-3 max diag(A); at least |g|_inf, so that the first step is at
+        # most ~1 rad where the rescaled J^T J nearly vanishes (every residual an outlier)
+        lam0 = jnp.maximum(jnp.maximum(1e-3 * jnp.max(jnp.diag(A)), jnp.max(jnp.abs(g))), jnp.finfo(r0.dtype).tiny)
+        inner = _RobustLMState(u=u0, r=r0, jac=j0, lam=lam0, nu=jnp.asarray(2.0, r0.dtype))
+        state = _common_init(to_box(u0), self._robust_h(r0, ok), inner, n_jac=1)
+        return dataclasses.replace(state, best_plain=jnp.where(ok, jnp.sum(r0 * r0), jnp.inf))
+
+    def _robust_step(self, fn, state, lower, upper):
+        to_box, _ = _box_map(lower, upper)
+        inner = state.inner
+        u, r, jac = inner.u, inner.r, inner.jac
+        ok0 = jnp.all(jnp.isfinite(r))
+        H = self._robust_h(r, ok0)
+        A, g = self._robust_model(jnp.where(ok0, r, 0.0), jac)
+        du = jnp.linalg.solve(A + inner.lam * jnp.eye(A.shape[0], dtype=A.dtype), -g)
+        du = jnp.where(jnp.all(jnp.isfinite(du)), du, 0.0)
+        du = du * jnp.minimum(1.0, MAX_ROBUST_STEP / jnp.maximum(jnp.max(jnp.abs(du)), MAX_ROBUST_STEP))
+        u_t = u + du
+        r_t, j_t, ok = self._residuals_and_jacobian(fn, to_box, u_t)
+        H_t = self._robust_h(r_t, ok)
+        # H is twice scipy's cost, so its Gauss-Newton model is H + 2 g.du + du.A.du
+        predicted = -(2.0 * g @ du + du @ A @ du)
+        actual = H - H_t
+        ratio = jnp.where(ok & (predicted > 0), actual / jnp.where(predicted > 0, predicted, 1.0), -1.0)
+        accept = ok & (actual > 0) & (ratio > 0)
+        shrink = jnp.maximum(1.0 / 3.0, 1.0 - (2.0 * ratio - 1.0) ** 3)
+        lam = jnp.clip(jnp.where(accept, inner.lam * shrink, inner.lam * inner.nu), 1e-300, 1e300)
+        nu = jnp.where(accept, 2.0, jnp.minimum(2.0 * inner.nu, 1e300))
+        u_new = jnp.where(accept, u_t, u)
+        new_inner = _RobustLMState(u=u_new, r=jnp.where(accept, r_t, r), jac=jnp.where(accept, j_t, jac),
+                                   lam=lam, nu=nu)
+        H_new = jnp.where(accept, H_t, H)
+        plain_new = jnp.where(accept, jnp.sum(r_t * r_t), jnp.sum(r * r))
+        z_new = to_box(u_new)
+        best_z, best_cost, stall = _track_best(state, z_new, H_new, self.ftol)
+        better = jnp.isfinite(H_new) & (H_new < state.best_cost)
+        rtol, atol = self.solver.rtol, self.solver.atol
+        converged = accept & (jnp.max(jnp.abs(du)) < atol + rtol * jnp.max(jnp.abs(u_t))) \
+            & (actual < atol + rtol * H)
+        state = FitState(
+            z=z_new, best_z=best_z, best_cost=best_cost, stall=stall, iteration=state.iteration + 1,
+            done=state.done, stop=state.stop, n_cost=state.n_cost, n_grad=state.n_grad,
+            n_jac=state.n_jac + 1, scale=state.scale, inner=new_inner,
+            best_plain=jnp.where(better, plain_new, state.best_plain),
+        )
+        state = self._finish(state, converged, STOP_SOLVER)
         return self._stop_if_stalled(state)
 
 
@@ -450,6 +737,51 @@ def _chunk_batch(est, fn, states, lower, upper, n, fn_axes=None):
                            in_axes=(fn_axes, 0, 0, 0))(fn, states, lower, upper)
 
 
+def _with_loss(estimator: AbstractEstimator, loss, f_scale) -> AbstractEstimator:
+    """``estimator`` with ``loss`` / ``f_scale`` set (``None``: as it is), validated."""
+    if loss is None and f_scale is None:
+        return estimator
+    if estimator.objective != "residuals":
+        check_loss("linear" if loss is None else loss, 1.0 if f_scale is None else f_scale)
+        if loss not in (None, "linear"):
+            raise ValueError(f"loss={loss!r} needs a residual estimator (LeastSquaresFit); "
+                             f"{type(estimator).__name__} minimises a scalar cost")
+        return estimator
+    changes = {k: v for k, v in (("loss", loss), ("f_scale", f_scale)) if v is not None}
+    check_loss(changes.get("loss", estimator.loss), changes.get("f_scale", estimator.f_scale))
+    return dataclasses.replace(estimator, **changes)
+
+
+def _loss_of(estimator) -> tuple[str, float]:
+    return getattr(estimator, "loss", "linear"), float(getattr(estimator, "f_scale", 1.0))
+
+
+def _check_bound_tol(bound_tol) -> float:
+    t = float(bound_tol)
+    if not (math.isfinite(t) and 0 <= t < 0.5):
+        raise ValueError(f"bound_tol must be a fraction of the box width in [0, 0.5), got {bound_tol!r}")
+    return t
+
+
+def active_mask(z: ArrayLike, lower: ArrayLike, upper: ArrayLike, bound_tol: float = BOUND_TOLERANCE) -> np.ndarray:
+    """Which parameters lie on a bound, as scipy's ``least_squares(...).active_mask``.
+
+    Args:
+        z, lower, upper: points and their box (broadcast together) [normalised units].
+        bound_tol: a parameter within ``bound_tol (upper - lower)`` of a bound is on it
+            (default :data:`~parasim_jax.estimate._uncertainty.BOUND_TOLERANCE`, the 1e-3
+            of the box that the uncertainty report uses).
+
+    Returns:
+        int array of ``z``'s shape: ``-1`` on the lower bound, ``+1`` on the upper, ``0``
+        free; ``0`` for a frozen parameter (``lower == upper``).
+    """
+    z, lower, upper = np.broadcast_arrays(*(np.asarray(a, dtype=float) for a in (z, lower, upper)))
+    tol = _check_bound_tol(bound_tol) * (upper - lower)
+    span = upper > lower
+    return np.where(span & (z - lower <= tol), -1, np.where(span & (upper - z <= tol), 1, 0)).astype(np.int32)
+
+
 def fit_multistart(
     estimator: AbstractEstimator,
     fn: Callable,
@@ -461,6 +793,9 @@ def fit_multistart(
     progress: bool = True,
     desc: str | None = None,
     fn_axes=None,
+    loss: str | None = None,
+    f_scale: float | None = None,
+    bound_tol: float = BOUND_TOLERANCE,
 ) -> FitResult:
     """Run ``estimator`` from every row of ``z0s`` at once, in compiled chunks.
 
@@ -481,13 +816,26 @@ def fit_multistart(
             ``equinox.filter_vmap`` saying which of its leaves carry a leading start axis:
             then each start has its own function (e.g. its own parameter selection), still
             in one compiled batch.
+        loss: ``None`` (the estimator's own, default ``"linear"``) or one of :data:`LOSSES`
+            (scipy's names: ``"linear"``, ``"soft_l1"``, ``"huber"``, ``"cauchy"``,
+            ``"arctan"``) for a :class:`LeastSquaresFit`, which then minimises
+            :func:`robust_cost` of the residuals ``fn`` returns. The scalar-cost
+            estimators take only ``"linear"``.
+        f_scale: ``None`` (the estimator's, default 1) or the residual size where the
+            robust loss departs from least squares, in the units of ``fn``'s residuals
+            (noise sigmas for a cost weighted by ``1 / sigma^2``), finite and ``> 0``.
+        bound_tol: the fraction of each box width within which a parameter counts as on
+            its bound in ``FitResult.active_mask`` (default 1e-3).
 
     Returns:
-        :class:`FitResult` with a leading ``n_starts`` axis.
+        :class:`FitResult` with a leading ``n_starts`` axis (with ``plain_cost``,
+        ``active_mask``, ``loss`` and ``f_scale`` filled in).
 
     Raises:
         ValueError: ``z0s`` not 2-D, a box of the wrong shape, an upper bound below its
-            lower bound, ``chunk_size < 1``.
+            lower bound, ``chunk_size < 1``, an unknown ``loss`` (the known ones listed),
+            a robust loss for a scalar-cost estimator, an ``f_scale`` not finite and
+            ``> 0``, a ``bound_tol`` outside ``[0, 0.5)``.
         Interrupted: on Ctrl-C between chunks, carrying the :class:`FitResult` so far
             (starts still running then have stop code ``STOP_INTERRUPTED``).
     """
@@ -504,6 +852,8 @@ def fit_multistart(
         raise ValueError("every upper bound must be at or above its lower bound")
     if chunk_size < 1:
         raise ValueError(f"chunk_size must be >= 1, got {chunk_size}")
+    estimator = _with_loss(estimator, loss, f_scale)
+    bound_tol = _check_bound_tol(bound_tol)
     name = desc or type(estimator).__name__
     t0 = time.perf_counter()
     states, row0 = _init_batch(estimator, fn, z0s, lower, upper, fn_axes)
@@ -542,9 +892,12 @@ def fit_multistart(
     history = jax.tree.map(lambda *xs: jnp.concatenate(xs, axis=1), *rows)
     stop = jnp.where(states.stop == STOP_RUNNING, STOP_INTERRUPTED if interrupted else STOP_MAX_ITERATIONS,
                      states.stop)
+    loss_name, scale = _loss_of(estimator)
     result = FitResult(
         z=states.best_z, cost=states.best_cost, n_iterations=states.iteration, n_cost=states.n_cost,
         n_grad=states.n_grad, n_jac=states.n_jac, stop=stop, history=history, chunk_times=tuple(times),
+        plain_cost=states.best_cost if states.best_plain is None else states.best_plain,
+        active_mask=jnp.asarray(active_mask(states.best_z, lower, upper, bound_tol)), loss=loss_name, f_scale=scale,
     )
     if interrupted:
         raise Interrupted(result, done_its, estimator.max_iterations)
@@ -581,6 +934,9 @@ def fit_pooled(
     feed: Callable | None = None,
     progress: bool = False,
     desc: str | None = None,
+    loss: str | None = None,
+    f_scale: float | None = None,
+    bound_tol: float = BOUND_TOLERANCE,
 ) -> FitResult:
     """:func:`fit_multistart` of many starts through a fixed number of ``lanes`` (a work pool).
 
@@ -608,6 +964,7 @@ def fit_pooled(
             starts so far, in order; ``lane_fn(rows)`` must know them) that join the queue, e.g.
             fits that depend on one that just ended.
         progress, desc: a tqdm bar of the finished starts.
+        loss, f_scale, bound_tol: as :func:`fit_multistart`.
 
     Returns:
         :class:`FitResult` with a leading axis over every start, the fed ones last;
@@ -621,6 +978,8 @@ def fit_pooled(
     upper = np.broadcast_to(np.asarray(upper, dtype=float), z0s.shape)
     if lanes < 1 or chunk_size < 1:
         raise ValueError(f"lanes and chunk_size must be >= 1, got {lanes}, {chunk_size}")
+    estimator = _with_loss(estimator, loss, f_scale)
+    bound_tol = _check_bound_tol(bound_tol)
     starts = [(z0s[j], lower[j], upper[j]) for j in range(z0s.shape[0])]
     if lane_fn is None:
         if fn is None:
@@ -656,6 +1015,8 @@ def fit_pooled(
                 z_l, lo_l, hi_l = (jnp.asarray(np.stack([starts[j][i] for j in rows])) for i in range(3))
                 fresh, _ = _init_batch(estimator, fn_l, z_l, lo_l, hi_l, fn_axes)
                 states = fresh if states is None else _merge_lanes(jnp.asarray(take), fresh, states)
+                if states.best_plain is not None and "best_plain" not in keys:
+                    keys = keys + ("best_plain",)
             done = np.asarray(states.done)
             ready = np.flatnonzero((lane_job >= 0) & done)
             if ready.size:
@@ -687,13 +1048,19 @@ def fit_pooled(
     stop = np.where(col["stop"] == STOP_RUNNING, STOP_MAX_ITERATIONS, col["stop"])
     history = FitHistory(cost=col["best_cost"][:, None], z=col["best_z"][:, None], n_cost=col["n_cost"][:, None],
                          n_grad=col["n_grad"][:, None], n_jac=col["n_jac"][:, None], done=col["done"][:, None])
+    loss_name, scale = _loss_of(estimator)
+    lo_all = np.stack([s_[1] for s_ in starts])
+    hi_all = np.stack([s_[2] for s_ in starts])
     return FitResult(z=col["best_z"], cost=col["best_cost"], n_iterations=col["iteration"], n_cost=col["n_cost"],
-                     n_grad=col["n_grad"], n_jac=col["n_jac"], stop=stop, history=history, chunk_times=tuple(times))
+                     n_grad=col["n_grad"], n_jac=col["n_jac"], stop=stop, history=history, chunk_times=tuple(times),
+                     plain_cost=col.get("best_plain", col["best_cost"]),
+                     active_mask=active_mask(col["best_z"], lo_all, hi_all, bound_tol), loss=loss_name, f_scale=scale)
 
 
 def fit(estimator: AbstractEstimator, fn: Callable, z0: ArrayLike, lower: ArrayLike = 0.0,
         upper: ArrayLike = 1.0, **kwargs) -> FitResult:
-    """One start of :func:`fit_multistart` (same arguments; leaves without the start axis)."""
+    """One start of :func:`fit_multistart` (same arguments, ``loss=``, ``f_scale=`` and
+    ``bound_tol=`` included; leaves without the start axis)."""
     z0 = jnp.asarray(z0, dtype=float)
     if z0.ndim != 1:
         raise ValueError(f"z0 must have shape (p,), got {z0.shape}")
