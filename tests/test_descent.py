@@ -121,8 +121,8 @@ SIGMA = {"X": 1.5, "Y": 1.5, "Z": 0.5, "Xdot": 0.2, "Ydot": 0.2, "Zdot": 0.3}
 
 
 @pytest.fixture(scope="module")
-def synthetic_descent():
-    system = system_from_spec(16.9, 1.8288, 2.2)
+def descent_data():
+    """A synthetic multi-rate descent (GPS at 1 Hz, the rest at 10 Hz) of a known canopy."""
     atm = SiteAtmosphere.from_surface(1400.0, 27.0)
     truth = system_from_spec(16.9, 1.8288, CD_TRUE)
     wind = ps.ConstantWind(velocity=(*WIND_TRUE, 0.0))
@@ -138,13 +138,20 @@ def synthetic_descent():
         if c in ("X", "Y", "Xdot", "Ydot"):  # GPS at 1 Hz
             col[np.abs(t - np.round(t)) > 1e-9] = np.nan
         channels[c] = col
-    data = ps.FlightData.from_arrays(t, channels, metadata={"name": "synthetic descent", "datum_altitude_m": 1400.0})
+    return ps.FlightData.from_arrays(t, channels, metadata={"name": "synthetic descent", "datum_altitude_m": 1400.0})
+
+
+@pytest.fixture(scope="module")
+def synthetic_descent(descent_data):
+    system = system_from_spec(16.9, 1.8288, 2.2)
+    atm = SiteAtmosphere.from_surface(1400.0, 27.0)
     with warnings.catch_warnings():
         warnings.simplefilter("error", SystemMismatchWarning)
-        fit = fit_descent(data, system, atm, starts=2, iterations=40)
-    return data, fit
+        fit = fit_descent(descent_data, system, atm, starts=2, iterations=40)
+    return descent_data, fit
 
 
+@pytest.mark.slow  # a 40-iteration fit of a synthetic multi-rate descent; real_flight_log.ipynb runs fit_descent in the default suite
 def test_descent_fit_recovers_the_truth_at_the_noise_floor(synthetic_descent):
     data, fit = synthetic_descent
     u = fit.uncertainty
@@ -161,8 +168,8 @@ def test_descent_fit_recovers_the_truth_at_the_noise_floor(synthetic_descent):
     assert fit.check["plausible"]
 
 
-def test_the_wrong_system_is_flagged_before_fitting(synthetic_descent):
-    data, _ = synthetic_descent
+def test_the_wrong_system_is_flagged_before_fitting(descent_data):
+    data = descent_data
     atm = SiteAtmosphere.from_surface(1400.0, 27.0)
     chk = check_system(data, ps.G12(), atm)
     assert not chk["plausible"] and "Is this the right system" in chk["message"]

@@ -321,6 +321,7 @@ def test_paper_identifiability_finding(diagnoses):
     assert abs(idf.corr[i, j]) > 0.9, idf.corr[i, j]
 
 
+@pytest.mark.slow  # two identifiability analyses of the full flight; the linear-model identifiability test stays
 def test_attitude_and_rate_channels_make_cm_identifiable():
     # "what data would make them identifiable": the same flight with attitude and rate
     # channels (sigma 0.01 rad, 0.005 rad/s) shrinks the C_m scale's standard error (the yaw

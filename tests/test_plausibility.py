@@ -127,9 +127,10 @@ def test_false_alarms_and_power_by_simulation(clean_flights):
     assert SPIKE_THRESHOLD == 8.0  # the threshold these rates are stated for (docs, benchmark)
 
 
-def test_the_clis_check_the_data_before_fitting(base, tmp_path):
+@pytest.mark.parametrize("action", ["mask", pytest.param("keep", marks=pytest.mark.slow)])
+def test_the_clis_check_the_data_before_fitting(base, tmp_path, action):
     """A spike in a file given to the study CLI is named (file, column, row) before the work,
-    masked, and recorded in summary.json; --spikes keep keeps it."""
+    masked, and recorded in summary.json; --spikes keep keeps it (a second study: `slow`)."""
     import json
     import os
     import subprocess
@@ -138,7 +139,7 @@ def test_the_clis_check_the_data_before_fitting(base, tmp_path):
     d = _changed(base, Z=lambda z: z + 500.0 * (np.arange(z.size) == 56))
     csv, _ = ps.write_flight_data(d, tmp_path / "spiked.csv")
     env = dict(os.environ, MPLBACKEND="Agg")
-    for action in ("mask", "keep"):
+    for action in (action,):
         out = tmp_path / action
         proc = subprocess.run([sys.executable, "-m", "parasim_jax.run", "--data", str(csv), "--starts", "2",
                                "--iterations", "2", "--chunk-size", "2", "--polish", "0", "--spikes", action,

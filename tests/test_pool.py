@@ -108,6 +108,7 @@ def test_evaluate_batch_pools_or_falls_back_to_vmap(setup):
             ps.make_pem_cost(s["data"], s["space"], pool_slots=bad)
 
 
+@pytest.mark.slow  # the study (test_study.py, test_study_cli.py) runs SPSA through the pool in the default suite
 def test_spsa_with_the_pool_follows_the_vmapped_cost(setup):
     """The blocking evaluation stops rejected candidates early: the iterates are unchanged."""
     s = setup

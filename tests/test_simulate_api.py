@@ -36,7 +36,10 @@ def _central_fd(f, x, rel=1e-5):
     return central_fd(f, x, rel)
 
 
-@pytest.mark.parametrize("case", list(GRAD_CASES))
+# The two singular cases (alpha_T = 0, zero airspeed) are `slow`: test_dynamics.py checks the
+# derivatives there for NaNs in the default suite, and the swinging flight checks every entry here.
+@pytest.mark.parametrize("case", [
+    pytest.param(c, marks=pytest.mark.slow) if c != "swinging in wind" else c for c in GRAD_CASES])
 def test_autodiff_wrt_all_19_parameters_matches_central_differences(g12, case):
     y0, wind = GRAD_CASES[case]
     x = np.concatenate([THETA_NOMINAL, np.asarray(y0, dtype=float)])
@@ -56,6 +59,7 @@ def test_autodiff_wrt_all_19_parameters_matches_central_differences(g12, case):
     )
 
 
+@pytest.mark.slow  # forward mode through the solver is checked against central differences in test_gradient.py
 def test_forward_mode_jacobian_matches_reverse_mode(g12):
     y0, wind = GRAD_CASES["swinging in wind"]
     x = jnp.asarray(np.concatenate([THETA_NOMINAL, y0]))

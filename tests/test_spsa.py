@@ -234,11 +234,12 @@ def _counting(cost):
     "kwargs, expected",
     [
         (dict(blocking=True), 1 + 3 * 20),
-        (dict(blocking=False), 1 + 2 * 20 + 1),  # + the final evaluation
+        pytest.param(dict(blocking=False), 1 + 2 * 20 + 1, marks=pytest.mark.slow),  # + the final evaluation
         (dict(blocking=True, calibrate=True, n_calibration=4), 1 + 8 + 3 * 20),
-        (dict(blocking=True, averaging="tail", n_average=5), 1 + 3 * 20 + 1),  # + H(theta_average)
+        pytest.param(dict(blocking=True, averaging="tail", n_average=5), 1 + 3 * 20 + 1,
+                     marks=pytest.mark.slow),  # + H(theta_average)
         (dict(blocking=True, gradient_averages=3), 1 + 7 * 20),  # 2 q perturbed points + the candidate
-        (dict(blocking=False, gradient_averages=2), 1 + 4 * 20 + 1),
+        pytest.param(dict(blocking=False, gradient_averages=2), 1 + 4 * 20 + 1, marks=pytest.mark.slow),
         # + 2 p curvature points before iterations 1, 9 and 17 (and only then: the branch is a cond)
         (dict(blocking=True, rescale_every=8), 1 + 3 * 20 + 3 * 2 * P),
     ],
@@ -352,7 +353,9 @@ def test_structural_errors():
         minimize(skewed_quartic, jnp.ones(P), jr.key(0), chunk_size=0, progress=False)
 
 
-@pytest.mark.parametrize("kwargs", [dict(gradient_averages=1), dict(gradient_averages=2), dict(rescale_every=7)])
+# one configuration in the default suite; gradient averaging and curvature rescaling are `slow`
+@pytest.mark.parametrize("kwargs", [dict(gradient_averages=1), pytest.param(dict(gradient_averages=2), marks=pytest.mark.slow),
+                                    pytest.param(dict(rescale_every=7), marks=pytest.mark.slow)])
 def test_alone_equals_batch(kwargs):
     spsa = SPSA(gains=GainSchedule(a=0.5, c=0.1, A=2.0), num_iterations=60, calibrate=True,
                 averaging="tail", n_average=8, target_step=0.1, **kwargs)
@@ -430,7 +433,7 @@ def test_init_rejects_a_non_scalar_cost_and_counts_the_calibration(calibrate):
 # ---- Ctrl-C between chunks ------------------------------------------------------------------
 
 
-@pytest.mark.parametrize("batched", [False, True])
+@pytest.mark.parametrize("batched", [pytest.param(False, marks=pytest.mark.slow), True])
 def test_interrupt_keeps_the_finished_chunks(monkeypatch, batched):
     import parasim_jax as ps
     from parasim_jax.estimate import _spsa

@@ -38,6 +38,7 @@ def test_initial_guesses_draw_only_the_model_factors(short_data):
     np.testing.assert_allclose(z[:, 7:], np.tile(np.asarray(sp.to_normalised(sp.nominal))[7:], (200, 1)))
 
 
+@pytest.mark.slow  # test_spsa.py::test_alone_equals_batch checks the batch independence in the default suite
 def test_a_start_gives_the_same_result_alone_or_in_the_batch(short_data):
     cfg = ps.StudyConfig(n_starts=3, n_iterations=4, chunk_size=2, calibrate=True, seed=7)
     res = ps.run_study(short_data, cfg, progress=False)

@@ -329,6 +329,7 @@ def test_ctrl_c_writes_the_run_folder_of_the_iterations_done(small, tmp_path, mo
         assert (out / "figures" / f"{stem}.png").is_file(), stem
 
 
+@pytest.mark.slow  # the polish's own interrupt is tested on the fits (test_gradient.py); SIGTERM mid-study in test_cli_safety.py
 def test_ctrl_c_during_the_polish_keeps_the_study(small, tmp_path, monkeypatch):
     """An interrupt before the polish's first chunk: ``Interrupted`` carries the study, with the
     polish's starting points (SPSA's, at most POLISH_MARGIN inside the box) as its estimates."""
