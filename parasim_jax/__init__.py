@@ -152,6 +152,8 @@ from .data import (
     PAPER_CHANNELS as PAPER_CHANNELS,
     FlightData as FlightData,
     GPSNoise as GPSNoise,
+    check_plausibility as check_plausibility,
+    mask_spikes as mask_spikes,
     load_wind_csv as load_wind_csv,
     make_synthetic_flight as make_synthetic_flight,
     noise_floor as noise_floor,
@@ -187,6 +189,9 @@ from .estimate import (
     FitResult as FitResult,
     fit as fit,
     fit_multistart as fit_multistart,
+    LOSSES as LOSSES,
+    active_mask as active_mask,
+    robust_cost as robust_cost,
     CompareConfig as CompareConfig,
     compare_methods as compare_methods,
 )
