@@ -364,12 +364,14 @@ def read_mapping(path: str | os.PathLike) -> dict:
         ValueError: naming the file and the key.
     """
     path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"mapping file {str(path)!r} does not exist")
     try:
-        spec = json.loads(path.read_text())
-    except FileNotFoundError:
-        raise FileNotFoundError(f"mapping file {str(path)!r} does not exist") from None
+        spec = json.loads(read_text(path, "mapping file"))  # BOM accepted; UTF-16 etc. named with the file
     except json.JSONDecodeError as e:
         raise _mapping_error(path, f"not valid JSON ({e})") from None
+    except RecursionError:
+        raise _mapping_error(path, "the JSON is nested too deeply to be a mapping") from None
     if not isinstance(spec, dict) or spec.get("format") != MAPPING_FORMAT:
         raise _mapping_error(path, f"a mapping is a JSON object with \"format\": \"{MAPPING_FORMAT}\"")
     allowed = {"format", "delimiter", "missing", "time", "description", *QUANTITIES}

@@ -130,6 +130,10 @@ def _load_json_object(path: Path, what: str) -> dict:
             obj = json.load(f)
     except json.JSONDecodeError as e:
         raise ValueError(f"{path}: not valid JSON: {e}") from None
+    except UnicodeDecodeError as e:  # UTF-16 and other encodings: named with the file, not a bare decode error
+        raise ValueError(f"{path}: not UTF-8 text (byte {e.start}); save it as UTF-8") from None
+    except RecursionError:
+        raise ValueError(f"{path}: the JSON is nested too deeply") from None
     if not isinstance(obj, dict):
         raise ValueError(f"{path}: the {what} must be a JSON object {{...}}, got {type(obj).__name__}")
     return obj
