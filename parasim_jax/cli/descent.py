@@ -15,7 +15,7 @@ import textwrap
 from pathlib import Path
 
 from .. import datasets
-from ._common import EXIT_BAD_INPUT, HelpFormatter, number
+from ._common import EXIT_BAD_INPUT, EXIT_INTERRUPTED, HelpFormatter, number
 from .ingest import _window
 
 LOG_DIR = datasets.root() / "logs"  # the bundled real log (parasim_jax.datasets)
@@ -86,7 +86,9 @@ def main(argv=None) -> int:
     except (ValueError, FileNotFoundError) as e:
         parser.error(f"--system: {e}")
     data, _ = load_data(parser, args.data, args.window)
-    from ._common import check_data
+    from ._common import check_data, memory_guard, study_bytes
+
+    memory_guard(parser, "--starts/--iterations", study_bytes(args.starts, args.iterations, len(data), n_parameters=12))
 
     data, data_check = check_data(data, args.data, args.spikes)
     try:
@@ -95,21 +97,32 @@ def main(argv=None) -> int:
         parser.error(f"--atmosphere: {e}")
     import warnings
 
+    from .._interrupt import StopSignals
+    from .._io import write_stopped_run
     from ..estimate._descent import SystemMismatchWarning, fit_descent
     from ..report._descent_report import write_descent_run
 
-    with warnings.catch_warnings(record=True) as caught:
+    with warnings.catch_warnings(record=True) as caught, StopSignals() as signals:  # SIGTERM like Ctrl-C
         warnings.simplefilter("always", SystemMismatchWarning)
         try:
             fit = fit_descent(data, system, atmosphere, wind=args.wind, starts=args.starts, iterations=args.iterations,
                               progress=not args.quiet)
         except ValueError as e:
-            print(f"{parser.prog}: error: {e}", file=sys.stderr)
+            print(f"{parser.prog}: error: {args.data}: {e}", file=sys.stderr)
             return EXIT_BAD_INPUT
-    for w in caught:
-        print(f"WARNING: {w.message}", file=sys.stderr)
-    write_descent_run(fit, out, command=" ".join(["python -m parasim_jax.descent", *(argv or sys.argv[1:])]),
-                      extra={"data_check": data_check})
+        except KeyboardInterrupt:  # a descent fit has no partial result: say so, exit 130
+            how = signals.received[0] if signals.received else "KeyboardInterrupt"
+            with signals.hold():
+                write_stopped_run(out, "interrupted", f"{how} during the fit (a descent fit has no partial result: "
+                                  "run it again)", tool=parser.prog, files=("report.md", "figures/descent.png"),
+                                  extra={"data_check": data_check}, summary_names=("descent.json",))
+            print(f"interrupted ({how}); wrote {Path(out).resolve()}/descent.json (status interrupted)", file=sys.stderr)
+            return EXIT_INTERRUPTED
+        for w in caught:
+            print(f"WARNING: {w.message}", file=sys.stderr)
+        with signals.hold():  # the numbers are written whatever signal comes now
+            write_descent_run(fit, out, command=" ".join(["python -m parasim_jax.descent", *(argv or sys.argv[1:])]),
+                              extra={"data_check": data_check})
     print(f"wrote {Path(out).resolve()}")
     print(fit.summary())
     return 0

@@ -22,7 +22,7 @@ from pathlib import Path
 from .. import datasets
 from ..model._library import EFFECT_LIBRARY
 from ._common import EXIT_INTERRUPTED, add_data_check_options, add_model_options, check_data, load_effects_file, load_model
-from ._common import _channels, _HelpFormatter, _number, comma_list, load_data_and_truth
+from ._common import MAX_SEED, _channels, _HelpFormatter, _number, comma_list, load_data_and_truth
 
 DEFAULT_DATA = datasets.path("hidden_effects/wind_shear.csv")  # bundled (parasim_jax.datasets)
 _effects = comma_list(tuple(EFFECT_LIBRARY), "effect")
@@ -77,7 +77,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="starts of the nominal fit (the nominal model and random theta_1..7)")
     p.add_argument("--iterations", type=_number(int, minimum=1), default=40, metavar="N",
                    help="Levenberg-Marquardt steps per fit")
-    p.add_argument("--seed", type=_number(int, minimum=0), default=0, metavar="N", help="seed of the random starts")
+    p.add_argument("--seed", type=_number(int, minimum=0, maximum=MAX_SEED), default=0, metavar="N",
+                   help="seed of the random starts")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     return p
 
@@ -92,6 +93,9 @@ def main(argv: list[str] | None = None) -> int:
     missing = [c for c in args.channels if c not in data.channels]
     if missing:
         parser.error(f"--channels: the data has no channel(s) {', '.join(missing)}")
+    from ._common import memory_guard, study_bytes
+
+    memory_guard(parser, "--starts/--iterations", study_bytes(args.starts, args.iterations, len(data)))
     system, atmosphere, system_check = load_model(parser, args, data)
     from ..model._library import effect_library
 
@@ -120,12 +124,22 @@ def main(argv: list[str] | None = None) -> int:
         parser.error(f"--profile: {', '.join(map(repr, bad))} not base parameter(s) ({', '.join(base_names)})")
     theta = None
     if args.estimate is not None:
+        from ..data._flightdata import read_text
+
         try:
-            theta = json.loads(Path(args.estimate).read_text())
-        except (OSError, json.JSONDecodeError) as e:
+            theta = json.loads(read_text(args.estimate, "estimate file"))
+        except json.JSONDecodeError as e:
             parser.error(f"--estimate: cannot read {args.estimate}: {e}")
+        except RecursionError:
+            parser.error(f"--estimate: {args.estimate}: the JSON is nested too deeply")
+        except ValueError as e:  # missing, unreadable or not UTF-8: the message names the file
+            parser.error(f"--estimate: {e}")
         if not isinstance(theta, dict) or not all(isinstance(v, (int, float)) for v in theta.values()):
             parser.error("--estimate: expected a JSON object {parameter name: number}")
+        unknown = [k for k in theta if base_names is not None and k not in base_names]
+        if unknown:
+            parser.error(f"--estimate: {args.estimate}: unknown parameter(s) {', '.join(map(repr, unknown))} (the "
+                         f"base parameters: {', '.join(base_names)})")
     from .._interrupt import StopSignals
     from .._io import write_stopped_run
     from ..diagnose._search import diagnose
