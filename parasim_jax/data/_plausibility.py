@@ -53,6 +53,9 @@ PHYSICAL_LIMITS = {
     "X": 1e6, "Y": 1e6, "Z": 1e5,  # m from the origin
 }
 FEET = 0.3048
+#: Values are clipped to +-GROSS inside the spike rule (whose sums would overflow near the float
+#: limit); any such value is far beyond every physical limit, and still a spike.
+GROSS = 1e9
 _RATE_OF = {"X": "Xdot", "Y": "Ydot", "Z": "Zdot"}
 
 
@@ -130,6 +133,11 @@ class PlausibilityReport:
                 "findings": [f.to_dict() for f in self.findings]}
 
 
+def _count(v: float) -> str:
+    """A number of standard deviations: whole below a million, else in 3 significant digits."""
+    return f"{v:.0f}" if v < 1e6 else f"{v:.3g}"
+
+
 def _row_words(data: FlightData, i: int, source: str | None) -> str:
     where = f"{source}, " if source else ""
     return f"{where}row {i + 1} (t = {float(data.t[i]):.6g} s)"
@@ -150,8 +158,11 @@ def spike_scores(t: np.ndarray, x: np.ndarray, window: int = SPIKE_WINDOW,
     x = np.asarray(x, dtype=float)
     half = window * float(np.median(np.diff(t))) * (1 + 1e-9)
     span = float(t[-1] - t[0]) + 1.0  # one scale block: the whole record
-    flagged = spikes(t, x, half_window_s=half, threshold=threshold, scale_window_s=span)
-    res = x - local_fit(t, x, half, weights=(~flagged).astype(float))
+    # the local fits sum x times powers of time: a value near the float limit (one 1e308 cell)
+    # would overflow them to inf/NaN and hide every spike; clipped, it is still a spike
+    xs = np.clip(x, -GROSS, GROSS)
+    flagged = spikes(t, xs, half_window_s=half, threshold=threshold, scale_window_s=span)
+    res = x - local_fit(t, xs, half, weights=(~flagged).astype(float))
     keep = res[~flagged]
     scale = MAD_TO_SIGMA * float(np.median(np.abs(keep - np.median(keep)))) if keep.size else 0.0
     return flagged, res, scale
@@ -206,7 +217,7 @@ def check_plausibility(data: FlightData, *, source: str | None = None, spike_thr
                     "spike", name, rows[:20],
                     f"{where}column {name!r}: a spike at {_row_words(data, int(idx[k]), None)}{more}: "
                     f"{x[k]:.6g} is {res[k]:+.4g} from the local fit through its neighbours, "
-                    f"{abs(res[k]) / scale:.0f} robust standard deviations ({scale:.3g}) away (rule: more than "
+                    f"{_count(abs(res[k]) / scale)} robust standard deviations ({scale:.3g}) away (rule: more than "
                     f"{spike_threshold:g})", {"value": float(x[k]), "deviation": float(res[k]), "robust_sd": scale,
                                               "n_spikes": int(bad.sum())}))
         clean[name] = (idx[~bad], x[~bad])
