@@ -148,9 +148,10 @@ def main(argv: list[str] | None = None) -> int:
     data, data_check = check_data(data, args.data, args.spikes)
     extra = {"argv": list(sys.argv[1:] if argv is None else argv), "data_check": data_check}
     tool = "python -m parasim_jax.diagnose"
+    finished: dict = {}  # the stages done, kept if it is interrupted
     with StopSignals() as signals:  # SIGTERM like Ctrl-C
         try:
-            diag = diagnose(data, candidates, theta=theta, channels=tuple(args.channels),
+            diag = diagnose(data, candidates, theta=theta, channels=tuple(args.channels), finished=finished,
                             top=args.top, refit_all_significant=not args.only_top, add=args.add,
                             n_starts=args.starts, iterations=args.iterations, seed=args.seed, progress=not args.quiet,
                             system=system, atmosphere=atmosphere, max_effects=args.max_effects)
@@ -158,11 +159,20 @@ def main(argv: list[str] | None = None) -> int:
             parser.error(f"the diagnosis cannot run on {args.data}: {e}")
         except KeyboardInterrupt:
             how = signals.received[0] if signals.received else "KeyboardInterrupt"
+            if "nominal_theta" in finished:
+                est = Path(out_dir) / "nominal_estimate.json"
+                why = (f"{how} after the nominal fit (kept: extra.finished.nominal_theta and {est.name}; run again "
+                       f"with --estimate {est} to skip that fit)")
+            else:
+                est, why = None, f"{how} during the nominal fit (nothing had finished: run it again)"
             with signals.hold():
-                write_stopped_run(out_dir, "interrupted", f"{how} during the diagnosis (a diagnosis has no partial "
-                                  "result: run it again)", tool=tool, files=RUN_FILES, extra=extra,
-                                  summary_names=("diagnosis.json", "summary.json"))
-            print(f"interrupted ({how}); wrote {Path(out_dir).resolve()}/summary.json (status interrupted)",
+                write_stopped_run(out_dir, "interrupted", why, tool=tool, files=RUN_FILES, extra={**extra, "finished":
+                                  finished}, summary_names=("diagnosis.json", "summary.json"))
+                if est is not None:
+                    from .._io import atomic_write_json
+
+                    atomic_write_json(est, finished["nominal_theta"])
+            print(f"interrupted: {why}; wrote {Path(out_dir).resolve()}/summary.json (status interrupted)",
                   file=sys.stderr)
             return EXIT_INTERRUPTED
     profiles = []

@@ -781,6 +781,7 @@ def diagnose(
     progress: bool = True,
     search: CandidateModels | None = None,
     max_effects: int = 3,
+    finished: dict | None = None,
 ) -> Diagnosis:
     """Diagnose what the model is missing for ``data``: residual analysis, identifiability,
     a score test of every candidate effect, refits of the top ones, a ranking in plain words,
@@ -814,6 +815,9 @@ def diagnose(
         progress: progress bars.
         search: reuse a :class:`CandidateModels` (same data) instead of building one.
         max_effects: the most effects the forward selection adds (0: rank only, claim nothing).
+        finished: a dict that receives the stages done as they finish, so that an interrupted
+            diagnosis keeps them: ``nominal_theta`` (``{base name: value}``, the nominal fit's
+            estimate, which ``theta=`` / ``--estimate`` takes to skip that fit next time).
 
     Returns:
         :class:`Diagnosis`.
@@ -854,6 +858,9 @@ def diagnose(
         raise ValueError("the nominal model's simulation fails at the starting estimate; check the data and theta")
     search.set_noise(yhat0[0])
     timings["nominal_fit"] = time.perf_counter() - t0
+    if finished is not None:
+        finished["nominal_theta"] = {n: float(v) for n, v in zip(search.base.names, theta0[:nb])}
+        finished["nominal_fit_s"] = timings["nominal_fit"]
     periods = tune_periods(search, yhat0[0], level)
 
     # 2. score tests and identifiability at the nominal estimate

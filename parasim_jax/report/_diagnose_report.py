@@ -296,7 +296,7 @@ def diagnosis_markdown(diag, truth_summary=None) -> str:
 
 
 #: The files a diagnosis run writes (a reused folder is cleared of them first).
-RUN_FILES = ("diagnosis.json", "summary.json", "ranking.csv", "report.md",
+RUN_FILES = ("diagnosis.json", "summary.json", "ranking.csv", "report.md", "nominal_estimate.json",
              *(f"figures/{f}.png" for f in ("residuals", "whiteness", "cross_correlation", "ranking", "identifiability",
                                              "ladder", "force_hint", "localisation", "air_profile")))
 
