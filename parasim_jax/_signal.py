@@ -10,6 +10,10 @@ import numpy as np
 
 #: Consistency constant of the median absolute deviation for Gaussian noise (MAD * 1.4826 = sigma).
 MAD_TO_SIGMA = 1.4826
+#: :func:`spikes` clips values to +-GROSS: its local fits sum x times powers of time, which a
+#: value near the float limit (one 1e308 cell) would overflow to inf/NaN, hiding every spike;
+#: clipped, such a value is still a spike (no change for values below it).
+GROSS = 1e9
 
 
 def rolling_median(x: np.ndarray, half: int) -> np.ndarray:
@@ -115,6 +119,7 @@ def spikes(t: np.ndarray, x: np.ndarray, *, half_window_s: float = 0.5, threshol
     flagged = np.zeros(n, bool)
     if n < 5:
         return flagged
+    x = np.clip(np.asarray(x, dtype=float), -GROSS, GROSS)
     lo = np.searchsorted(t, t - half_window_s, side="left")
     hi = np.searchsorted(t, t + half_window_s, side="right")
     for _ in range(max(1, max_passes)):

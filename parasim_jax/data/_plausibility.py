@@ -36,7 +36,7 @@ from collections.abc import Mapping
 
 import numpy as np
 
-from .._signal import MAD_TO_SIGMA, local_fit, spikes
+from .._signal import GROSS, MAD_TO_SIGMA, local_fit, spikes
 from ._flightdata import FlightData
 
 #: Sample spacings on each side of the local quadratic that predicts a sample.
@@ -53,9 +53,6 @@ PHYSICAL_LIMITS = {
     "X": 1e6, "Y": 1e6, "Z": 1e5,  # m from the origin
 }
 FEET = 0.3048
-#: Values are clipped to +-GROSS inside the spike rule (whose sums would overflow near the float
-#: limit); any such value is far beyond every physical limit, and still a spike.
-GROSS = 1e9
 _RATE_OF = {"X": "Xdot", "Y": "Ydot", "Z": "Zdot"}
 
 

@@ -25,6 +25,9 @@ import numpy as np
 
 from ..data._flightdata import read_text
 
+#: The highest air pressure a logger can read [Pa] (twice sea level's; the record is 108.5 kPa):
+#: a barometer value above it (one 1e308 cell) is refused with its row, like one <= 0.
+MAX_PRESSURE_PA = 2e5
 #: AltOS writes this integer (2^31 - 1) where a GPS value is not available.
 ALTOS_NO_VALUE = 2147483647.0
 #: AltOS flight states by number (ao_flight_state), for logs without a state_name column.
@@ -269,9 +272,11 @@ def read_altos(path: str | os.PathLike) -> RawLog:
     baro_vals = {"pressure": p_b}
     if "altitude" in c:
         baro_vals["baro_altitude"] = c["altitude"][first_i]
-    if np.any(p_b <= 0):
-        j = int(np.flatnonzero(p_b <= 0)[0])
-        raise ValueError(f"{path}: column 'pressure', row {int(rows[first_i[j]])}: {p_b[j]!r} Pa is not a pressure")
+    impossible = (p_b <= 0) | (p_b > MAX_PRESSURE_PA)
+    if np.any(impossible):
+        j = int(np.flatnonzero(impossible)[0])
+        raise ValueError(f"{path}: column 'pressure', row {int(rows[first_i[j]])}: {float(p_b[j]):g} Pa is not an air "
+                         f"pressure (0 to {MAX_PRESSURE_PA:g} Pa)")
     sensors = {"baro": Sensor("baro", ut, baro_vals, rows[first_i])}
     # -- logger states
     states = []
