@@ -237,10 +237,10 @@ def main(argv: list[str] | None = None) -> int:
         except (ValueError, FileNotFoundError) as e:
             parser.error(f"--system: {e}")
     if args.atmosphere is not None:
-        import json as _json
+        from .model._spec import _load_json_object
 
-        try:
-            spec = _json.loads(Path(args.atmosphere).read_text())
+        try:  # every error names the file: bad JSON, too deeply nested, not UTF-8, not an object
+            spec = _load_json_object(Path(args.atmosphere), "atmosphere file")
             datum = float(spec.get("elevation_m", 0.0)) if isinstance(spec, dict) and spec.get("model") == "site" else 0.0
             atmosphere = ps.read_atmosphere(args.atmosphere, datum)[0]
         except (ValueError, FileNotFoundError, OSError) as e:
