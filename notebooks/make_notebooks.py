@@ -64,12 +64,10 @@ import numpy as np
 from matplotlib.figure import Figure
 
 import parasim_jax as ps  # switches JAX to float64
-from parasim_jax.data import load_wind_csv
 from parasim_jax.report import (
     flight_condition_series, plot_flight_angles, plot_ground_track, plot_outputs, plot_states,
     plot_trajectory_3d,
 )
-from parasim_jax.simulate_cli import DEFAULT_WIND, default_y0
 
 print("parasim_jax", ps.__version__, "| JAX", jax.__version__, "| x64:", jax.config.jax_enable_x64)
 """),
@@ -93,7 +91,8 @@ of a few m/s, like the paper's Figs 7-8. `load_wind_csv` validates the file and 
 `ps.TimeTableWind` (a cubic spline in time, held at the end values outside the table).
 """),
     code(r"""
-wind = load_wind_csv(DEFAULT_WIND)
+wind_file = ps.datasets.path("default_wind.csv")   # the bundled files, in a checkout or an install
+wind = ps.load_wind_csv(wind_file)
 t_fine = jnp.linspace(0.0, 150.0, 301)
 w_fine = np.asarray(jax.vmap(lambda t: wind(t, jnp.zeros(3)))(t_fine))
 
@@ -104,7 +103,7 @@ ax.plot(t_fine, w_fine[:, 1], label="wind_y (toward east)")
 tx, ty = np.asarray(wind.table.x), np.asarray(wind.table.y)
 ax.plot(tx, ty[:, 0], "k.", ms=3, label="table points")
 ax.plot(tx, ty[:, 1], "k.", ms=3)
-ax.set_xlabel("t [s]"); ax.set_ylabel("wind [m/s]"); ax.set_title(f"wind input: {DEFAULT_WIND.name}")
+ax.set_xlabel("t [s]"); ax.set_ylabel("wind [m/s]"); ax.set_title(f"wind input: {wind_file.name}")
 ax.grid(True, alpha=0.3); ax.legend(fontsize="small"); fig.tight_layout()
 fig
 """),
@@ -116,7 +115,8 @@ Release at 1,000 m (`Z0 = -1000`), descending at 8.4 m/s with a small pitch of 0
 milliseconds. The model has no ground, so after landing the samples continue below altitude 0.
 """),
     code(r"""
-y0 = jnp.asarray(default_y0(1000.0))
+#             u    v    w   p  q  r  phi theta psi X  Y  Z
+y0 = jnp.array([0.0, 0.0, 8.4, 0, 0, 0, 0, 0.05, 0, 0, 0, -1000.0])
 ts = jnp.linspace(0.0, 120.0, 1201)
 
 t0 = time.perf_counter()
@@ -323,7 +323,7 @@ from pathlib import Path
 import numpy as np
 import matplotlib.pyplot as plt
 import parasim_jax as ps
-from parasim_jax.report import _diagnose_report as rep
+from parasim_jax import report as rep   # the diagnosis figures: rep.plot_residuals, ...
 
 data = ps.read_flight_data(Path("..") / "data" / "hidden_effects" / "wind_shear.csv")
 print(data.summary())

@@ -113,6 +113,9 @@ def main(argv: list[str] | None = None) -> int:
     from .estimate._gradient import BoundedLBFGS, LeastSquaresFit, ProjectedAdam
     from ._interrupt import StopSignals
     from ._io import write_stopped_run
+    import matplotlib
+
+    matplotlib.use("Agg")  # figures go to files; no window, no display needed
     from .report._compare_report import RUN_FILES, compare_table, write_compare_run
 
     data, truth_path = load_data_and_truth(parser, data_path, args.truth)

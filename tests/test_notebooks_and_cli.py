@@ -47,7 +47,7 @@ def venv_kernel(tmp_path_factory):
     (spec_dir / "kernel.json").write_text(json.dumps(spec))
     mp = pytest.MonkeyPatch()
     mp.setenv("JUPYTER_PATH", os.pathsep.join([str(root), os.environ.get("JUPYTER_PATH", "")]).rstrip(os.pathsep))
-    mp.setenv("MPLBACKEND", "Agg")
+    mp.delenv("MPLBACKEND", raising=False)  # the kernel's own inline backend, as a user's Jupyter has
     mp.setenv("PYDEVD_DISABLE_FILE_VALIDATION", "1")
     yield "python3"
     mp.undo()
@@ -86,6 +86,9 @@ def execute_notebook(path: Path, kernel_name: str) -> None:
         _execute(nb, NB_DIR, kernel_name)
     except CellExecutionError as e:
         pytest.fail(f"{path.name} failed:\n{e}")
+    # the figures reach the reader: no module selected a non-interactive backend behind Jupyter's back
+    images = sum("image/png" in o.get("data", {}) for c in nb.cells if c.cell_type == "code" for o in c.outputs)
+    assert images > 0, f"{path.name} displayed no figure"
 
 
 @pytest.mark.parametrize("path", NOTEBOOKS, ids=[p.name for p in NOTEBOOKS])
@@ -241,3 +244,14 @@ def test_load_wind_csv_errors(tmp_path, text, fragments):
 def test_load_wind_csv_missing_file(tmp_path):
     with pytest.raises(FileNotFoundError, match="does not exist"):
         load_wind_csv(tmp_path / "nope.csv")
+
+
+def test_importing_the_package_selects_no_matplotlib_backend():
+    """Importing parasim_jax and its report modules leaves the user's backend alone (the CLIs
+    choose Agg themselves, when they draw)."""
+    code = ("import matplotlib; import parasim_jax, parasim_jax.report, parasim_jax.diagnose; "
+            "import parasim_jax.report._localise_figure; print(matplotlib.get_backend())")
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300,
+                          env=dict(os.environ, MPLBACKEND="svg"))
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout.strip().lower() == "svg", proc.stdout

@@ -143,6 +143,9 @@ def main(argv: list[str] | None = None) -> int:
     from .._interrupt import StopSignals
     from .._io import write_stopped_run
     from ..diagnose._search import diagnose
+    import matplotlib
+
+    matplotlib.use("Agg")  # figures go to files; no window, no display needed
     from ..report._diagnose_report import RUN_FILES, write_diagnosis_run
 
     data, data_check = check_data(data, args.data, args.spikes)

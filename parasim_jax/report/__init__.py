@@ -1,4 +1,7 @@
-"""Figures (and, later, tables and run-folder writers) for simulated and measured flights."""
+"""Figures, tables and run-folder writers for simulated and measured flights, studies and diagnoses.
+
+Importing it selects no matplotlib backend (the CLIs select Agg themselves before drawing).
+"""
 
 from ._plots import (
     flight_condition_series as flight_condition_series,
@@ -25,4 +28,16 @@ from ._compare_report import (
     compare_table as compare_table,
     plot_compare as plot_compare,
     write_compare_run as write_compare_run,
+)
+from ._diagnose_report import (
+    plot_hint as plot_hint,
+    plot_identifiability as plot_identifiability,
+    plot_ladder as plot_ladder,
+    plot_localisation_of as plot_localisation_of,
+    plot_ranking as plot_ranking,
+    plot_residuals as plot_residuals,
+    plot_whiteness as plot_whiteness,
+    plot_xcorr as plot_xcorr,
+    truth_check as truth_check,
+    write_diagnosis_run as write_diagnosis_run,
 )

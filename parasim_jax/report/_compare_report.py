@@ -8,11 +8,8 @@ import math
 from pathlib import Path
 from typing import Mapping
 
-import matplotlib
-
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
+import matplotlib.pyplot as plt
+import numpy as np
 
 from .._io import clean_json  # noqa: E402,F401 (imported from here by the diagnosis report)
 from ._study_report import _alpha_t, _load_truth, effective_cd  # noqa: E402
