@@ -178,24 +178,36 @@ def main(argv: list[str] | None = None) -> int:
             print(f"interrupted: {why}; wrote {Path(out_dir).resolve()}/summary.json (status interrupted)",
                   file=sys.stderr)
             return EXIT_INTERRUPTED
-    profiles = []
-    for name in args.profile:
-        if name not in diag.search.base.names:
-            parser.error(f"--profile: {name!r} is not a base parameter ({', '.join(diag.search.base.names)})")
-        p = diag.search.base[name]
-        import numpy as np
+        profiles, status, reason = [], "complete", None
+        try:
+            for name in args.profile:
+                if name not in diag.search.base.names:
+                    parser.error(f"--profile: {name!r} is not a base parameter ({', '.join(diag.search.base.names)})")
+                p = diag.search.base[name]
+                import numpy as np
 
-        profiles.append(diag.search.profile(diag.nominal.theta, name, np.linspace(p.lower, p.upper, 8)))
-    s = write_diagnosis_run(diag, out_dir, truth=truth_path, extra=extra)
-    if profiles:
-        s["profiles"] = profiles
-        for nm in ("diagnosis.json", "summary.json"):
-            (Path(out_dir) / nm).write_text(json.dumps(s, indent=2) + "\n")
+                profiles.append(diag.search.profile(diag.nominal.theta, name, np.linspace(p.lower, p.upper, 8)))
+        except KeyboardInterrupt:  # the diagnosis is complete: write it, without the profiles left
+            status = "interrupted"
+            reason = (f"{signals.received[0] if signals.received else 'KeyboardInterrupt'} during the profiles: the "
+                      f"diagnosis is complete; profiles computed: {len(profiles)} of {len(args.profile)}")
+        with signals.hold():  # the numbers are written whatever comes now; a signal skips the figures left
+            s = write_diagnosis_run(diag, out_dir, truth=truth_path, extra=extra, status=status,
+                                    status_reason=reason, signals=signals)
+            if profiles:
+                from .._io import atomic_write_json
+
+                s["profiles"] = profiles
+                for nm in ("diagnosis.json", "summary.json"):
+                    atomic_write_json(Path(out_dir) / nm, s)
     print(f"wrote {Path(out_dir).resolve()}")
     print(diag.verdict)
     if "truth" in s:
         t = s["truth"]
         print(f"truth: hidden {', '.join(t['hidden_effects']) or 'nothing'}; found: {t['found_hidden']}")
+    if s["status"] == "interrupted":
+        print(f"interrupted: {s.get('status_reason')}", file=sys.stderr)
+        return EXIT_INTERRUPTED
     return 0
 
 

@@ -298,13 +298,16 @@ RUN_FILES = ("diagnosis.json", "summary.json", "ranking.csv", "report.md", "nomi
                                              "ladder", "force_hint", "localisation", "air_profile")))
 
 
-def write_diagnosis_run(diag, out_dir, truth=None, status: str = "complete", extra=None) -> dict:
+def write_diagnosis_run(diag, out_dir, truth=None, status: str = "complete", extra=None, status_reason=None,
+                        signals=None) -> dict:
     """Write a diagnosis run folder: the numbers first -- ``diagnosis.json`` (also as
     ``summary.json``) and ``ranking.csv`` -- then ``figures/*.png`` and ``report.md``. Every
     file is written under a temporary name and renamed; the files of an earlier run in the
     same folder are removed first; a figure that fails is listed under ``figures_failed``
     (the numbers are kept). ``extra`` (JSON-ready: the command line, the data check) is kept
-    under ``extra``. Returns the JSON dict (with ``status``)."""
+    under ``extra``. With ``signals`` (a :class:`~parasim_jax._interrupt.StopSignals`), a
+    signal that arrives while the figures are drawn skips those left (``status``
+    interrupted; the numbers are complete). Returns the JSON dict (with ``status``)."""
     import io
 
     from .._io import atomic_write_text, clear_run_folder
@@ -317,6 +320,7 @@ def write_diagnosis_run(diag, out_dir, truth=None, status: str = "complete", ext
     truth_dict = read_truth(truth) if isinstance(truth, (str, Path)) else truth
     s = diag.to_dict()
     s["status"] = status
+    s["status_reason"] = status_reason
     if extra is not None:
         s["extra"] = dict(extra)
     ts = truth_check(diag, truth_dict) if truth_dict is not None else None
@@ -355,7 +359,11 @@ def write_diagnosis_run(diag, out_dir, truth=None, status: str = "complete", ext
     if getattr(diag, "air_profile", None) is not None:
         plots["air_profile"] = lambda d, path: d.air_profile.figure(path)
     failed = {}
+    n0 = len(signals.received) if signals is not None else 0
     for name, fn in plots.items():
+        if signals is not None and len(signals.received) > n0:
+            failed[name] = "skipped: interrupted"
+            continue
         try:
             f = fn(diag, fig / f".{name}.tmp.png")
             (fig / f".{name}.tmp.png").replace(fig / f"{name}.png")
@@ -364,8 +372,13 @@ def write_diagnosis_run(diag, out_dir, truth=None, status: str = "complete", ext
         except Exception as e:  # noqa: BLE001 -- a figure never loses the numbers
             failed[name] = f"{type(e).__name__}: {e}"
             (fig / f".{name}.tmp.png").unlink(missing_ok=True)
+    if signals is not None and len(signals.received) > n0:
+        s["status"] = "interrupted"
+        s["status_reason"] = (f"{signals.received[n0]} while the figures were drawn: the numbers are complete; "
+                              f"figures not drawn: {', '.join(k for k, v in failed.items() if v.startswith('skipped'))}")
     if failed:
         s["figures_failed"] = failed
+    if failed or s["status"] != status:
         write_json()
     atomic_write_text(out / "report.md", diagnosis_markdown(diag, ts) + (
         "\n## Figures that failed\n\n" + "\n".join(f"- {k}: {v}" for k, v in failed.items()) + "\n" if failed else ""))
