@@ -44,6 +44,12 @@ class StopSignals:
     writer sees it in :attr:`received` and skips what is left to draw (the figures), never
     the numbers. Inside :meth:`hold` even the first signal is only recorded.
 
+    Where Python cannot raise -- the signal arrived inside a garbage-collector callback (JAX
+    has one) or a ``__del__`` -- the ``KeyboardInterrupt`` would be swallowed ("Exception
+    ignored in ...") and the run go on as if no signal had come; so it is caught by
+    ``sys.unraisablehook`` and the signal delivered again, to be raised at the next place that
+    can (at most ``MAX_REDELIVERIES`` times).
+
     On exit the previous handlers are restored. Outside the main thread (where Python
     cannot install handlers) it does nothing.
 
@@ -51,28 +57,61 @@ class StopSignals:
         received: the names of the signals that arrived (``["SIGTERM"]``), in order.
     """
 
+    MAX_REDELIVERIES = 20
+
     def __init__(self, stream=None):
         self.received: list[str] = []
         self._stream = stream
         self._hold = 0
         self._previous: dict = {}
+        self._hook = None  # the sys.unraisablehook it replaced
+        self._redeliver = 0  # swallowed interrupts delivered again
+        self._pending = False
 
     def __enter__(self) -> "StopSignals":
         import signal
         import threading
 
         if threading.current_thread() is threading.main_thread():
+            import sys
+
             for s in (signal.SIGINT, signal.SIGTERM):
                 self._previous[s] = signal.getsignal(s)
                 signal.signal(s, self._handle)
+            self._hook, sys.unraisablehook = sys.unraisablehook, self._unraisable
         return self
 
     def __exit__(self, *exc) -> None:
         import signal
+        import sys
 
         for s, h in self._previous.items():
             signal.signal(s, signal.SIG_DFL if h is None else h)
         self._previous.clear()
+        if self._hook is not None:
+            sys.unraisablehook, self._hook = self._hook, None
+
+    def _unraisable(self, u) -> None:
+        """A KeyboardInterrupt of ours that Python swallowed: deliver its signal again, from
+        another thread a moment later, so that it is raised after this hook has returned."""
+        import os
+        import signal
+        import threading
+        import time
+
+        if (isinstance(u.exc_value, KeyboardInterrupt) and self.received and self._previous
+                and self._redeliver < self.MAX_REDELIVERIES):
+            self._redeliver += 1
+            self._pending = True
+            signum, pid = signal.Signals[self.received[0]], os.getpid()
+            def again():
+                time.sleep(0.01)
+                if self._previous:  # still installed (the run has not ended meanwhile)
+                    os.kill(pid, signum)
+
+            threading.Thread(target=again, daemon=True).start()
+            return
+        (self._hook or __import__("sys").__unraisablehook__)(u)
 
     @property
     def interrupted(self) -> bool:
@@ -84,6 +123,11 @@ class StopSignals:
         import sys
 
         name = signal.Signals(signum).name
+        if self._pending:  # the first signal again, after Python swallowed its KeyboardInterrupt
+            self._pending = False
+            if not self._hold:
+                raise KeyboardInterrupt(name)
+            return
         self.received.append(name)
         if self._hold or len(self.received) > 1:
             print(f"{name} received: finishing writing the work done first (kill -9 stops at once, "

@@ -7,7 +7,9 @@ and were fixed (the others are covered by tests/test_cli_safety.py and tests/tes
 * one 1e308 cell: it overflowed the spike rule (the fit then ran on inf costs); in a logger's
   file it broke the event detection with a misleading message;
 * descent and diagnose interrupted: a traceback (descent) and a nominal fit thrown away
-  (diagnose) before.
+  (diagnose) before;
+* a Ctrl-C that lands in a garbage-collector callback (JAX has one): Python swallowed the
+  KeyboardInterrupt ("Exception ignored in _xla_gc_callback") and the run went on to the end.
 
 All in-process, before any fit (or with the fit replaced), a few seconds in all.
 """
@@ -129,3 +131,32 @@ def test_descent_and_diagnose_interrupted_keep_what_finished(tmp_path, monkeypat
     assert s["status"] == "interrupted" and "--estimate" in s["reason"]
     assert s["extra"]["finished"]["nominal_theta"] == {n: 0.5 for n in names}  # was: results None, the fit lost
     assert json.loads((out / "nominal_estimate.json").read_text()) == {n: 0.5 for n in names}
+
+
+def test_a_signal_swallowed_in_a_gc_callback_is_raised_again():
+    import gc
+    import os
+    import signal
+    import time
+
+    from parasim_jax._interrupt import StopSignals
+
+    fired = []
+
+    def callback(phase, info):  # the handler runs inside the callback, where Python cannot raise
+        if phase == "start" and not fired:
+            fired.append(phase)
+            os.kill(os.getpid(), signal.SIGINT)
+            sum(i for i in range(1000))
+
+    gc.callbacks.append(callback)
+    try:
+        with StopSignals() as sig, pytest.raises(KeyboardInterrupt, match="SIGINT"):
+            gc.collect()
+            t0 = time.perf_counter()
+            while time.perf_counter() - t0 < 5:  # the run going on: it must stop here
+                sum(range(100))
+    finally:
+        gc.callbacks.remove(callback)
+    assert fired and sig.received == ["SIGINT"]
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
