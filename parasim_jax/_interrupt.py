@@ -90,6 +90,11 @@ class StopSignals:
         self._previous.clear()
         if self._hook is not None:
             sys.unraisablehook, self._hook = self._hook, None
+        if self.received:  # a stopped run is ending: one more Ctrl-C must not break the exit (JAX's atexit
+            import atexit  # clean-up, which takes a while) with a traceback after the work is written
+
+            atexit.unregister(_ignore_signals)
+            atexit.register(_ignore_signals)  # runs first (last registered)
 
     def _unraisable(self, u) -> None:
         """A KeyboardInterrupt of ours that Python swallowed: deliver its signal again, from
@@ -148,6 +153,14 @@ class StopSignals:
                 self._hold -= 1
 
         return held()
+
+
+def _ignore_signals() -> None:
+    """At exit, after a stopped run: SIGINT and SIGTERM ignored while the interpreter shuts down."""
+    import signal
+
+    for s in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(s, signal.SIG_IGN)
 
 
 class NoSignals(StopSignals):

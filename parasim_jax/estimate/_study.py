@@ -431,11 +431,15 @@ def save_checkpoint(path, states, history, completed: int, fingerprint: dict) ->
     meta = {"format": CHECKPOINT_FORMAT, "version": CHECKPOINT_VERSION, "completed": int(completed),
             "fingerprint": fingerprint}
     tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "wb") as f:
-        np.savez(f, meta=np.array(json.dumps(meta)), **arrays)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
+    try:
+        with open(tmp, "wb") as f:
+            np.savez(f, meta=np.array(json.dumps(meta)), **arrays)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:  # an interrupt while writing: the last checkpoint stays, no half file is left
+        tmp.unlink(missing_ok=True)
+        raise
 
 
 def load_checkpoint(path, fingerprint: dict, states, history):
