@@ -106,6 +106,22 @@ def _noisy(clean, rng):
     return ps.FlightData(t=clean.t, channels=ch, inputs=dict(clean.inputs), units=dict(clean.units))
 
 
+@pytest.mark.parametrize("row, glitch", [(0, 60.0), (0, -40.0), (-1, 60.0), (1, 60.0)])
+def test_a_glitch_on_the_first_or_last_row_is_named_there(base, row, glitch):
+    """The local quadratic follows an end sample (neighbours on one side only), so a glitch on
+    row 1 used to pass and flag row 2 instead; the end rule names the row itself, and a glitch
+    on row 2 is still named on row 2, not row 1."""
+    i = row % base.t.size
+    d = _changed(base, Z=lambda z: z + glitch * (np.arange(z.size) == i))
+    rep = check_plausibility(d, source="f.csv")
+    assert rep.spikes == {"Z": (i,)}, rep.summary()
+    msg = next(f.message for f in rep.findings if f.kind == "spike")
+    assert f"column 'Z': a spike at row {i + 1} (" in msg
+    masked = mask_spikes(d, rep)
+    assert np.isnan(masked.channels["Z"][i]) and masked.first_sample(["Z"])["Z"] == pytest.approx(
+        float(base.channels["Z"][1 if i == 0 else 0]))
+
+
 def test_false_alarms_and_power_by_simulation(clean_flights):
     """200 clean flights (2 descents x 100 noise draws): no finding at all in nearly every one
     (at the threshold of 3 robust SD instead of 8 most would have a spike, so this can fail);

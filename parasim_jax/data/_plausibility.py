@@ -10,7 +10,12 @@ engineer would look for first and says it in words, naming the column and the CS
   the samples within ``SPIKE_WINDOW`` sample spacings of it, flagged when the difference is
   more than ``SPIKE_THRESHOLD`` robust standard deviations (1.4826 x the median absolute
   deviation over the channel) and the largest in its window, repeated without the flagged
-  samples. A smooth descent,
+  samples. The first and the last sample have neighbours on one side only, where the local
+  quadratic follows the sample itself; there a sample is a spike when it is more than
+  ``SPIKE_THRESHOLD`` robust standard deviations from the line through the ``EDGE_POINTS``
+  samples beside it, and its neighbour is less than half as far off its own line
+  (:func:`edge_spikes`).
+  A smooth descent,
   even a strongly oscillating one, stays far below it; the false-alarm rate on clean noise is
   measured by simulation (``benchmarks/plausibility.py``, ``tests/test_plausibility.py``).
   :func:`mask_spikes` turns the flagged samples into "not sampled" (NaN), which every fit
@@ -165,6 +170,58 @@ def spike_scores(t: np.ndarray, x: np.ndarray, window: int = SPIKE_WINDOW,
     return flagged, res, scale
 
 
+#: Samples in the line that predicts an end sample (:func:`edge_spikes`).
+EDGE_POINTS = 4
+
+
+def _line_predictions(t: np.ndarray, x: np.ndarray, m: int) -> np.ndarray:
+    """``x[k] - `` the least-squares line through samples ``k+1 .. k+m`` evaluated at ``t[k]``,
+    for ``k = 0 .. n-m-1``."""
+    from numpy.lib.stride_tricks import sliding_window_view
+
+    tw = sliding_window_view(t[1:], m)[: t.size - m]
+    xw = sliding_window_view(x[1:], m)[: x.size - m]
+    tm, xm = tw.mean(axis=1, keepdims=True), xw.mean(axis=1, keepdims=True)
+    slope = ((tw - tm) * (xw - xm)).sum(axis=1) / ((tw - tm) ** 2).sum(axis=1)
+    return x[: x.size - m] - (xm[:, 0] + slope * (t[: t.size - m] - tm[:, 0]))
+
+
+def edge_spikes(t: np.ndarray, x: np.ndarray, threshold: float = SPIKE_THRESHOLD,
+                points: int = EDGE_POINTS) -> tuple[np.ndarray, np.ndarray, float]:
+    """Spikes on the first and the last sample of a channel, which the local-quadratic rule
+    cannot see (a quadratic through a sample and its neighbours on one side follows the sample,
+    and flags its neighbour instead).
+
+    Each sample ``k`` is predicted by the least-squares line through the ``points`` samples
+    after it, ``e_k = x_k - prediction``; ``s`` is the robust standard deviation (1.4826 x the
+    median absolute deviation) of all ``e_k`` of the record, so it holds the noise and the
+    record's own curvature. The first sample is a spike when ``|e_0| > threshold x s`` while
+    the second sample is not off its own line by even half as much (``|e_1| < |e_0| / 2``): a
+    spike on the second sample moves ``e_0`` and ``e_1`` alike, a spike on the first only
+    ``e_0``. The last sample likewise, with the lines through the samples before it. The
+    false-alarm rate on clean flights is measured with the rest of the rule
+    (``benchmarks/plausibility.py``, ``tests/test_plausibility.py``).
+
+    Returns:
+        ``(flagged, deviation, scale)``: boolean ``(n,)`` (only the ends can be True), ``e`` of
+        the flagged samples (0 elsewhere), and the larger of the two ends' ``s``.
+    """
+    t = np.asarray(t, dtype=float)
+    x = np.clip(np.asarray(x, dtype=float), -GROSS, GROSS)
+    n = x.size
+    flagged, dev, scales = np.zeros(n, dtype=bool), np.zeros(n), [0.0]
+    if n < 2 * points + 2:
+        return flagged, dev, 0.0
+    for end, tt, xx in ((0, t, x), (n - 1, -t[::-1], x[::-1])):
+        e = _line_predictions(tt, xx, points)
+        s = MAD_TO_SIGMA * float(np.median(np.abs(e - np.median(e))))
+        scales.append(s)
+        if s > 0 and abs(e[0]) > threshold * s and abs(e[1]) < 0.5 * abs(e[0]):
+            flagged[end] = True
+            dev[end] = e[0]
+    return flagged, dev, max(scales)
+
+
 def check_plausibility(data: FlightData, *, source: str | None = None, spike_threshold: float = SPIKE_THRESHOLD,
                        spike_window: int = SPIKE_WINDOW) -> PlausibilityReport:
     """Look for spikes, impossible values, dead channels, a flight below the datum and the
@@ -204,19 +261,36 @@ def check_plausibility(data: FlightData, *, source: str | None = None, spike_thr
             continue
         bad = np.zeros(x.size, dtype=bool)
         if x.size >= 2 * spike_window + 1:
-            bad, res, scale = spike_scores(t[idx], x, spike_window, spike_threshold)
+            edge, edge_dev, edge_scale = edge_spikes(t[idx], x, spike_threshold)
+            inner = ~edge  # the rule below without the end samples found spiked, so it does not flag their neighbours
+            bad_in, res_in, scale = spike_scores(t[idx][inner], x[inner], spike_window, spike_threshold)
+            bad = edge.copy()
+            bad[inner] = bad_in
+            res = np.zeros(x.size)
+            res[inner] = res_in
+            for k in np.flatnonzero(edge):
+                findings.append(Finding(
+                    "spike", name, (int(idx[k]),),
+                    f"{where}column {name!r}: a spike at {_row_words(data, int(idx[k]), None)}, the "
+                    f"{'first' if k == 0 else 'last'} sample: {x[k]:.6g} is {edge_dev[k]:+.4g} from the line through "
+                    f"the {EDGE_POINTS} samples {'after' if k == 0 else 'before'} it, {_count(abs(edge_dev[k]) / edge_scale)} "
+                    f"robust standard deviations ({edge_scale:.3g}) of such deviations (rule: more than "
+                    f"{spike_threshold:g}, and its neighbour less than half as far off)",
+                    {"value": float(x[k]), "deviation": float(edge_dev[k]), "robust_sd": edge_scale, "n_spikes": 1,
+                     "end": "first" if k == 0 else "last"}))
             if bad.any():
-                rows = tuple(int(i) for i in idx[bad])
-                spikes_of[name] = rows
-                k = int(np.argmax(np.abs(res) * bad))
-                more = f" and {bad.sum() - 1} more" if bad.sum() > 1 else ""
+                spikes_of[name] = tuple(int(i) for i in idx[bad])
+            if bad_in.any():
+                rows = tuple(int(i) for i in idx[bad & inner])
+                k = int(np.argmax(np.abs(res) * (bad & inner)))
+                more = f" and {bad_in.sum() - 1} more" if bad_in.sum() > 1 else ""
                 findings.append(Finding(
                     "spike", name, rows[:20],
                     f"{where}column {name!r}: a spike at {_row_words(data, int(idx[k]), None)}{more}: "
                     f"{x[k]:.6g} is {res[k]:+.4g} from the local fit through its neighbours, "
                     f"{_count(abs(res[k]) / scale)} robust standard deviations ({scale:.3g}) away (rule: more than "
                     f"{spike_threshold:g})", {"value": float(x[k]), "deviation": float(res[k]), "robust_sd": scale,
-                                              "n_spikes": int(bad.sum())}))
+                                              "n_spikes": int(bad_in.sum())}))
         clean[name] = (idx[~bad], x[~bad])
         lim = PHYSICAL_LIMITS.get(name)
         if lim is not None:
