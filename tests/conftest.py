@@ -21,6 +21,16 @@ jax.config.update("jax_enable_x64", True)
 
 RHO = 1.225
 
+#: The longest files (measured on a fresh clone), handed to the two xdist workers first: with
+#: ``--dist loadfile`` a long file scheduled last leaves the other worker idle at the end.
+LONGEST_FIRST = ("test_notebooks_and_cli.py", "test_real_log_notebook.py", "test_robust_loss.py",
+                 "test_study_cli.py", "test_cli_safety.py", "test_simulate_api.py", "test_pool.py")
+
+
+def pytest_collection_modifyitems(config, items):
+    rank = {name: i for i, name in enumerate(LONGEST_FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable: the rest keep their order
+
 
 @pytest.fixture(scope="session")
 def g12():
