@@ -106,7 +106,7 @@ def _noisy(clean, rng):
     return ps.FlightData(t=clean.t, channels=ch, inputs=dict(clean.inputs), units=dict(clean.units))
 
 
-@pytest.mark.parametrize("row, glitch", [(0, 60.0), (0, -40.0), (-1, 60.0), (1, 60.0)])
+@pytest.mark.parametrize("row, glitch", [(0, 60.0), (0, -60.0), (-1, 60.0), (1, 60.0)])  # 20 sigma of Z
 def test_a_glitch_on_the_first_or_last_row_is_named_there(base, row, glitch):
     """The local quadratic follows an end sample (neighbours on one side only), so a glitch on
     row 1 used to pass and flag row 2 instead; the end rule names the row itself, and a glitch

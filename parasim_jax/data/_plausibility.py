@@ -171,7 +171,7 @@ def spike_scores(t: np.ndarray, x: np.ndarray, window: int = SPIKE_WINDOW,
 
 
 #: Samples in the line that predicts an end sample (:func:`edge_spikes`).
-EDGE_POINTS = 4
+EDGE_POINTS = 6
 
 
 def _line_predictions(t: np.ndarray, x: np.ndarray, m: int) -> np.ndarray:
