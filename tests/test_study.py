@@ -30,6 +30,29 @@ def test_outlier_rule_flags_stuck_and_failed_starts_only():
     assert not ps.find_outliers(tight)[0].any()
 
 
+
+def test_fig9_threshold_is_the_outlier_rule():
+    """One rule: the report's dashed line (outlier_threshold) is find_outliers' threshold."""
+    from parasim_jax.estimate import _study
+    from parasim_jax.report import _study_report
+
+    assert _study_report.outlier_threshold is _study.outlier_threshold
+    rng = np.random.default_rng(3)
+    for k in range(300):
+        c = 10 ** rng.normal(0.0, rng.uniform(0.01, 2.0), rng.integers(1, 40))
+        c[rng.random(c.size) < 0.1] = np.nan
+        for factor in (1.0, 3.0):
+            mask, rule = ps.find_outliers(c, factor)
+            thr = _study.outlier_threshold(c, factor)
+            ok = np.isfinite(c) & (c > 0)
+            if not ok.any():
+                assert thr is None and mask.all()
+                continue
+            assert f"(cost > {thr:.6g})" in rule
+            far = ok & ~np.isclose(c, thr, rtol=1e-12)  # either side within rounding of the line
+            assert np.array_equal(mask[far], c[far] > thr) and mask[~ok].all()
+    assert _study.outlier_threshold([np.nan, 0.0, -1.0], 3.0) is None
+
 def test_initial_guesses_draw_only_the_model_factors(short_data):
     sp = ps.paper_parameters({c: float(short_data.channels[c][0]) for c in ps.PAPER_CHANNELS})
     z = initial_guesses(sp, 200, jax.random.PRNGKey(1))

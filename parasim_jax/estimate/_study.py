@@ -213,6 +213,19 @@ class StudyResult:
         return np.median(self.theta[self.inliers], axis=0)
 
 
+def _log_threshold(costs, factor: float) -> tuple[np.ndarray, np.ndarray, float] | None:
+    """The outlier rule on log-costs: ``(finite, log10 H of the finite costs, threshold)``,
+    or None when no cost is finite and positive (see :func:`find_outliers`)."""
+    costs = np.asarray(costs, dtype=float)
+    finite = np.isfinite(costs) & (costs > 0)
+    if not finite.any():
+        return None
+    lc = np.log10(costs[finite])
+    med = np.median(lc)
+    mad = 1.4826 * np.median(np.abs(lc - med))
+    return finite, lc, med + max(factor * mad, np.log10(2.0))
+
+
 def find_outliers(costs: np.ndarray, factor: float = 3.0) -> tuple[np.ndarray, str]:
     """Starts stuck in a local minimum, by an explicit robust rule on log-costs.
 
@@ -221,23 +234,29 @@ def find_outliers(costs: np.ndarray, factor: float = 3.0) -> tuple[np.ndarray, s
     more than ``factor`` robust standard deviations above the median *and* more than twice
     the median cost. (The paper drops the last two histogram bins; this rule says the same
     thing without depending on the binning, and never flags anything when all starts agree.)
+    :func:`outlier_threshold` is the same threshold in cost units (Fig. 9's dashed line).
 
     Returns:
         ``(mask, description)``.
     """
     costs = np.asarray(costs, dtype=float)
-    finite = np.isfinite(costs) & (costs > 0)
-    if not finite.any():
-        return ~finite, "no start reached a finite cost"
-    lc = np.log10(costs[finite])
-    med = np.median(lc)
-    mad = 1.4826 * np.median(np.abs(lc - med))
-    threshold = med + max(factor * mad, np.log10(2.0))
+    rule = _log_threshold(costs, factor)
+    if rule is None:
+        return ~(np.isfinite(costs) & (costs > 0)), "no start reached a finite cost"
+    finite, lc, threshold = rule
     mask = ~finite
     mask[finite] = lc > threshold
     rule = (f"outlier if cost is not finite or log10(cost) > median + max({factor:g} x 1.4826 MAD, log10 2) "
             f"= {threshold:.4f} (cost > {10 ** threshold:.6g})")
     return mask, rule
+
+
+def outlier_threshold(costs, factor: float) -> float | None:
+    """The cost above which :func:`find_outliers` flags a start (``10 ** threshold``), or None
+    when no cost is finite and positive. (:func:`find_outliers` compares log-costs, so a cost
+    within rounding of this value may fall either side.)"""
+    rule = _log_threshold(costs, factor)
+    return None if rule is None else float(10 ** rule[2])
 
 
 def table1(space: ParameterSpace, theta0: np.ndarray, theta: np.ndarray, outlier: np.ndarray) -> dict:

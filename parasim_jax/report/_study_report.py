@@ -34,7 +34,7 @@ from .._simulate import OUTPUT_UNITS, Trajectory
 from ..data._flightdata import MIN_SAMPLES
 from ..data._synthetic import noise_floor as _noise_floor, read_truth
 from ..estimate._gradient import STOP_INTERRUPTED, STOP_MESSAGES
-from ..estimate._study import PAPER_TABLE1, TABLE1_LABELS, StudyResult
+from ..estimate._study import PAPER_TABLE1, TABLE1_LABELS, StudyResult, outlier_threshold as outlier_threshold
 from ..model._dynamics import flight_conditions
 from ._plots import side_view_3d
 
@@ -266,18 +266,6 @@ def cost_history(result: StudyResult) -> tuple[np.ndarray, np.ndarray]:
     flat = z.reshape(-1, z.shape[-1])
     vals = np.asarray(jax.jit(jax.vmap(result.cost.normalised))(flat)).reshape(z.shape[:2])
     return k[idx], vals
-
-
-def outlier_threshold(costs, factor: float) -> float | None:
-    """The cost above which :func:`parasim_jax.estimate._study.find_outliers` flags a start."""
-    c = np.asarray(costs, dtype=float)
-    c = c[np.isfinite(c) & (c > 0)]
-    if c.size == 0:
-        return None
-    lc = np.log10(c)
-    med = np.median(lc)
-    mad = 1.4826 * np.median(np.abs(lc - med))
-    return float(10 ** (med + max(factor * mad, np.log10(2.0))))
 
 
 # --- figures ---------------------------------------------------------------------------------
