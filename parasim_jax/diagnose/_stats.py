@@ -7,6 +7,9 @@ import math
 import numpy as np
 from jax.scipy.special import gammaincc
 
+# the sample cross-correlation, written once in the estimate layer (the study's Fig. 24 uses it too)
+from ..estimate._xcorr import ccf as ccf
+
 
 def chi2_sf(x: float, dof: float) -> float:
     """Upper tail ``P(X > x)`` of a chi-squared variable with ``dof`` degrees of freedom."""
@@ -64,21 +67,6 @@ def acf(x: np.ndarray, max_lag: int) -> np.ndarray:
     if den == 0:
         return np.zeros(max_lag + 1)
     return np.array([np.dot(x[: n - k], x[k:]) / den for k in range(max_lag + 1)])
-
-
-def ccf(e: np.ndarray, u: np.ndarray, max_lag: int) -> np.ndarray:
-    """Sample cross-correlation ``r_eu(k) = sum_t e(t + k) u(t) / (N s_e s_u)`` for
-    ``k = -max_lag .. max_lag`` (positive k: the residual follows the regressor)."""
-    e = np.asarray(e, dtype=float) - np.mean(e)
-    u = np.asarray(u, dtype=float) - np.mean(u)
-    n = e.size
-    den = math.sqrt(float(np.dot(e, e)) * float(np.dot(u, u)))
-    out = np.zeros(2 * max_lag + 1)
-    if den == 0:
-        return out
-    for i, k in enumerate(range(-max_lag, max_lag + 1)):
-        out[i] = np.dot(e[k:], u[: n - k]) / den if k >= 0 else np.dot(e[: n + k], u[-k:]) / den
-    return out
 
 
 def ljung_box(r: np.ndarray, n: int) -> tuple[float, int]:
@@ -262,6 +250,11 @@ def ccf_max_p(e: np.ndarray, u: np.ndarray, max_lag: int) -> tuple[float, int]:
     Exact per lag; the union over the correlated lags for Gaussian lags with their correlation
     matrix (:func:`union_p`; see the comment above). Returns ``(1.0, 0)`` for a constant ``e``
     or ``u``.
+
+    A different statistic from the per-lag white-noise bound ``z / sqrt(N)`` of
+    :func:`parasim_jax.estimate._xcorr.cross_correlation` (the study's Fig. 24): that bound
+    holds for each lag on its own; this p-value is of the largest of the ``2 L + 1`` lags.
+    Both judge the same correlations (:func:`ccf`).
     """
     e = np.asarray(e, dtype=float)
     u = np.asarray(u, dtype=float)
