@@ -78,7 +78,7 @@ def test_load_model_reads_files_and_warns_about_the_wrong_system(flight, capsys,
 def test_fitting_clis_take_system_and_atmosphere(module):
     import importlib
 
-    mod = importlib.import_module(f"parasim_jax.{module}" if module != "diagnose" else "parasim_jax.diagnose._cli")
+    mod = importlib.import_module(f"parasim_jax.cli.{module}")
     text = mod.build_parser().format_help()
     assert "--system JSON" in text and "--atmosphere JSON" in text
 

@@ -1,5 +1,5 @@
 """Never lose work, and refuse bad input before the long work starts (issue 19), for the
-study (``run``), ``compare``, ``simulate_cli`` and ``ingest`` CLIs and their writers.
+study (``run``), ``compare``, ``simulate`` and ``ingest`` CLIs and their writers.
 
 * every CLI checks ``--output`` (a file, a parent that is a file, an unwritable place) and
   its other arguments before any work, exit 2 with a message naming the option;
@@ -195,16 +195,16 @@ def _exit_2(main, argv, capsys, *words):
         assert w in line, (w, line)
 
 
-@pytest.mark.parametrize("cli", ["run", "compare", "simulate_cli", "ingest"])
+@pytest.mark.parametrize("cli", ["run", "compare", "simulate", "ingest"])
 def test_every_cli_checks_its_output_before_any_work(cli, short_data, tmp_path, capsys):
     """Old behaviour: the work ran (a study: minutes), then a traceback and nothing saved."""
     import importlib
 
-    main = importlib.import_module(f"parasim_jax.{cli}").main
+    main = importlib.import_module(f"parasim_jax.cli.{cli}").main
     base = {"run": ["--data", str(short_data[0]), "--starts", "1", "--iterations", "1", "--quiet"],
             "compare": ["--data", str(short_data[0]), "--methods", "lm", "--starts", "1", "--lm-iterations", "1",
                         "--quiet"],
-            "simulate_cli": ["--duration", "2"],
+            "simulate": ["--duration", "2"],
             "ingest": [str(REPO / "data" / "logs" / "prometheus_2022_telemetrum.csv")]}[cli]
     for name, (path, words) in _bad_outputs(tmp_path).items():
         t0 = time.perf_counter()
@@ -215,15 +215,15 @@ def test_every_cli_checks_its_output_before_any_work(cli, short_data, tmp_path, 
 @pytest.mark.parametrize("cli, args, words", [
     ("run", ["--seed", "1" + "0" * 20], ["--seed", "<="]),
     ("compare", ["--seed", "1" + "0" * 20], ["--seed", "<="]),
-    ("simulate_cli", ["--duration", "1e9", "--rate", "1e9"], ["--duration", "--rate", "at most 1,000,000"]),
+    ("simulate", ["--duration", "1e9", "--rate", "1e9"], ["--duration", "--rate", "at most 1,000,000"]),
     ("run", ["--starts", "1000000000"], ["--starts/--iterations", "GiB of memory"]),
     ("compare", ["--lm-iterations", "100000000000"], ["--starts/--*-iterations", "GiB of memory"]),
 ], ids=["run-seed", "compare-seed", "simulate-huge", "run-huge", "compare-huge"])
 def test_huge_requests_are_refused_before_any_work(cli, args, words, short_data, tmp_path, capsys):
     import importlib
 
-    main = importlib.import_module(f"parasim_jax.{cli}").main
-    data = [] if cli == "simulate_cli" else ["--data", str(short_data[0]), "--starts", "1", "--quiet"]
+    main = importlib.import_module(f"parasim_jax.cli.{cli}").main
+    data = [] if cli == "simulate" else ["--data", str(short_data[0]), "--starts", "1", "--quiet"]
     _exit_2(main, [*data, *args, "--output", str(tmp_path / "out")], capsys, *words)
     assert not (tmp_path / "out").exists()
 
@@ -234,7 +234,7 @@ def test_huge_requests_are_refused_before_any_work(cli, args, words, short_data,
     (b"[" * 200_000 + b"]" * 200_000, "nested too deeply"),
 ], ids=["utf-16", "deep"])
 def test_bad_json_files_exit_2_naming_the_option_and_the_file(option, content, words, short_data, tmp_path, capsys):
-    from parasim_jax import run as cli
+    from parasim_jax.cli import run as cli
 
     f = tmp_path / "bad.json"
     f.write_bytes(content)
@@ -309,7 +309,7 @@ def test_a_signal_while_the_figures_are_drawn_keeps_the_numbers(tiny_study, tmp_
 
 
 def test_study_interrupted_before_the_first_chunk_leaves_a_summary(short_data, tmp_path, monkeypatch):
-    from parasim_jax import run as cli
+    from parasim_jax.cli import run as cli
     from parasim_jax.estimate import _study
 
     def stop(*a, **k):
@@ -396,7 +396,7 @@ def _fake_compare(calls):
 
 
 def test_compare_interrupted_keeps_the_methods_that_finished(short_data, tmp_path, monkeypatch):
-    from parasim_jax import compare as cli
+    from parasim_jax.cli import compare as cli
     from parasim_jax.estimate import _compare
 
     calls = []
@@ -418,12 +418,12 @@ def test_compare_interrupted_keeps_the_methods_that_finished(short_data, tmp_pat
     assert "**Interrupted:" in (out / "compare.md").read_text()
 
 
-# --- simulate_cli ----------------------------------------------------------------------------
+# --- simulate --------------------------------------------------------------------------------
 
 
 def test_simulate_keeps_the_numbers_when_a_figure_fails(tmp_path, monkeypatch, capsys):
     import parasim_jax.report as report
-    from parasim_jax import simulate_cli as cli
+    from parasim_jax.cli import simulate as cli
 
     def bad(*a, **k):
         raise ValueError("no room for the states")

@@ -19,7 +19,7 @@ import numpy as np
 import pytest
 
 import parasim_jax as ps  # noqa: F401  (x64)
-from parasim_jax import run
+from parasim_jax.cli import run
 from parasim_jax.estimate._study import RECOMMENDED, StudyConfig
 
 REPO = Path(__file__).resolve().parents[1]

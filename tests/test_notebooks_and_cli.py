@@ -132,7 +132,7 @@ def test_cli_prints_where_it_wrote(cli_run):
 
 
 def test_cli_summary_keys(cli_run):
-    from parasim_jax.simulate_cli import SUMMARY_KEYS
+    from parasim_jax.cli.simulate import SUMMARY_KEYS
 
     out, _ = cli_run
     s = json.loads((out / "summary.json").read_text())
@@ -164,7 +164,7 @@ def test_cli_trajectory_csv(cli_run):
 
 
 def test_cli_figures_and_report(cli_run):
-    from parasim_jax.simulate_cli import FIGURES
+    from parasim_jax.cli.simulate import FIGURES
 
     out, _ = cli_run
     for name in FIGURES:

@@ -28,7 +28,6 @@ REPO = Path(__file__).resolve().parents[1]
 DATA = REPO / "data" / "synthetic_g12.csv"
 LOG = REPO / "data" / "logs" / "prometheus_2022_telemetrum.csv"
 DEEP = b"[" * 200_000 + b"]" * 200_000
-MODULES = {"diagnose": "parasim_jax.cli.diagnose"}  # parasim_jax.diagnose is the library package
 
 
 def _exit_2(main, argv, capsys, *words):
@@ -44,8 +43,8 @@ def _exit_2(main, argv, capsys, *words):
 
 @pytest.mark.parametrize("cli, args, option", [
     ("descent", ["--data", DATA, "--quiet"], "--system"),
-    ("simulate_cli", ["--duration", "2"], "--system"),
-    ("simulate_cli", ["--duration", "2"], "--atmosphere"),
+    ("simulate", ["--duration", "2"], "--system"),
+    ("simulate", ["--duration", "2"], "--atmosphere"),
     ("diagnose", ["--data", DATA, "--quiet"], "--estimate"),
     ("ingest", [LOG], "--mapping"),
 ], ids=["descent-system", "simulate-system", "simulate-atmosphere", "diagnose-estimate", "ingest-mapping"])
@@ -54,7 +53,7 @@ def test_a_deeply_nested_json_option_exits_2_naming_it_and_the_file(cli, args, o
 
     f = tmp_path / "deep.json"
     f.write_bytes(DEEP)
-    main = importlib.import_module(MODULES.get(cli, f"parasim_jax.{cli}")).main
+    main = importlib.import_module(f"parasim_jax.cli.{cli}").main
     _exit_2(main, [*args, option, f, "--output", tmp_path / "out"], capsys, option, f, "nested too deeply")
     assert not (tmp_path / "out").exists()
 
@@ -67,7 +66,7 @@ def test_a_deeply_nested_json_option_exits_2_naming_it_and_the_file(cli, args, o
 def test_huge_requests_of_diagnose_and_descent_are_refused_before_any_work(cli, args, words, tmp_path, capsys):
     import importlib
 
-    main = importlib.import_module(MODULES.get(cli, f"parasim_jax.{cli}")).main
+    main = importlib.import_module(f"parasim_jax.cli.{cli}").main
     _exit_2(main, ["--data", DATA, "--quiet", *args, "--output", tmp_path / "out"], capsys, *words)
     assert not (tmp_path / "out").exists()
 

@@ -208,7 +208,7 @@ def test_cli_help_lists_every_option():
 def test_cli_bad_inputs_exit_2(args, fragments, tmp_path, capsys):
     # in-process (every check happens before any work); test_cli_bad_input_exit_status_of_the_process
     # checks the status a shell sees
-    from parasim_jax import run as cli
+    from parasim_jax.cli import run as cli
 
     with pytest.raises(SystemExit) as e:
         cli.main([*args, "--quiet", "--output", str(tmp_path / "out")])
@@ -303,7 +303,7 @@ def test_ctrl_c_writes_the_run_folder_of_the_iterations_done(small, tmp_path, mo
     """An interrupt after the first chunk: the CLI writes its folder from 2 of 4 iterations and
     exits 130; ``run_study`` raises ``Interrupted`` carrying that study (the shapes of ``small``,
     so nothing compiles again)."""
-    from parasim_jax import run as cli
+    from parasim_jax.cli import run as cli
     from parasim_jax.estimate import _study
 
     _, data, _ = small

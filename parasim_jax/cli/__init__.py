@@ -1,5 +1,7 @@
 """The command-line tools, one module each, sharing :mod:`parasim_jax.cli._common`.
 
-``python -m parasim_jax.ingest`` (:mod:`parasim_jax.cli.ingest`) is the first to live here;
-``run``, ``compare``, ``diagnose`` and ``simulate_cli`` keep their ``python -m`` names.
+``run``, ``compare``, ``diagnose``, ``ingest``, ``descent`` and ``simulate`` live here; each keeps
+its ``python -m parasim_jax.<name>`` (``simulate``: ``python -m parasim_jax.simulate_cli``) and
+its console command ``parasim-<name>``. No library module imports this package
+(``tests/test_layering.py``).
 """
