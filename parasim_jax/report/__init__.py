@@ -11,9 +11,10 @@ from ._plots import (
     plot_states as plot_states,
     plot_trajectory_3d as plot_trajectory_3d,
 )
-from ._study_report import (
-    cross_correlation as cross_correlation,
-    effective_cd as effective_cd,
+# the study: its numbers are the estimate layer's (kept here, where they were public first)
+from ..estimate._study_summary import effective_cd as effective_cd
+from ..estimate._xcorr import cross_correlation as cross_correlation
+from ._study_plots import (
     plot_convergence as plot_convergence,
     plot_cost_histogram as plot_cost_histogram,
     plot_errors as plot_errors,
@@ -21,8 +22,8 @@ from ._study_report import (
     plot_ground_track_fit as plot_ground_track_fit,
     plot_trajectory_3d_fit as plot_trajectory_3d_fit,
     plot_wind_error_xcorr as plot_wind_error_xcorr,
-    write_study_run as write_study_run,
 )
+from ._study_report import write_study_run as write_study_run
 from ._compare_report import (
     compare_summary as compare_summary,
     compare_table as compare_table,
