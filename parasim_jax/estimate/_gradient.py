@@ -60,7 +60,7 @@ import optimistix as optx
 from .._interrupt import Interrupted
 from .._parallel import batch_vmap
 from .._types import Array, ArrayLike, Bool, Float, Int
-from ._uncertainty import BOUND_TOLERANCE
+from ._uncertainty import BOUND_TOLERANCE, _check_bound_tol, active_mask as active_mask  # noqa: F401 (its old home)
 
 STOP_RUNNING = 0
 STOP_FTOL = 1
@@ -754,32 +754,6 @@ def _with_loss(estimator: AbstractEstimator, loss, f_scale) -> AbstractEstimator
 
 def _loss_of(estimator) -> tuple[str, float]:
     return getattr(estimator, "loss", "linear"), float(getattr(estimator, "f_scale", 1.0))
-
-
-def _check_bound_tol(bound_tol) -> float:
-    t = float(bound_tol)
-    if not (math.isfinite(t) and 0 <= t < 0.5):
-        raise ValueError(f"bound_tol must be a fraction of the box width in [0, 0.5), got {bound_tol!r}")
-    return t
-
-
-def active_mask(z: ArrayLike, lower: ArrayLike, upper: ArrayLike, bound_tol: float = BOUND_TOLERANCE) -> np.ndarray:
-    """Which parameters lie on a bound, as scipy's ``least_squares(...).active_mask``.
-
-    Args:
-        z, lower, upper: points and their box (broadcast together) [normalised units].
-        bound_tol: a parameter within ``bound_tol (upper - lower)`` of a bound is on it
-            (default :data:`~parasim_jax.estimate._uncertainty.BOUND_TOLERANCE`, the 1e-3
-            of the box that the uncertainty report uses).
-
-    Returns:
-        int array of ``z``'s shape: ``-1`` on the lower bound, ``+1`` on the upper, ``0``
-        free; ``0`` for a frozen parameter (``lower == upper``).
-    """
-    z, lower, upper = np.broadcast_arrays(*(np.asarray(a, dtype=float) for a in (z, lower, upper)))
-    tol = _check_bound_tol(bound_tol) * (upper - lower)
-    span = upper > lower
-    return np.where(span & (z - lower <= tol), -1, np.where(span & (upper - z <= tol), 1, 0)).astype(np.int32)
 
 
 def fit_multistart(

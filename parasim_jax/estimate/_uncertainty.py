@@ -20,6 +20,8 @@ import math
 
 import numpy as np
 
+from .._types import ArrayLike
+
 #: A normalised distance to a bound below which an estimate is "on its bound".
 BOUND_TOLERANCE = 1e-3
 
@@ -149,11 +151,37 @@ def parameter_uncertainty(cost, theta) -> Uncertainty:
     with np.errstate(invalid="ignore", divide="ignore"):
         corr = cov / np.outer(se, se)
     lo, hi = np.asarray(space.lower, dtype=float), np.asarray(space.upper, dtype=float)
-    z = (theta - lo) / (hi - lo)
-    at_bound = tuple(nm for nm, zi in zip(space.names, z) if zi < BOUND_TOLERANCE or zi > 1 - BOUND_TOLERANCE)
+    at_bound = tuple(nm for nm, a in zip(space.names, active_mask(theta, lo, hi)) if a != 0)
     return Uncertainty(names=tuple(space.names), units=tuple(space.units), theta=theta, lower=lo, upper=hi, se=se_white,
                        se_inflated=se, correlation=corr, reduced_chi2=s2, n_residuals=n, n_params=p, lags=lags,
                        at_bound=at_bound)
+
+
+def _check_bound_tol(bound_tol) -> float:
+    t = float(bound_tol)
+    if not (math.isfinite(t) and 0 <= t < 0.5):
+        raise ValueError(f"bound_tol must be a fraction of the box width in [0, 0.5), got {bound_tol!r}")
+    return t
+
+
+def active_mask(z: ArrayLike, lower: ArrayLike, upper: ArrayLike, bound_tol: float = BOUND_TOLERANCE) -> np.ndarray:
+    """Which parameters lie on a bound, as scipy's ``least_squares(...).active_mask``.
+
+    Args:
+        z, lower, upper: points and their box (broadcast together) [normalised units].
+        bound_tol: a parameter within ``bound_tol (upper - lower)`` of a bound is on it
+            (default :data:`BOUND_TOLERANCE`, 1e-3 of the box). The one bound rule of the
+            library: the fits' ``FitResult.active_mask``, the uncertainty report's
+            ``at_bound`` and the diagnosis's bound list all use it.
+
+    Returns:
+        int array of ``z``'s shape: ``-1`` on the lower bound, ``+1`` on the upper, ``0``
+        free; ``0`` for a frozen parameter (``lower == upper``).
+    """
+    z, lower, upper = np.broadcast_arrays(*(np.asarray(a, dtype=float) for a in (z, lower, upper)))
+    tol = _check_bound_tol(bound_tol) * (upper - lower)
+    span = upper > lower
+    return np.where(span & (z - lower <= tol), -1, np.where(span & (upper - z <= tol), 1, 0)).astype(np.int32)
 
 
 def effective_cd(system, values: dict, covariance: dict | None = None) -> tuple[float, float | None]:
