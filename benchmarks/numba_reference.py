@@ -17,9 +17,11 @@ Rows (each measured alternately, numba then JAX, ``--repeats`` times; medians):
    on 1 core (numba: a serial loop; JAX: ``jax.jit(jax.vmap(.))`` on one XLA host device) and on
    2 cores (numba: ``prange`` over numba's threads, chunks of one member; JAX: ``ps.batch_vmap``, a ``shard_map`` over
    the XLA host devices, one per core);
-4. the SPSA study's perturbed-point evaluations: the 80 points ``P(z_k +- c_1 Delta)`` of one
-   iteration of the recommended 40-start study on ``data/synthetic_g12.csv`` (121 samples,
-   6 channels), evaluated as the study evaluates them -- ``_spsa._evaluate`` (the cost's
+4. the SPSA study's perturbed-point evaluations: 80 points ``P(z_0 +- c_1 Delta)`` as in the
+   first iteration of the recommended 40-start study on ``data/synthetic_g12.csv`` (121 samples,
+   6 channels): the study's starts ``z_0`` and ``c_1``, a Rademacher ``Delta`` per start drawn
+   from its start key (not the very keys of iteration 1, which the calibration moves on),
+   evaluated as the study evaluates them -- ``_spsa._evaluate`` (the cost's
    ``evaluate_batch``, the work pool of ``estimate/_pool.py``), inside ``batch_shard`` over the
    devices for "2 cores" -- against the numba PEM cost of each point (serial, ``prange``).
    Reported per simulation (batch time / 80).
