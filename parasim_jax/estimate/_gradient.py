@@ -551,6 +551,12 @@ class LeastSquaresFit(AbstractEstimator):
             units of the residuals (noise sigmas for a cost weighted by ``1 / sigma^2``,
             ``weights="noise"`` or given sigmas); default 1 (as scipy's). Ignored by
             ``"linear"``.
+        patience_counts_rejected: ``True`` (default): every step without an improvement
+            of ``ftol`` counts towards ``patience``. ``False`` (``"linear"`` loss only): a
+            rejected step (the damping grows and the point stays where it was) does not
+            count, so a fit whose first steps are rejected while the damping adapts is not
+            stopped by ``patience`` before it has moved; only accepted steps that gain less
+            than ``ftol`` stop it.
 
     Raises:
         ValueError: an unknown ``loss`` (the known ones are listed) or an ``f_scale`` that
@@ -563,6 +569,7 @@ class LeastSquaresFit(AbstractEstimator):
     patience: int = eqx.field(static=True, default=5)
     loss: str = eqx.field(static=True, default="linear")
     f_scale: float = eqx.field(static=True, default=1.0)
+    patience_counts_rejected: bool = eqx.field(static=True, default=True)
     shardable: ClassVar[bool] = False  # lineax's QR rejects shard_map's vma metadata
     objective: ClassVar[str] = "residuals"
 
@@ -608,6 +615,9 @@ class LeastSquaresFit(AbstractEstimator):
         H = jnp.where(jnp.all(jnp.isfinite(r)), jnp.sum(r * r), jnp.inf)
         z_new = to_box(u_new)
         best_z, best_cost, stall = _track_best(state, z_new, H, self.ftol)
+        if not self.patience_counts_rejected:
+            # a rejected step leaves the last accepted (= best) point, and its cost, as they were
+            stall = jnp.where(H == state.best_cost, state.stall, stall)
         state = FitState(
             z=z_new, best_z=best_z, best_cost=best_cost, stall=stall, iteration=state.iteration + 1,
             done=state.done, stop=state.stop, n_cost=state.n_cost, n_grad=state.n_grad,
