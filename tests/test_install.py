@@ -136,7 +136,7 @@ def test_the_installed_package_is_imported(installed):
 def test_console_command_help(installed, command):
     _, site, bin_dir, env, work = installed
     out = _run([bin_dir / command, "--help"], env, work).stdout
-    assert "usage:" in out
+    assert out.startswith(f"usage: {command} "), out[:200]  # the usage line names the command run
     if command in ("parasim-run", "parasim-compare", "parasim-descent", "parasim-diagnose", "parasim-simulate"):
         assert str(site / "parasim_jax" / "_data") in out.replace("\n", "").replace(" ", ""), out  # default inputs
 
@@ -144,7 +144,8 @@ def test_console_command_help(installed, command):
 def test_python_m_runs_installed(installed):
     """``python -m parasim_jax.diagnose`` (a package's __main__) still runs from the install."""
     _, site, _, env, work = installed
-    assert "usage:" in _run([sys.executable, "-m", "parasim_jax.diagnose", "--help"], env, work).stdout
+    out = _run([sys.executable, "-m", "parasim_jax.diagnose", "--help"], env, work).stdout
+    assert out.startswith("usage: python -m parasim_jax.diagnose "), out[:200]
 
 
 def test_simulate_on_the_bundled_wind(installed):

@@ -74,6 +74,44 @@ class HelpFormatter(argparse.ArgumentDefaultsHelpFormatter, argparse.RawDescript
         return super()._get_help_string(action)
 
 
+_PACKAGE_DIR = Path(__file__).resolve().parents[1]
+
+
+def prog(command: str, module: str) -> str:
+    """The name a CLI's usage and error lines show, as the user started it: the console command
+    (``parasim-run``: ``sys.argv[0]`` is the script), ``python -m <the module run>`` (with
+    ``-m``, ``sys.argv[0]`` is the module's file: ``parasim_jax/run.py``,
+    ``parasim_jax/cli/run.py``, ``parasim_jax/diagnose/__main__.py``), else (``main()`` called
+    from Python) ``python -m <module>``. argparse's own default, the basename of
+    ``sys.argv[0]``, would read ``run.py`` or ``__main__.py`` under ``-m``."""
+    import os
+    import sys
+
+    argv0 = sys.argv[0] if sys.argv and sys.argv[0] else ""
+    if os.path.basename(argv0).removesuffix(".exe") == command:
+        return command
+    path = Path(argv0)
+    if path.suffix == ".py":
+        try:
+            parts = path.resolve().relative_to(_PACKAGE_DIR.parent).with_suffix("").parts
+        except (ValueError, OSError):
+            parts = ()
+        if parts and parts[0] == _PACKAGE_DIR.name:
+            return "python -m " + ".".join(parts[:-1] if parts[-1] == "__main__" else parts)
+    return f"python -m {module}"
+
+
+def new_parser(command: str, module: str, description: str, epilog: str | tuple[str, ...]) -> argparse.ArgumentParser:
+    """The parser every CLI starts from: its :func:`prog`, the description and the epilog (each
+    paragraph of a tuple) filled to 88 columns, :class:`HelpFormatter`, no abbreviated options."""
+    import textwrap
+
+    paragraphs = (epilog,) if isinstance(epilog, str) else epilog
+    return argparse.ArgumentParser(
+        prog=prog(command, module), description=textwrap.fill(description, width=88),
+        epilog="\n".join(textwrap.fill(t, width=88) for t in paragraphs),
+        formatter_class=HelpFormatter, allow_abbrev=False,
+    )
 
 
 # the names the older CLI modules import
@@ -190,6 +228,14 @@ def load_effects_file(path) -> dict:
     if not found:
         raise ValueError(f"{path}: defines no AbstractEffect subclass with a `parameters` table (or an EFFECTS dict)")
     return found
+
+
+def add_output_option(parser, kind: str, what: str) -> None:
+    """``--output DIR``, the run folder (default ``runs/<UTC timestamp>-<kind>``, as
+    :func:`run_folder` makes it), where an earlier ``what``'s files are replaced."""
+    parser.add_argument("--output", type=Path, default=None, metavar="DIR",
+                        help=f"run folder to write (created if missing; the files of an earlier {what} there are "
+                        f"replaced) (default: runs/<YYYYmmdd-HHMMSSZ>-{kind} in the current directory, UTC)")
 
 
 def run_folder(parser, output, kind: str, *, option: str = "--output"):

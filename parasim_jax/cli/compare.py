@@ -16,38 +16,33 @@ from __future__ import annotations
 
 import argparse
 import sys
-import textwrap
 from pathlib import Path
 
 from ..estimate._compare import METHODS
 from ._common import EXIT_INTERRUPTED, MAX_SEED, add_data_check_options, add_model_options, check_data, load_model
-from ._common import DEFAULT_DATA, _channels, _HelpFormatter, _number, comma_list, load_data_and_truth
+from ._common import DEFAULT_DATA, _channels, _number, add_output_option, comma_list, load_data_and_truth, new_parser
 
 _methods = comma_list(METHODS, "method")
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
-        prog="python -m parasim_jax.compare",
-        description=textwrap.fill(
-            "Fit the G-12 model to flight-test data with SPSA (paper gains and calibrated gains) and with "
-            "gradient-based optimisers through autodiff (projected Adam, L-BFGS, Levenberg-Marquardt) from the "
-            "same random starts, and report cost against model evaluations (gradients and Jacobians counted in "
-            "measured simulation-equivalents) and against wall time, success rate, median final cost, the error "
-            "against the truth (synthetic data) and the time each method needs to reach SPSA's median final "
-            "cost.", width=88),
-        epilog=textwrap.fill("Exit status: 0 on success; 1 when no method reached a finite cost; 2 for bad "
-                             "options, a bad data/truth file or an --output that cannot be a folder (all checked "
-                             "before the work); 130 when Ctrl-C or SIGTERM stopped it (the methods that finished "
-                             "are written, status 'interrupted').", width=88),
-        formatter_class=_HelpFormatter, allow_abbrev=False,
+    p = new_parser(
+        "parasim-compare", "parasim_jax.compare",
+        "Fit the G-12 model to flight-test data with SPSA (paper gains and calibrated gains) and with "
+        "gradient-based optimisers through autodiff (projected Adam, L-BFGS, Levenberg-Marquardt) from the "
+        "same random starts, and report cost against model evaluations (gradients and Jacobians counted in "
+        "measured simulation-equivalents) and against wall time, success rate, median final cost, the error "
+        "against the truth (synthetic data) and the time each method needs to reach SPSA's median final "
+        "cost.",
+        "Exit status: 0 on success; 1 when no method reached a finite cost; 2 for bad options, a bad data/truth "
+        "file or an --output that cannot be a folder (all checked before the work); 130 when Ctrl-C or SIGTERM "
+        "stopped it (the methods that finished are written, status 'interrupted').",
     )
     p.add_argument("--data", type=Path, default=DEFAULT_DATA, metavar="PATH",
                    help="flight-test dataset: <stem>.csv with its <stem>.json sidecar")
     p.add_argument("--truth", type=Path, default=None, metavar="PATH",
                    help="synthetic truth file (default: <stem>.truth.json next to the data, if it exists)")
-    p.add_argument("--output", type=Path, default=None, metavar="DIR",
-                   help="run folder (default: runs/<YYYYmmdd-HHMMSSZ>-compare, UTC)")
+    add_output_option(p, "compare", "comparison")
     add_model_options(p)
     add_data_check_options(p)
     p.add_argument("--methods", type=_methods, default=",".join(METHODS), metavar="M1,M2",

@@ -11,12 +11,13 @@ is given. Writes ``descent.json``, ``report.md`` and ``figures/descent.png``.
 from __future__ import annotations
 
 import sys
-import textwrap
 from pathlib import Path
 
 from .. import datasets
-from ._common import EXIT_BAD_INPUT, EXIT_INTERRUPTED, HelpFormatter, number
+from ._common import EXIT_BAD_INPUT, EXIT_INTERRUPTED, add_output_option, new_parser, number
 from .ingest import _window
+
+TOOL = "python -m parasim_jax.descent"  # the summary's "tool", however it was started
 
 LOG_DIR = datasets.root() / "logs"  # the bundled real log (parasim_jax.datasets)
 DEFAULT_LOG = datasets.path("logs/prometheus_2022_telemetrum.csv")
@@ -24,16 +25,12 @@ DEFAULT_SYSTEM = datasets.path("logs/prometheus_2022_system.json")
 
 
 def build_parser():
-    import argparse
-
-    p = argparse.ArgumentParser(
-        prog="python -m parasim_jax.descent",
-        description=textwrap.fill(
-            "Estimate the effective drag coefficient of a canopy, the initial state and a constant wind from one "
-            "logged descent, with standard errors (inflated for coloured residuals), flags for estimates on their "
-            "bounds, the cost against the noise floor and a check that the data can be the given system.", width=88),
-        epilog=textwrap.fill("Exit status: 0 on success; 2 for bad options or bad files (before any fitting).", width=88),
-        formatter_class=HelpFormatter, allow_abbrev=False)
+    p = new_parser(
+        "parasim-descent", "parasim_jax.descent",
+        "Estimate the effective drag coefficient of a canopy, the initial state and a constant wind from one "
+        "logged descent, with standard errors (inflated for coloured residuals), flags for estimates on their "
+        "bounds, the cost against the noise floor and a check that the data can be the given system.",
+        "Exit status: 0 on success; 2 for bad options or bad files (before any fitting).")
     p.add_argument("--data", type=Path, default=DEFAULT_LOG, metavar="PATH",
                    help="flight.csv (with its flight.json) or a logger's raw file")
     p.add_argument("--window", type=_window, default="main", metavar="main|drogue|T0:T1",
@@ -47,8 +44,7 @@ def build_parser():
                    "(still air without a record)")
     p.add_argument("--starts", type=number(int, minimum=1), default=2, metavar="N", help="Levenberg-Marquardt starts")
     p.add_argument("--iterations", type=number(int, minimum=1), default=40, metavar="N", help="steps per start")
-    p.add_argument("--output", type=Path, default=None, metavar="DIR",
-                   help="run folder (default: runs/<YYYYmmdd-HHMMSSZ>-descent)")
+    add_output_option(p, "descent", "descent fit")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     from ._common import add_data_check_options
 
@@ -114,14 +110,14 @@ def main(argv=None) -> int:
             how = signals.received[0] if signals.received else "KeyboardInterrupt"
             with signals.hold():
                 write_stopped_run(out, "interrupted", f"{how} during the fit (a descent fit has no partial result: "
-                                  "run it again)", tool=parser.prog, files=("report.md", "figures/descent.png"),
+                                  "run it again)", tool=TOOL, files=("report.md", "figures/descent.png"),
                                   extra={"data_check": data_check}, summary_names=("descent.json",))
             print(f"interrupted ({how}); wrote {Path(out).resolve()}/descent.json (status interrupted)", file=sys.stderr)
             return EXIT_INTERRUPTED
         for w in caught:
             print(f"WARNING: {w.message}", file=sys.stderr)
         with signals.hold():  # the numbers are written whatever signal comes now
-            write_descent_run(fit, out, command=" ".join(["python -m parasim_jax.descent", *(argv or sys.argv[1:])]),
+            write_descent_run(fit, out, command=" ".join([TOOL, *(argv or sys.argv[1:])]),
                               extra={"data_check": data_check})
     print(f"wrote {Path(out).resolve()}")
     print(fit.summary())

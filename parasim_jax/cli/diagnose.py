@@ -16,39 +16,34 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-import textwrap
 from pathlib import Path
 
 from .. import datasets
 from ..model._library import EFFECT_LIBRARY
 from ._common import EXIT_INTERRUPTED, add_data_check_options, add_model_options, check_data, load_effects_file, load_model
-from ._common import MAX_SEED, _channels, _HelpFormatter, _number, comma_list, load_data_and_truth
+from ._common import MAX_SEED, _channels, _number, add_output_option, comma_list, load_data_and_truth, new_parser
 
 DEFAULT_DATA = datasets.path("hidden_effects/wind_shear.csv")  # bundled (parasim_jax.datasets)
 _effects = comma_list(tuple(EFFECT_LIBRARY), "effect")
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
-        prog="python -m parasim_jax.diagnose",
-        description=textwrap.fill(
-            "Diagnose what the parachute model is missing for a flight-test dataset: fit the nominal model, test "
-            "its residuals, measure which parameters the data identify, test every candidate physical effect of "
-            "the library (a score test at 'effect off', then refits of the promising ones with likelihood ratio, "
-            "AIC and BIC), and report the most likely missing effect in plain words, with a library-independent "
-            "hint from the equation-error force. --add switches effects on and writes the cost ladder.", width=88),
-        epilog=textwrap.fill(
-            "Effects: " + ", ".join(EFFECT_LIBRARY) + ". Exit status: 0 on success; 2 for bad options or a bad "
-            "data/truth/estimate file.", width=88),
-        formatter_class=_HelpFormatter, allow_abbrev=False,
+    p = new_parser(
+        "parasim-diagnose", "parasim_jax.diagnose",
+        "Diagnose what the parachute model is missing for a flight-test dataset: fit the nominal model, test "
+        "its residuals, measure which parameters the data identify, test every candidate physical effect of "
+        "the library (a score test at 'effect off', then refits of the promising ones with likelihood ratio, "
+        "AIC and BIC), and report the most likely missing effect in plain words, with a library-independent "
+        "hint from the equation-error force. --add switches effects on and writes the cost ladder.",
+        "Effects: " + ", ".join(EFFECT_LIBRARY) + ". Exit status: 0 on success; 2 for bad options or a bad "
+        "data/truth/estimate file.",
     )
     p.add_argument("--data", type=Path, default=DEFAULT_DATA, metavar="PATH",
                    help="flight-test dataset: <stem>.csv with its <stem>.json sidecar")
     p.add_argument("--truth", type=Path, default=None, metavar="PATH",
                    help="synthetic truth file, for the report's comparison with the hidden effect "
                         "(default: <stem>.truth.json next to the data, if it exists)")
-    p.add_argument("--output", type=Path, default=None, metavar="DIR",
-                   help="run folder (default: runs/<YYYYmmdd-HHMMSSZ>-diagnose, UTC)")
+    add_output_option(p, "diagnose", "diagnosis")
     add_model_options(p)
     add_data_check_options(p)
     p.add_argument("--add", action="append", default=[], metavar="EFFECT",

@@ -16,10 +16,11 @@ from __future__ import annotations
 
 import argparse
 import sys
-import textwrap
 from pathlib import Path
 
-from ._common import EXIT_BAD_INPUT, EXIT_INTERRUPTED, HelpFormatter, number
+from ._common import EXIT_BAD_INPUT, EXIT_INTERRUPTED, new_parser, number
+
+TOOL = "python -m parasim_jax.ingest"  # the summary's "tool", however it was started
 
 
 def _window(text: str):
@@ -45,18 +46,15 @@ def _site(text: str):
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
-        prog="python -m parasim_jax.ingest",
-        description=textwrap.fill(
-            "Read a flight logger's file (an AltOS CSV export, or any CSV through --mapping), detect launch, "
-            "apogee, deployments and landing, convert pressure to height through the day's atmosphere and GPS to "
-            "north/east at the launch site, select one canopy's descent and write it as a flight-test dataset "
-            "with a report of what was done and removed.", width=88),
-        epilog=textwrap.fill("Exit status: 0 on success; 2 for bad options, an --output that cannot be a folder "
-                             "(checked before the log is read) or a log that cannot be ingested (the message names "
-                             "the file, column and row); 130 when Ctrl-C or SIGTERM stopped it (what was finished "
-                             "is written, status 'interrupted').", width=88),
-        formatter_class=HelpFormatter, allow_abbrev=False,
+    p = new_parser(
+        "parasim-ingest", "parasim_jax.ingest",
+        "Read a flight logger's file (an AltOS CSV export, or any CSV through --mapping), detect launch, "
+        "apogee, deployments and landing, convert pressure to height through the day's atmosphere and GPS to "
+        "north/east at the launch site, select one canopy's descent and write it as a flight-test dataset "
+        "with a report of what was done and removed.",
+        "Exit status: 0 on success; 2 for bad options, an --output that cannot be a folder (checked before the log "
+        "is read) or a log that cannot be ingested (the message names the file, column and row); 130 when Ctrl-C or "
+        "SIGTERM stopped it (what was finished is written, status 'interrupted').",
     )
     p.add_argument("log", type=Path, help="the logger's CSV file")
     p.add_argument("--output", type=Path, required=True, metavar="DIR",
@@ -114,7 +112,7 @@ def main(argv: list[str] | None = None) -> int:
         except KeyboardInterrupt:
             how = signals.received[0] if signals.received else "KeyboardInterrupt"
             with signals.hold():
-                write_stopped_run(out, "interrupted", f"{how} before the ingest finished", tool=parser.prog,
+                write_stopped_run(out, "interrupted", f"{how} before the ingest finished", tool=TOOL,
                                   files=RUN_FILES)
             print(f"interrupted ({how}) before the ingest finished; wrote {out.resolve()}/summary.json (status "
                   "interrupted, nothing ingested)", file=sys.stderr)

@@ -33,40 +33,36 @@ import argparse
 import json
 import statistics
 import sys
-import textwrap
 import time
 from pathlib import Path
 
 from .._io import write_stopped_run
 from ._common import (  # noqa: F401 (DATA_DIR .. load_data_and_truth: their old home, kept importable)
-    CHANNELS, DATA_DIR, DEFAULT_DATA, MAX_SEED, _channels, _HelpFormatter, _number, add_data_check_options,
-    add_model_options, check_data, comma_list, load_data_and_truth, load_model, truth_path_for,
+    CHANNELS, DATA_DIR, DEFAULT_DATA, MAX_SEED, _channels, _number, add_data_check_options, add_model_options,
+    add_output_option, check_data, comma_list, load_data_and_truth, load_model, new_parser, truth_path_for,
 )
 
 EXIT_INTERRUPTED = 130  # the shell's code for a run stopped by Ctrl-C (128 + SIGINT)
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
-        prog="python -m parasim_jax.run",
-        description=textwrap.fill(
-            "Estimate the G-12 parachute parameters (Eqn 19: C_d offset and scale, C_m scale, four apparent-mass "
-            "scales and the 12 initial states) from flight-test data by constrained SPSA from many random starts, "
-            "as in Kothandaraman & Rotea (2005), and write a run folder with summary.json, table1.csv, starts.csv, "
-            "figures/*.png (Figs 9-24) and report.md. With no options it runs the paper's study (40 starts x 100 "
-            "iterations) on the bundled synthetic dataset with the recommended settings: Spall's calibrated gain, "
-            "then at most 5 Levenberg-Marquardt iterations from every SPSA end point. --paper runs the paper's "
-            "literal settings instead (a = 1, no calibration, no polish).", width=88),
-        epilog="\n".join(textwrap.fill(t, width=88) for t in (
+    p = new_parser(
+        "parasim-run", "parasim_jax.run",
+        "Estimate the G-12 parachute parameters (Eqn 19: C_d offset and scale, C_m scale, four apparent-mass "
+        "scales and the 12 initial states) from flight-test data by constrained SPSA from many random starts, "
+        "as in Kothandaraman & Rotea (2005), and write a run folder with summary.json, table1.csv, starts.csv, "
+        "figures/*.png (Figs 9-24) and report.md. With no options it runs the paper's study (40 starts x 100 "
+        "iterations) on the bundled synthetic dataset with the recommended settings: Spall's calibrated gain, "
+        "then at most 5 Levenberg-Marquardt iterations from every SPSA end point. --paper runs the paper's "
+        "literal settings instead (a = 1, no calibration, no polish).",
+        (
             "Exit status: 0 on success; 1 when no start reached a finite cost (the run folder is still written); "
             "2 for bad options, a bad data/truth file or an --output that cannot be a folder (all checked before "
             "the work); 130 when Ctrl-C or SIGTERM stopped the iterations (the run folder is still written, with "
             "the estimates after the iterations done, status 'interrupted').",
             "Gains are in normalised units: each parameter is mapped to [0, 1] over its bounds. An SPSA or polish "
             "option left out takes the preset's value (the default's, or --paper's).",
-        )),
-        formatter_class=_HelpFormatter,
-        allow_abbrev=False,
+        ),
     )
     io = p.add_argument_group("data and output")
     io.add_argument("--data", type=Path, default=DEFAULT_DATA, metavar="PATH",
@@ -79,9 +75,7 @@ def build_parser() -> argparse.ArgumentParser:
                     "checkpoint, with the options it was started with (only --quiet may be added); the result is "
                     "the same, bit for bit, as a run that was never stopped. Every run saves SPSA's state to "
                     "RUN_DIR/checkpoint.npz after each chunk and removes it when it completes")
-    io.add_argument("--output", type=Path, default=None, metavar="DIR",
-                    help="run folder to write (created if missing; the files of an earlier study there are replaced) "
-                    "(default: runs/<YYYYmmdd-HHMMSSZ>-study in the current directory, UTC time)")
+    add_output_option(io, "study", "study")
     add_model_options(p)
     add_data_check_options(io)
     st = p.add_argument_group("study")
@@ -320,7 +314,7 @@ def main(argv: list[str] | None = None) -> int:
         for name in (CHECKPOINT, CHECKPOINT_ARGS):
             (out / name).unlink(missing_ok=True)
     elif (out / CHECKPOINT).is_file():
-        print(f"  the run can be continued: python -m parasim_jax.run --resume {out}", file=sys.stderr)
+        print(f"  the run can be continued: {parser.prog} --resume {out}", file=sys.stderr)
     total = time.perf_counter() - wall0
     if s["effective_cd"] is None:  # the statistics failed; the per-start numbers are written
         print(f"wrote {out.resolve()}")

@@ -26,7 +26,7 @@ from pathlib import Path
 import numpy as np
 
 from .. import datasets
-from ._common import EXIT_INTERRUPTED, number
+from ._common import EXIT_INTERRUPTED, add_output_option, new_parser, number
 
 DATA_DIR = datasets.root()  # the bundled datasets (parasim_jax.datasets)
 DEFAULT_WIND = datasets.path("default_wind.csv")
@@ -54,48 +54,34 @@ def default_y0(altitude: float) -> np.ndarray:
     return np.array([0.0, 0.0, INITIAL_W, 0.0, 0.0, 0.0, 0.0, INITIAL_THETA, 0.0, 0.0, 0.0, -float(altitude)])
 
 
-class _HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
-    """Show defaults, except where the help text already explains a computed default (None)."""
-
-    def _get_help_string(self, action):
-        if action.default is None:
-            return action.help
-        return super()._get_help_string(action)
-
-
 def _offset(north: float, east: float) -> str:
     """'349 m north, 199 m west' from signed NED offsets."""
     return f"{abs(north):.0f} m {'north' if north >= 0 else 'south'}, {abs(east):.0f} m {'east' if east >= 0 else 'west'}"
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
-        prog="python -m parasim_jax.simulate_cli",
-        description=(
+    p = new_parser(
+        "parasim-simulate", "parasim_jax.simulate_cli",
+        (
             "Simulate the default NPS G-12 drop (6-DOF model, ISA atmosphere, NED frame with Z down) "
             "through a time-tabulated wind and write a run folder with summary.json, trajectory.csv, "
             "figures/*.png and report.md. The initial state is "
             f"[u, v, w, p, q, r, phi, theta, psi, X, Y, Z] = [0, 0, {INITIAL_W}, 0, 0, 0, 0, {INITIAL_THETA}, "
             "0, 0, 0, -ALTITUDE]."
         ),
-        epilog=(
+        (
             "Exit status: 0 on success; 1 when the solver reports a failure (the run folder is still "
             "written, see status_message in summary.json); 2 for bad options, a bad wind/system/atmosphere "
             f"file, more than {MAX_SAMPLES:,} samples or an --output that cannot be a folder (all checked "
             "before the work); 130 when Ctrl-C or SIGTERM stopped it."
         ),
-        formatter_class=_HelpFormatter, allow_abbrev=False,
     )
     p.add_argument(
         "--wind", type=Path, default=DEFAULT_WIND, metavar="PATH",
         help="wind CSV with columns t [s], wind_x (toward north), wind_y (toward east) [m/s] and optional "
         "wind_z (down) [m/s]; times strictly increasing; held at the end values outside the table",
     )
-    p.add_argument(
-        "--output", type=Path, default=None, metavar="DIR",
-        help="run folder to write (created if missing; the files of an earlier simulation there are replaced) "
-        "(default: runs/<YYYYmmdd-HHMMSSZ>-simulate in the current directory, UTC)",
-    )
+    add_output_option(p, "simulate", "simulation")
     p.add_argument("--duration", type=number(float, minimum=0, strict=True), default=DEFAULT_DURATION, metavar="SECONDS",
                    help="simulated time from release [s]; the model has no ground, so the flight continues "
                    "below altitude 0 and the landing time is interpolated where altitude crosses 0")
