@@ -230,15 +230,48 @@ def study_summary(result: StudyResult, data, traj: Trajectory | None = None, tru
                              "at_alpha_T_rad": alpha_typ},
             "parameters": params,
         }
-    starts = []
-    nev, nbl = np.asarray(result.spsa.n_evaluations).ravel(), np.asarray(result.spsa.n_blocked).ravel()
-    for i in range(result.theta.shape[0]):
-        starts.append({
-            "index": i, "initial_theta": sp.as_dict(result.theta0[i]), "final_theta": sp.as_dict(result.theta[i]),
-            "initial_cost": _num(result.initial_cost[i]), "final_cost": _num(result.final_cost[i]),
-            "outlier": bool(result.outlier[i]), "n_evaluations": int(nev[i]), "n_blocked": int(nbl[i]),
-            "effective_cd_initial": _num(cd0[i]), "effective_cd_final": _num(cd1[i]),
-            "spsa_final_cost": _num(result.spsa_final_cost[i]),
-        })
+    starts = start_rows(result, cd0, cd1)
     return {"starts": starts, "effective_cd": eff, "noise_floor": nf, "truth": tr,
             "median_theta": sp.as_dict(theta_med)}
+
+
+def start_rows(result: StudyResult, cd0=None, cd1=None) -> list[dict]:
+    """The per-start numbers of ``summary.json`` and ``starts.csv``. ``cd0``, ``cd1``: the
+    effective C_d of every start's initial guess and estimate (:func:`effective_cd`); without
+    them those two are None (what the run folder keeps when :func:`study_summary` fails)."""
+    sp = result.space
+    nev, nbl = np.asarray(result.spsa.n_evaluations).ravel(), np.asarray(result.spsa.n_blocked).ravel()
+    return [{
+        "index": i, "initial_theta": sp.as_dict(result.theta0[i]), "final_theta": sp.as_dict(result.theta[i]),
+        "initial_cost": _num(result.initial_cost[i]), "final_cost": _num(result.final_cost[i]),
+        "outlier": bool(result.outlier[i]), "n_evaluations": int(nev[i]), "n_blocked": int(nbl[i]),
+        "effective_cd_initial": None if cd0 is None else _num(cd0[i]),
+        "effective_cd_final": None if cd1 is None else _num(cd1[i]),
+        "spsa_final_cost": _num(result.spsa_final_cost[i]),
+    } for i in range(result.theta.shape[0])]
+
+
+def polish_summary(result: StudyResult, noise_floor: dict | None) -> dict | None:
+    """``summary["polish"]``: the Levenberg-Marquardt refinement of every start (None if not run);
+    ``noise_floor`` is :func:`study_summary`'s ``"noise_floor"``."""
+    fit = result.polish
+    if fit is None:
+        return None
+    out = {
+        "method": "Levenberg-Marquardt (parasim_jax.LeastSquaresFit, optimistix) from each start's SPSA estimate, "
+                  "forward-mode Jacobians through the solver",
+        "max_iterations": int(result.config.polish_iterations),
+        "iterations": [int(v) for v in np.asarray(fit.n_iterations)],
+        "stop": list(fit.messages()),
+        "wall_s": float(result.polish_s),
+        "n_cost_evaluations": int(np.sum(np.asarray(fit.n_cost))), "n_jacobians": int(np.sum(np.asarray(fit.n_jac))),
+        "spsa_final_cost_ratio": None,
+    }
+    nf = noise_floor
+    if nf is not None:  # SPSA's own inlier costs over the floors, to set beside the polished ones
+        inl = result.inliers
+        r = np.asarray(result.spsa_final_cost)[inl]
+        out["spsa_final_cost_ratio"] = {"expected": _ratio_stats(r[np.isfinite(r)] / nf["value"])}
+        if "realised" in nf:
+            out["spsa_final_cost_ratio"]["realised"] = _realised_ratio_stats(r / nf["realised"]["value"])
+    return out

@@ -30,15 +30,14 @@ from ..estimate._xcorr import CrossCorrelation as CrossCorrelation, cross_correl
 from ..estimate._study import PAPER_TABLE1, TABLE1_LABELS, StudyResult, outlier_threshold as outlier_threshold
 from ..estimate._study_summary import (
     _alpha_t as _alpha_t,
-    _num,
-    _ratio_stats,
-    _realised_ratio_stats,
     alpha_t_series as alpha_t_series,
     check_study,
     cost_history as cost_history,
     effective_cd as effective_cd,
     median_model as median_model,
     model_theta as model_theta,
+    polish_summary,
+    start_rows,
     study_summary as study_summary,
     wind_error_xcorr as wind_error_xcorr,
 )
@@ -146,31 +145,6 @@ _PRESET_WORDS = {
 def _preset_line(s: dict) -> list[str]:
     preset = s["config"].get("preset")
     return [] if preset is None else [f"- settings: {_PRESET_WORDS[preset]}"]
-
-
-def _polish_dict(result: StudyResult, nums: dict) -> dict | None:
-    """``summary["polish"]``: the Levenberg-Marquardt refinement of every start (None if not run)."""
-    fit = result.polish
-    if fit is None:
-        return None
-    out = {
-        "method": "Levenberg-Marquardt (parasim_jax.LeastSquaresFit, optimistix) from each start's SPSA estimate, "
-                  "forward-mode Jacobians through the solver",
-        "max_iterations": int(result.config.polish_iterations),
-        "iterations": [int(v) for v in np.asarray(fit.n_iterations)],
-        "stop": list(fit.messages()),
-        "wall_s": float(result.polish_s),
-        "n_cost_evaluations": int(np.sum(np.asarray(fit.n_cost))), "n_jacobians": int(np.sum(np.asarray(fit.n_jac))),
-        "spsa_final_cost_ratio": None,
-    }
-    nf = nums["noise_floor"]
-    if nf is not None:  # SPSA's own inlier costs over the floors, to set beside the polished ones
-        inl = result.inliers
-        r = np.asarray(result.spsa_final_cost)[inl]
-        out["spsa_final_cost_ratio"] = {"expected": _ratio_stats(r[np.isfinite(r)] / nf["value"])}
-        if "realised" in nf:
-            out["spsa_final_cost_ratio"]["realised"] = _realised_ratio_stats(r / nf["realised"]["value"])
-    return out
 
 
 def _interrupted_lines(s: dict) -> list[str]:
@@ -336,17 +310,6 @@ def _report_text(s: dict, figures: dict) -> str:
 RUN_FILES = ("summary.json", "table1.csv", "starts.csv", "report.md", *(f"figures/{stem}.png" for stem in FIGURES))
 
 
-def _raw_starts(result: StudyResult) -> list[dict]:
-    """The per-start numbers straight from the result (when :func:`study_summary` fails)."""
-    sp = result.space
-    return [{"index": i, "initial_theta": sp.as_dict(result.theta0[i]), "final_theta": sp.as_dict(result.theta[i]),
-             "initial_cost": _num(result.initial_cost[i]), "final_cost": _num(result.final_cost[i]),
-             "outlier": bool(result.outlier[i]), "n_evaluations": int(np.asarray(result.spsa.n_evaluations).ravel()[i]),
-             "n_blocked": int(np.asarray(result.spsa.n_blocked).ravel()[i]), "effective_cd_initial": None,
-             "effective_cd_final": None, "spsa_final_cost": _num(result.spsa_final_cost[i])}
-            for i in range(result.theta.shape[0])]
-
-
 def write_study_run(
     result: StudyResult,
     data,
@@ -412,7 +375,7 @@ def write_study_run(
             nums = study_summary(result, data, traj, truth)
         except Exception as e:  # noqa: BLE001 -- keep the per-start numbers whatever fails
             traj = None
-            nums = {"starts": _raw_starts(result), "effective_cd": None, "noise_floor": None, "truth": None,
+            nums = {"starts": start_rows(result), "effective_cd": None, "noise_floor": None, "truth": None,
                     "median_theta": None}
             status, status_reason = "failed", f"the summary's statistics failed ({type(e).__name__}: {e})"
         if status == "complete" and not np.any(np.isfinite(np.asarray(result.final_cost, dtype=float))):
@@ -447,7 +410,7 @@ def write_study_run(
                       "report": "report.md", "figures": {}},
             "extra": json.loads(json.dumps(dict(extra or {}), default=str)),
             "completed_iterations": int(result.completed_iterations),  # < config.n_iterations: interrupted
-            "polish": None if traj is None else _polish_dict(result, nums),
+            "polish": None if traj is None else polish_summary(result, nums["noise_floor"]),
             "status": status,
             "status_reason": status_reason,
             "figures_failed": {},
