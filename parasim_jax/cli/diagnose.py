@@ -119,7 +119,7 @@ def main(argv: list[str] | None = None) -> int:
         parser.error(f"--profile: {', '.join(map(repr, bad))} not base parameter(s) ({', '.join(base_names)})")
     theta = None
     if args.estimate is not None:
-        from ..data._flightdata import read_text
+        from .._csv import read_text
 
         try:
             theta = json.loads(read_text(args.estimate, "estimate file"))

@@ -8,7 +8,8 @@ from pathlib import Path
 import numpy as np
 
 from ..model._wind import TimeTableWind
-from ._flightdata import check_times, read_numeric_csv
+from .._csv import read_numeric_csv
+from ._flightdata import check_times
 
 _REQUIRED = ("t", "wind_x", "wind_y")
 _OPTIONAL = ("wind_z",)

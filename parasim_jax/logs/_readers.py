@@ -23,7 +23,7 @@ from typing import Mapping
 
 import numpy as np
 
-from ..data._flightdata import read_text
+from .._csv import read_text
 
 #: The highest air pressure a logger can read [Pa] (twice sea level's; the record is 108.5 kPa):
 #: a barometer value above it (one 1e308 cell) is refused with its row, like one <= 0.
@@ -96,7 +96,7 @@ class RawLog:
 
 
 def _open_text(path: Path) -> str:
-    """The file's text through the shared reader (:func:`parasim_jax.data._flightdata.read_text`):
+    """The file's text through the shared reader (:func:`parasim_jax._csv.read_text`):
     a UTF-8 BOM (Excel's "CSV UTF-8") is accepted; UTF-16/UTF-32, other bytes that are not
     UTF-8 and NUL bytes are refused with a ValueError naming the file."""
     return read_text(path, "file")

@@ -63,7 +63,7 @@ def read_sounding(
             pressure <= 0, a pressure that does not fall with altitude. The message names the
             file, the column and the row.
     """
-    from ..data._flightdata import read_numeric_csv  # the data package imports the model
+    from .._csv import read_numeric_csv
 
     path = Path(path)
     if not path.is_file():
