@@ -24,9 +24,9 @@ import numpy as np
 from .._simulate import OUTPUT_NAMES, simulate
 from ..model._atmosphere import ISA, AbstractAtmosphere
 from ..model._dynamics import STATE_UNITS, body_to_ned
+from ..model._names import INITIAL_STATE_NAMES, PAPER_BOUNDS
 from ..model._system import G12, ModelParams, ParachuteSystem
 from ..model._wind import AbstractWind, TimeTableWind
-from ..estimate._parameters import INITIAL_STATE_NAMES, PAPER_BOUNDS
 from ._flightdata import PAPER_CHANNELS, STANDARD_UNITS, FlightData
 
 GENERATOR_VERSION = 1

@@ -17,33 +17,12 @@ import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
 
-from ..model._dynamics import STATE_NAMES
+from ..model._dynamics import STATE_UNITS as _STATE_UNITS
 from ..model._effects import AbstractEffect
+from ..model._names import DESCRIPTIONS as _DESCRIPTIONS
+from ..model._names import INITIAL_STATE_NAMES as INITIAL_STATE_NAMES  # the theta table: model/_names.py
+from ..model._names import MODEL_PARAMETER_NAMES as MODEL_PARAMETER_NAMES, PAPER_BOUNDS as PAPER_BOUNDS
 from ..model._system import ModelParams
-
-MODEL_PARAMETER_NAMES = ModelParams.NAMES
-INITIAL_STATE_NAMES = tuple(f"{n}0" for n in STATE_NAMES)
-_STATE_UNITS = ("m/s", "m/s", "m/s", "rad/s", "rad/s", "rad/s", "rad", "rad", "rad", "m", "m", "m")
-
-# The paper's bounds (Results section) and the unmodified model's values.
-PAPER_BOUNDS = {
-    "cd_offset": (0.4, 1.0),
-    "cd_scale": (0.0, 1.5),
-    "cm_scale": (0.5, 2.0),
-    "a11_scale": (0.0, 3.0),
-    "a15_scale": (0.0, 3.0),
-    "a33_scale": (0.0, 3.0),
-    "a55_scale": (0.0, 3.0),
-}
-_DESCRIPTIONS = {
-    "cd_offset": "theta_1, C_d offset (Eqn 16)",
-    "cd_scale": "theta_2, C_d* scale factor (Eqn 16)",
-    "cm_scale": "theta_3, C_m* scale factor (Eqn 17)",
-    "a11_scale": "theta_4, A11 scale factor (Eqn 18a)",
-    "a15_scale": "theta_5, A15 scale factor (Eqn 18b)",
-    "a33_scale": "theta_6, A33 scale factor (Eqn 18c)",
-    "a55_scale": "theta_7, A55 scale factor (Eqn 18d)",
-}
 
 
 @dataclasses.dataclass(frozen=True)
