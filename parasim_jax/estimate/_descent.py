@@ -160,8 +160,8 @@ class DescentFit:
         return self.cost_fn.predict(jnp.asarray(self.theta))
 
     def periodicity(self) -> dict:
-        """The strongest period in each channel's residuals (:func:`~parasim_jax.diagnose._periodic.spectral_peak`)."""
-        from ..diagnose._periodic import spectral_peak
+        """The strongest period in each channel's residuals (:func:`~parasim_jax._signal.spectral_peak`)."""
+        from .._signal import spectral_peak
 
         tr = self.predict()
         out = {}
@@ -175,7 +175,7 @@ class DescentFit:
         """Plain-words statements of the residual periods significant at ``level`` (Bonferroni
         over the channels: each at ``level / k``) whose sinusoid is larger than twice the
         channel's noise sigma."""
-        from ..diagnose._periodic import p_text
+        from .._signal import p_text
 
         sig = {c: 1.0 / math.sqrt(w) for c, w in zip(self.cost_fn.channels, np.asarray(self.cost_fn.weights))}
         out = []
