@@ -221,4 +221,4 @@ from .diagnose import (
 
 from . import datasets as datasets  # the bundled data files: ps.datasets.path("synthetic_g12.csv")
 
-__version__ = "0.1.0"
+from ._version import __version__ as __version__

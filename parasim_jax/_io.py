@@ -172,7 +172,7 @@ def write_stopped_run(out_dir, status: str, reason: str, *, tool: str, files: It
     ``reason`` only, after clearing ``files`` of an earlier run. Returns the dict."""
     if status not in STATUSES:
         raise ValueError(f"status must be one of {STATUSES}, got {status!r}")
-    from . import __version__
+    from ._version import __version__
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)

@@ -422,7 +422,7 @@ def make_synthetic_flight(
     else:
         wind_entry = {"kind": type(wind).__name__, "note": "not serialised; the recorded inputs sample it"}
     wind_entry["generated"] = generated_wind
-    from .. import __version__
+    from .._version import __version__
 
     per_channel = {c: n * sigmas[c] ** 2 for c in channels}
     truth = {
