@@ -192,7 +192,11 @@ class DescentFit:
         return self.periodicity()
 
     def figure(self):
-        """Measured and fitted channels against time and the residuals against height."""
+        """Measured and fitted channels against time and the residuals against height.
+
+        Drawn by :func:`parasim_jax.report._descent_report.descent_figure`: the one import of
+        ``report`` from ``estimate``, lazy, so importing ``estimate`` never imports matplotlib
+        (docs/architecture.md, "Layers")."""
         from ..report._descent_report import descent_figure
 
         return descent_figure(self)
