@@ -60,6 +60,7 @@ import optimistix as optx
 from .._interrupt import Interrupted
 from .._parallel import batch_vmap
 from .._types import Array, ArrayLike, Bool, Float, Int
+from ._driver import drive
 from ._uncertainty import BOUND_TOLERANCE, _check_bound_tol, active_mask as active_mask  # noqa: F401 (its old home)
 
 STOP_RUNNING = 0
@@ -766,6 +767,14 @@ def _loss_of(estimator) -> tuple[str, float]:
     return getattr(estimator, "loss", "linear"), float(getattr(estimator, "f_scale", 1.0))
 
 
+def _fit_postfix(states) -> dict:
+    """The progress bar's postfix after a chunk: the best finite and the median best cost (the
+    driver adds how many starts have stopped)."""
+    c = np.asarray(states.best_cost)
+    fin = c[np.isfinite(c)]
+    return {"best": f"{fin.min():.6g}" if fin.size else "inf", "median": f"{np.median(c):.5g}"}
+
+
 def fit_multistart(
     estimator: AbstractEstimator,
     fn: Callable,
@@ -839,52 +848,28 @@ def fit_multistart(
     estimator = _with_loss(estimator, loss, f_scale)
     bound_tol = _check_bound_tol(bound_tol)
     name = desc or type(estimator).__name__
-    t0 = time.perf_counter()
-    states, row0 = _init_batch(estimator, fn, z0s, lower, upper, fn_axes)
-    jax.block_until_ready(states.z)
-    times = [(0, time.perf_counter() - t0)]
-    rows = [jax.tree.map(lambda a: a[:, None], row0)]
-    bar = None
-    if progress:
-        from tqdm.auto import tqdm
 
-        bar = tqdm(total=estimator.max_iterations, desc=f"{name} x{z0s.shape[0]}", unit="it")
-    done_its = n_chunks = 0
-    interrupted = False
-    try:
-        while done_its < estimator.max_iterations and not bool(jnp.all(states.done)):
-            n = min(chunk_size, estimator.max_iterations - done_its)
-            t0 = time.perf_counter()
-            new_states, hist = _chunk_batch(estimator, fn, states, lower, upper, n, fn_axes)
-            jax.block_until_ready(new_states.z)
-            rows.append(hist)
-            states, done_its, n_chunks = new_states, done_its + n, n_chunks + 1  # one assignment: the commit
-            times.append((n, time.perf_counter() - t0))
-            if bar is not None:
-                c = np.asarray(states.best_cost)
-                fin = c[np.isfinite(c)]
-                bar.set_postfix({"best": f"{fin.min():.6g}" if fin.size else "inf",
-                                 "median": f"{np.median(c):.5g}",
-                                 "stopped": f"{int(np.sum(np.asarray(states.done)))}/{c.size}"}, refresh=False)
-                bar.update(n)
-    except KeyboardInterrupt:  # keep the chunks that finished; the caller gets them in Interrupted
-        interrupted = True
-        del rows[1 + n_chunks:], times[1 + n_chunks:]
-    finally:
-        if bar is not None:
-            bar.close()
-    history = jax.tree.map(lambda *xs: jnp.concatenate(xs, axis=1), *rows)
+    def init():
+        states, row0 = _init_batch(estimator, fn, z0s, lower, upper, fn_axes)
+        return states, jax.tree.map(lambda a: a[:, None], row0)
+
+    def chunk(states, n):  # _chunk_batch looked up at each call (a test replaces it)
+        return _chunk_batch(estimator, fn, states, lower, upper, n, fn_axes)
+
+    run = drive(chunk, init=init, budget=estimator.max_iterations, chunk_size=chunk_size, axis=1,
+                done=lambda s: s.done, progress=progress, desc=f"{name} x{z0s.shape[0]}", postfix=_fit_postfix)
+    states, history, interrupted = run.state, run.history, run.interrupted
     stop = jnp.where(states.stop == STOP_RUNNING, STOP_INTERRUPTED if interrupted else STOP_MAX_ITERATIONS,
                      states.stop)
     loss_name, scale = _loss_of(estimator)
     result = FitResult(
         z=states.best_z, cost=states.best_cost, n_iterations=states.iteration, n_cost=states.n_cost,
-        n_grad=states.n_grad, n_jac=states.n_jac, stop=stop, history=history, chunk_times=tuple(times),
+        n_grad=states.n_grad, n_jac=states.n_jac, stop=stop, history=history, chunk_times=tuple(run.chunk_times),
         plain_cost=states.best_cost if states.best_plain is None else states.best_plain,
         active_mask=jnp.asarray(active_mask(states.best_z, lower, upper, bound_tol)), loss=loss_name, f_scale=scale,
     )
     if interrupted:
-        raise Interrupted(result, done_its, estimator.max_iterations)
+        raise Interrupted(result, run.completed, estimator.max_iterations)
     return result
 
 
@@ -964,6 +949,13 @@ def fit_pooled(
         raise ValueError(f"lanes and chunk_size must be >= 1, got {lanes}, {chunk_size}")
     estimator = _with_loss(estimator, loss, f_scale)
     bound_tol = _check_bound_tol(bound_tol)
+    # Not run by _driver.drive (which fit_multistart and SPSA use): between chunks the pool
+    # changes the batch itself -- it collects the lanes whose start stopped, asks ``feed`` for
+    # more starts and initialises fresh ones into the free lanes (a new ``fn`` per refill) --
+    # and it ends when the queue is empty, not at an iteration budget; its bar counts finished
+    # starts, not iterations. The driver's loop has a fixed function and a fixed batch. A
+    # Ctrl-C here propagates as a plain KeyboardInterrupt (the finished starts are spread over
+    # lanes and the queue, with no partial FitResult to hand back).
     starts = [(z0s[j], lower[j], upper[j]) for j in range(z0s.shape[0])]
     if lane_fn is None:
         if fn is None:

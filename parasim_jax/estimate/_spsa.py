@@ -52,7 +52,6 @@ from __future__ import annotations
 
 import abc
 import math
-import time
 from collections.abc import Callable
 from typing import Literal
 
@@ -64,6 +63,7 @@ import numpy as np
 from jaxtyping import Array, ArrayLike, Bool, Float, Int, PRNGKeyArray
 from .._interrupt import Interrupted
 from .._parallel import batch_shard
+from ._driver import drive
 
 __all__ = [
     "AbstractPerturbation",
@@ -800,14 +800,29 @@ def _finalise_batch(spsa, cost, states, histories):
     return batch_shard(lambda s, h: spsa.finalise_batch(cost, s, h))(states, histories)
 
 
-def _concat(rows: list[SPSAHistory], axis: int) -> SPSAHistory:
-    return jax.tree.map(lambda *xs: jnp.concatenate(xs, axis=axis), *rows)
+def _spsa_postfix(spsa):
+    """The progress bar's postfix after a chunk: the best (and median) current cost, known
+    only with blocking (without it the iterate's cost is never evaluated)."""
+    if not spsa.blocking:
+        return None
+
+    def postfix(state):
+        costs = state.cost
+        post = {"cost": f"{float(jnp.min(costs)):.6g}"}
+        if jnp.ndim(costs) > 0:
+            post["median"] = f"{float(jnp.median(costs)):.5g}"
+        return post
+
+    return postfix
 
 
 def _drive(spsa, cost, state, first_row, chunk_fn, chunk_size, progress, desc, axis, chunk_times=None, *,
            completed=0, on_chunk=None):
-    """Run ``spsa.num_iterations`` in chunks from Python, with an optional tqdm bar.
+    """Run ``spsa.num_iterations`` in chunks from Python, with an optional tqdm bar: SPSA's
+    use of the one chunk loop, :func:`~parasim_jax.estimate._driver.drive`.
 
+    ``chunk_fn(spsa, cost, state, n)`` is the compiled chunk (:func:`_chunk` for one start,
+    :func:`_chunk_batch` for a batch, with ``axis`` 0 or 1 the history's iteration axis).
     ``chunk_times``, if a list, receives ``(n_iterations, seconds)`` per chunk (the first one
     includes compilation), for callers that report compile and run time separately.
     ``completed`` > 0 resumes a run: ``state`` is its state after that many iterations and
@@ -821,49 +836,10 @@ def _drive(spsa, cost, state, first_row, chunk_fn, chunk_size, progress, desc, a
     ``completed < spsa.num_iterations`` tells the caller (which raises :class:`Interrupted`
     with its result).
     """
-    if chunk_size < 1:
-        raise ValueError(f"chunk_size must be >= 1, got {chunk_size}")
-    rows = [first_row]
-    n_chunks = 0
-    checkpoint_failed = False
-    bar = None
-    if progress:
-        from tqdm.auto import tqdm
-
-        bar = tqdm(total=spsa.num_iterations, initial=completed, desc=desc, unit="it")
-    try:
-        while completed < spsa.num_iterations:
-            n = min(chunk_size, spsa.num_iterations - completed)
-            t0 = time.perf_counter()
-            # wait for each chunk, so that a committed state is a finished one
-            new_state, rows_n = chunk_fn(spsa, cost, state, n)
-            jax.block_until_ready(new_state.theta)
-            rows.append(rows_n)
-            state, completed, n_chunks = new_state, completed + n, n_chunks + 1  # one assignment: the commit
-            if chunk_times is not None:
-                chunk_times.append((n, time.perf_counter() - t0))
-            if bar is not None:
-                if spsa.blocking:  # without blocking the iterate's cost is never evaluated
-                    costs = state.cost
-                    post = {"cost": f"{float(jnp.min(costs)):.6g}"}
-                    if jnp.ndim(costs) > 0:
-                        post["median"] = f"{float(jnp.median(costs)):.5g}"
-                    bar.set_postfix(post, refresh=False)
-                bar.update(n)
-            if on_chunk is not None and not checkpoint_failed:
-                try:
-                    on_chunk(state, _concat(rows, axis), completed)
-                except OSError as e:  # a full disk must not stop the run: say it once
-                    import warnings
-
-                    warnings.warn(f"could not write the checkpoint ({e}); the run goes on without one", stacklevel=2)
-                    checkpoint_failed = True
-    except KeyboardInterrupt:
-        del rows[1 + n_chunks:]  # a chunk appended but not committed when the interrupt came
-    finally:
-        if bar is not None:
-            bar.close()
-    return state, _concat(rows, axis), completed
+    run = drive(lambda s, n: chunk_fn(spsa, cost, s, n), start=(state, first_row), budget=spsa.num_iterations,
+                chunk_size=chunk_size, completed=completed, axis=axis, progress=progress, desc=desc,
+                postfix=_spsa_postfix(spsa), on_chunk=on_chunk, chunk_times=chunk_times)
+    return run.state, run.history, run.completed
 
 
 def _interrupted_if_short(result, completed: int, requested: int):
