@@ -165,6 +165,18 @@ def figures_failed_markdown(failed: Mapping[str, str]) -> str:
             + "\n".join(f"- {k}: {v}" for k, v in failed.items()) + "\n")
 
 
+def run_header(tool: str, schema_version: int = 1) -> dict:
+    """The first keys of every run folder's ``summary.json``, in this order:
+    ``schema_version``, ``tool`` (the command that wrote it), ``created_utc`` (ISO 8601,
+    seconds) and ``parasim_jax_version``. The one place they are made: the study, the
+    simulation and a stopped run's summary all start with it."""
+    from ._version import __version__
+
+    return {"schema_version": int(schema_version), "tool": tool,
+            "created_utc": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+            "parasim_jax_version": __version__}
+
+
 def write_stopped_run(out_dir, status: str, reason: str, *, tool: str, files: Iterable[str] = (),
                       extra: Mapping | None = None, summary_names: Iterable[str] = ("summary.json",)) -> dict:
     """A run folder for a run that ended before it had any result to write (interrupted
@@ -172,13 +184,10 @@ def write_stopped_run(out_dir, status: str, reason: str, *, tool: str, files: It
     ``reason`` only, after clearing ``files`` of an earlier run. Returns the dict."""
     if status not in STATUSES:
         raise ValueError(f"status must be one of {STATUSES}, got {status!r}")
-    from ._version import __version__
-
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     clear_run_folder(out, [*files, *summary_names])
-    s = {"schema_version": 1, "tool": tool, "created_utc": datetime.now(timezone.utc).isoformat(timespec="seconds"),
-         "parasim_jax_version": __version__, "status": status, "reason": reason, "results": None,
+    s = {**run_header(tool), "status": status, "reason": reason, "results": None,
          "extra": json.loads(json.dumps(dict(extra or {}), default=str))}
     for name in summary_names:
         atomic_write_json(out / name, s)

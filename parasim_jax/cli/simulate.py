@@ -20,7 +20,6 @@ import dataclasses
 import io
 import sys
 import time
-from datetime import datetime, timezone
 from pathlib import Path
 
 import numpy as np
@@ -38,7 +37,7 @@ INITIAL_THETA = 0.05  # rad, a small pitch so the run shows the pendulum mode
 
 FIGURES = ("trajectory_3d", "ground_track", "states", "flight_angles", "outputs")
 SUMMARY_KEYS = (
-    "schema_version", "tool", "parasim_jax_version", "created_utc", "inputs", "system", "params",
+    "schema_version", "tool", "created_utc", "parasim_jax_version", "inputs", "system", "params",
     "y0", "final_time_s", "final_state", "landing_time_s", "landing", "descent_rate_m_s", "drift_m",
     "status", "status_message", "num_steps", "compile_time_s", "simulate_time_s", "wall_time_s", "files",
     "run_status", "figures_failed",
@@ -279,7 +278,7 @@ def _run(args, n_intervals, out_dir, ps, system, atmosphere, wind, signals, wall
         plot_trajectory_3d,
     )
 
-    from .._io import atomic_write_json, atomic_write_text, clear_run_folder, figures_failed_markdown, save_figures
+    from .._io import atomic_write_json, atomic_write_text, clear_run_folder, figures_failed_markdown, run_header, save_figures
 
     params = ps.ModelParams()
     y0 = default_y0(args.altitude)
@@ -303,10 +302,7 @@ def _run(args, n_intervals, out_dir, ps, system, atmosphere, wind, signals, wall
     status = int(np.asarray(traj.status))
     land = landing_estimate(ts, outputs)
     summary = {
-        "schema_version": 1,
-        "tool": "python -m parasim_jax.simulate_cli",
-        "parasim_jax_version": ps.__version__,
-        "created_utc": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+        **run_header("python -m parasim_jax.simulate_cli"),
         "inputs": {
             "wind_file": str(Path(args.wind).resolve()),
             "duration_s": float(args.duration), "rate_hz": float(n_intervals / args.duration),

@@ -17,7 +17,6 @@ import dataclasses
 import io
 import json
 import os
-from datetime import datetime, timezone
 from pathlib import Path
 from typing import Mapping
 
@@ -356,9 +355,9 @@ def write_study_run(
     Raises:
         ValueError: ``result`` is not a StudyResult or does not match ``data``; bad truth file.
     """
-    from .. import __version__
     from .._interrupt import NoSignals
-    from .._io import STATUSES, atomic_write_json, atomic_write_text, clear_run_folder, figures_failed_markdown, save_figures
+    from .._io import (STATUSES, atomic_write_json, atomic_write_text, clear_run_folder, figures_failed_markdown,
+                       run_header, save_figures)
 
     if status not in STATUSES:
         raise ValueError(f"status must be one of {STATUSES}, got {status!r}")
@@ -385,10 +384,7 @@ def write_study_run(
         if nums["truth"] is not None:
             nums["truth"]["file"] = truth_path  # None when the truth was passed as a dict
         summary = {
-            "schema_version": SCHEMA_VERSION,
-            "tool": tool,
-            "created_utc": datetime.now(timezone.utc).isoformat(timespec="seconds"),
-            "parasim_jax_version": __version__,
+            **run_header(tool, SCHEMA_VERSION),
             "data": {"name": data.name, "path": None if data_path is None else str(Path(data_path).resolve()),
                      "n_samples": len(data), "t0": float(data.t[0]), "t1": float(data.t[-1]),
                      "channels": list(data.channels), "inputs": list(data.inputs)},
