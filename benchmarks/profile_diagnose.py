@@ -19,7 +19,7 @@ from pathlib import Path
 import jax
 
 import parasim_jax as ps
-from parasim_jax.diagnose import _localise, _periodic, _residuals, _search
+from parasim_jax.diagnose import _claims, _localise, _models, _periodic, _residuals, _search
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -109,21 +109,22 @@ def instrument(prof: Profile):
     prof.wrap(CM, "identifiability")
     prof.wrap(CM, "whitened_jacobian")
     prof.wrap(CM, "regressors")
-    prof.wrap(_search, "analyse_residuals")
+    prof.wrap(_models, "analyse_residuals")
     prof.wrap(_search, "tune_periods")
     prof.wrap(_search, "_periodic_residuals")
     prof.wrap(_search, "localise_fit")
     prof.wrap(_search, "_hint")
-    prof.wrap(_search, "judge")
+    prof.wrap(_claims, "judge")
     prof.wrap(_search, "verdict")
     prof.wrap(_localise, "localise")
     prof.wrap(_periodic, "spectral_peak")
     prof.wrap(_residuals, "ljung_box_p")
     prof.wrap(_residuals, "ccf_max_p")
     for name in ("fit_multistart", "fit_pooled"):  # the old code's driver, the new one's
-        if hasattr(_search, name):
-            prof.wrap(_search, name)
-    prof.wrap(_search, "make_pem_cost")
+        for mod in (_search, _models):
+            if name in vars(mod):
+                prof.wrap(mod, name)
+    prof.wrap(_models, "make_pem_cost")
 
 
 def load(path: str):

@@ -211,7 +211,7 @@ def test_spectral_peak_null_is_cached_per_sample_times():
 def test_forward_selection_considers_every_refitted_candidate(monkeypatch):
     # "b" was refitted but not significant alone; on top of "a" it is what is missing. The
     # selection must try it (with its extra starts) and add it.
-    from parasim_jax.diagnose import _search
+    from parasim_jax.diagnose import _claims as _search  # the claim rules' home (CandidateResult, judge, ...)
 
     def mfit(effects, chi2):
         return _search.ModelFit(effects=tuple(effects), free=(), theta=np.array([chi2]), pem_cost=chi2, chi2=chi2,
