@@ -142,9 +142,13 @@ class ModelFit:
 #: about N residuals, so 1e-4 is a change of about 1e-4 N over the steps (0.07 for 700
 #: residuals): small beside the likelihood-ratio thresholds the fits feed (chi2_1 at the
 #: Bonferroni level 0.01/13 is 11.4), and in the coordinates of a fitted parameter a change
-#: of chi2 by d moves it by about sqrt(2 d) of its SE. The estimators' general default (1e-6
-#: over 5 steps) kept most refits running to their 40-step cap while they crept along a flat
-#: direction (measured: ``benchmarks/bench_diagnose.py``).
+#: of chi2 by d moves it by about sqrt(2 d) of its SE. Only accepted steps count
+#: (``LeastSquaresFit(patience_counts_rejected=False)``): with rejected ones counted, a fit
+#: whose first steps are rejected while the damping adapts ended at its start (on the real
+#: log the refits of updraft_layer, coning and breathing did, at the nominal chi2 exactly).
+#: The estimators' general default (1e-6 over 5 steps) kept most of the control flight's
+#: refits running to their 40-step cap while they crept along a flat direction
+#: (``benchmarks/results/diagnose.md``).
 FIT_FTOL = 1e-4
 #: see :data:`FIT_FTOL`
 FIT_PATIENCE = 3
