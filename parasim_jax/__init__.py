@@ -168,7 +168,11 @@ from .data import (
 from .estimate import (
     PAPER_BOUNDS as PAPER_BOUNDS,
     SPSA as SPSA,
+    Blocking as Blocking,
+    CurvatureScaling as CurvatureScaling,
+    GainCalibration as GainCalibration,
     GainSchedule as GainSchedule,
+    TailAveraging as TailAveraging,
     Parameter as Parameter,
     ParameterSpace as ParameterSpace,
     effect_parameters as effect_parameters,

@@ -160,7 +160,7 @@ def test_block_tolerance_bounds_each_accepted_increase():
     # fewer steps are blocked
     tol = 0.1
     spsa0 = SPSA(gains=GainSchedule(a=10.0, c=0.1, A=1.0), num_iterations=100)
-    spsa = eqx.tree_at(lambda s: s.block_tolerance, spsa0, jnp.asarray(tol))
+    spsa = eqx.tree_at(lambda s: s.blocking.tolerance, spsa0, jnp.asarray(tol))
     keys = jr.split(jr.key(4), 8)
     res = multistart(skewed_quartic, jnp.ones((8, P)), keys, spsa=spsa, progress=False)
     res0 = multistart(skewed_quartic, jnp.ones((8, P)), keys, spsa=spsa0, progress=False)
@@ -172,8 +172,8 @@ def test_block_tolerance_bounds_each_accepted_increase():
 def test_study_config_passes_and_checks_the_block_tolerance():
     from parasim_jax.estimate import StudyConfig
 
-    assert float(StudyConfig(block_tolerance=0.02).spsa().block_tolerance) == 0.02
-    assert float(StudyConfig().spsa().block_tolerance) == 0.0
+    assert float(StudyConfig(block_tolerance=0.02).spsa().blocking.tolerance) == 0.02
+    assert float(StudyConfig().spsa().blocking.tolerance) == 0.0
     for bad in (-1.0, float("inf"), float("nan")):
         with pytest.raises(ValueError, match="block_tolerance"):
             StudyConfig(block_tolerance=bad)

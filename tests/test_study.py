@@ -103,6 +103,6 @@ def test_polish_checks_its_arguments():
             ps.StudyConfig(**bad)
     with pytest.raises(ValueError, match="needs blocking"):
         ps.StudyConfig(rescale_every=5, blocking=False)
-    assert ps.StudyConfig().spsa().rescale_every is None  # the paper's algorithm
+    assert ps.StudyConfig().spsa().scaling is None  # the paper's algorithm
     spsa = ps.StudyConfig(rescale_every=25, rescale_rho=0.5).spsa()
-    assert (spsa.rescale_every, spsa.rescale_rho) == (25, 0.5)
+    assert (spsa.scaling.every, spsa.scaling.rho, spsa.scaling.max) == (25, 0.5, 10.0)

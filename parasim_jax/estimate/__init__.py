@@ -14,12 +14,16 @@ from ._parameters import (
 )
 from ._spsa import (
     AbstractPerturbation as AbstractPerturbation,
+    Blocking as Blocking,
+    CurvatureScaling as CurvatureScaling,
+    GainCalibration as GainCalibration,
     GainSchedule as GainSchedule,
     Rademacher as Rademacher,
     SPSA as SPSA,
     SPSAHistory as SPSAHistory,
     SPSAResult as SPSAResult,
     SPSAState as SPSAState,
+    TailAveraging as TailAveraging,
     minimize as minimize,
     multistart as multistart,
 )

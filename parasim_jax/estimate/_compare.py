@@ -77,10 +77,10 @@ class CompareConfig:
             raise ValueError("n_starts, spsa_iterations and chunk_size must be >= 1")
 
     def spsa(self, method: str) -> SPSA:
-        """The study's SPSA (paper gains), calibrated for ``"spsa-calibrated"``."""
-        if method == "spsa-paper":
-            return StudyConfig(n_iterations=self.spsa_iterations).spsa()
-        return StudyConfig(n_iterations=self.spsa_iterations, calibrate=True, target_step=self.spsa_target_step).spsa()
+        """The study's SPSA (:meth:`StudyConfig.paper`, its gains and options), with Spall's gain
+        calibration to ``spsa_target_step`` for ``"spsa-calibrated"``."""
+        calibrated = dict(calibrate=True, target_step=self.spsa_target_step) if method == "spsa-calibrated" else {}
+        return StudyConfig.paper(n_iterations=self.spsa_iterations, **calibrated).spsa()
 
 
 @dataclasses.dataclass
@@ -248,8 +248,8 @@ def _run_spsa(method, config, cost, z0, keys, progress) -> MethodRun:
     K = spsa.num_iterations
     cost_hist = np.minimum.accumulate(np.where(np.isfinite(np.asarray(res.history.cost)),
                                                np.asarray(res.history.cost), np.inf), axis=1)
-    per_it = 3 if spsa.blocking else 2
-    n_init = 1 + (2 * spsa.n_calibration if spsa.calibrate else 0)
+    per_it = 2 * spsa.gradient_averages + (0 if spsa.blocking is None else 1)
+    n_init = 1 + (0 if spsa.calibration is None else 2 * spsa.calibration.n)
     evals = n_init + per_it * np.arange(K + 1)[None, :] * np.ones((z0.shape[0], 1))
     t, compile_s = _steady_times(chunk_times, K)
     final = np.asarray(res.cost, dtype=float)

@@ -22,18 +22,18 @@ Approximation"; Spall 1998), iteration ``k = 1, 2, ...``:
 5. ``theta_{k+1} = P(theta_k - a_k g_k)`` (Sadegh's projected SPSA).
 6. Optional blocking (Spall 1998, Sec. III; the paper's third evaluation): evaluate
    ``H(theta_{k+1})`` and reject the step (keep ``theta_k``) if
-   ``H(theta_{k+1}) > H(theta_k) + block_tolerance`` or if it is not finite.
+   ``H(theta_{k+1}) > H(theta_k) + tolerance`` or if it is not finite (:class:`Blocking`).
 
-Optional diagonal curvature scaling (``rescale_every``; this library's, not the paper's):
+Optional diagonal curvature scaling (:class:`CurvatureScaling`; this library's, not the paper's):
 every ``N`` iterations each start measures its cost's second differences along the coordinates
 and perturbs and steps in coordinates scaled by ``s`` (steps 3-5 with ``c_k s Delta_k`` and
 ``a_k s g_k``), shrinking only the coordinates so stiff that ``a_k`` times the curvature along a
-perturbation would exceed ``rescale_rho`` (see :class:`SPSA`).
+perturbation would exceed ``rho``.
 
 Evaluating a batch: a cost with a method ``evaluate_batch(points (m, p), threshold)`` is
 evaluated through it instead of ``jax.vmap(cost)`` (a :class:`~parasim_jax.estimate.PEMCost`'s
 ``normalised`` has one: a work pool of solver lanes). For the blocking evaluation
-``threshold = H(theta_k) + block_tolerance`` per start, and a cost above the threshold may be
+``threshold = H(theta_k) + tolerance`` per start, and a cost above the threshold may be
 returned as any value above it, since the step is then rejected and the value not kept.
 
 Non-finite values never enter ``theta``: if ``y+`` or ``y-`` (or the resulting gradient or
@@ -67,14 +67,20 @@ from ._driver import drive
 
 __all__ = [
     "AbstractPerturbation",
+    "Blocking",
+    "CurvatureScaling",
+    "FLAT_OPTIONS",
+    "GainCalibration",
     "GainSchedule",
     "Rademacher",
     "SPSA",
     "SPSAHistory",
     "SPSAResult",
     "SPSAState",
+    "TailAveraging",
     "minimize",
     "multistart",
+    "spsa_options",
 ]
 
 Cost = Callable[[Float[Array, " p"]], Float[Array, ""]]
@@ -151,7 +157,7 @@ class SPSAState(eqx.Module):
         average_sum: sum of the iterates inside the averaging window (zeros if unused).
         average_count: number of iterates in ``average_sum``.
         scale: per-coordinate scale ``s`` of the perturbations and steps (ones unless
-            ``rescale_every`` is set).
+            :class:`CurvatureScaling` is on).
         gains: the gain schedule in use (with the calibrated ``a`` if calibration was on).
         lower, upper: the box [normalised units]; ``-inf``/``inf`` where unbounded.
     """
@@ -206,7 +212,7 @@ class SPSAResult(eqx.Module):
         cost: ``H(theta)`` (evaluated once at the end when blocking is off).
         best_theta, best_cost: the lowest evaluated cost of an iterate in the history (the
             perturbed points ``theta +- c_k Delta`` are not candidates). With blocking and
-            ``block_tolerance = 0`` this is the final iterate.
+            ``Blocking(tolerance=0)`` this is the final iterate.
         theta_average, cost_average: the tail-averaged iterate and its cost (one extra
             evaluation); ``None`` when ``averaging is None``.
         history: :class:`SPSAHistory` with ``K + 1`` rows, the initial point first.
@@ -231,89 +237,281 @@ class SPSAResult(eqx.Module):
     state: SPSAState
 
 
+def _is_int(v) -> bool:
+    return isinstance(v, (int, np.integer)) and not isinstance(v, bool)
+
+
+def _is_number(v) -> bool:
+    return isinstance(v, (int, float, np.integer, np.floating)) and not isinstance(v, bool)
+
+
+def _count(name: str):
+    """Converter of an option's count: an int >= 1 (a plain ``int``), else ``ValueError`` naming it."""
+    def convert(v):
+        if not _is_int(v) or v < 1:
+            raise ValueError(f"{name} must be an int >= 1, got {v!r}")
+        return int(v)
+    return convert
+
+
+def _static_number(name: str, low: float, strict: bool):
+    """Converter of a static option number: finite and ``> low`` (``strict``) or ``>= low``, as a
+    plain ``float``; else ``ValueError`` naming it."""
+    def convert(v):
+        if not _is_number(v) or not (math.isfinite(v) and (v > low if strict else v >= low)):
+            raise ValueError(f"{name} must be a finite number {'>' if strict else '>='} {low:g}, got {v!r}")
+        return float(v)
+    return convert
+
+
+def _array_number(name: str, low: float, strict: bool):
+    """Converter of an option number that is an array leaf (traced under jit, like the gains):
+    a concrete value is checked as :func:`_static_number` does; a traced one passes unchecked."""
+    check = _static_number(name, low, strict)
+
+    def convert(v):
+        if not isinstance(v, jax.core.Tracer):
+            a = np.asarray(v)
+            if a.shape != () or a.dtype.kind not in "iuf":
+                raise ValueError(f"{name} must be a finite number {'>' if strict else '>='} {low:g}, got {v!r}")
+            check(float(a))
+        return _as_float(v)
+    return convert
+
+
+class Blocking(eqx.Module):
+    """Blocking (Spall 1998, Sec. III; the paper's third cost evaluation per iteration).
+
+    After the step, ``H(theta_{k+1})`` is evaluated and the step is rejected (the iterate stays
+    ``theta_k``) if ``H(theta_{k+1}) > H(theta_k) + tolerance`` or if it is not finite. Costs
+    one evaluation per iteration and start. ``SPSA(blocking=None)`` turns it off (then the
+    iterate's cost is never evaluated during the iterations).
+
+    Attributes:
+        tolerance: the cost increase an accepted step may make [cost units], finite and
+            ``>= 0``; 0 (default) rejects every increase. Spall allows one so that the iterate
+            can leave shallow local minima. An array leaf (traced under jit, like the gains).
+            Old spelling: ``SPSA(blocking=True, block_tolerance=...)``.
+    """
+
+    tolerance: Float[Array, ""] = eqx.field(default=0.0, converter=_array_number("Blocking.tolerance (block_tolerance)",
+                                                                                0.0, strict=False))
+
+
+class TailAveraging(eqx.Module):
+    """Iterate averaging over the last iterates (Polyak-Ruppert, restricted to a tail window).
+
+    ``theta_average`` is the arithmetic mean of the iterates produced by iterations
+    ``k > num_iterations - n``, i.e. of ``theta_{K-n+2}, ..., theta_{K+1}`` (blocked iterations
+    contribute the unchanged iterate). It is reported alongside, never fed back into, the
+    iteration, and costs one evaluation at the end. Iterations beyond ``num_iterations`` (extra
+    :meth:`SPSA.run_chunk` calls) keep adding to the average.
+
+    Attributes:
+        n: size of the averaging window [iterations], an int >= 1 (default 10; static).
+            Old spelling: ``SPSA(averaging="tail", n_average=...)``.
+    """
+
+    n: int = eqx.field(default=10, static=True, converter=_count("TailAveraging.n (n_average)"))
+
+
+class GainCalibration(eqx.Module):
+    """Spall's (1998, Sec. III, step 1) choice of the step-size numerator ``a``.
+
+    At ``theta_0``, draw ``n`` perturbations, form the gradient estimates with ``c_1 = c``, take
+    the mean magnitude ``m`` of all their elements (over perturbations and components; non-finite
+    estimates skipped), and set ``a = target_step * (A + 1)**alpha / m``, so that
+    ``a_1 * m = target_step`` (``a_k`` as in :class:`GainSchedule`). If ``m`` is zero or not
+    finite the given ``a`` is kept. Costs ``2 n`` evaluations per start (counted).
+
+    Attributes:
+        n: perturbations used, an int >= 1 (default 10; static).
+        target_step: the desired magnitude of the first steps' components [normalised units],
+            finite and ``> 0`` (default 0.05). An array leaf.
+        Old spelling: ``SPSA(calibrate=True, n_calibration=..., target_step=...)``.
+    """
+
+    n: int = eqx.field(default=10, static=True, converter=_count("GainCalibration.n (n_calibration)"))
+    target_step: Float[Array, ""] = eqx.field(
+        default=0.05, converter=_array_number("GainCalibration.target_step (target_step)", 0.0, strict=True))
+
+
+class CurvatureScaling(eqx.Module):
+    """Diagonal curvature scaling: a heuristic of this library, not the paper's algorithm.
+
+    Before iterations 1, ``every + 1``, ``2 every + 1``, ... every start measures its cost's
+    curvature along each coordinate, ``D_i = H''`` by central second differences with step
+    ``step`` (``2 p`` evaluations, counted; 0 where the box cuts a difference short), and sets
+    the scales ``s_i`` of its perturbations and steps (``theta +- c_k s Delta``,
+    ``theta - a_k s g_k``, ``g_k`` the SP gradient in the scaled coordinates) so that
+    ``a_k sum_i s_i**2 D_i = rho``, making the scaled curvatures
+    ``s_i**2 D_i = min(tau, max**2 D_i)`` as equal as the cap ``max`` allows (a capped Jacobi
+    preconditioner): stiff coordinates shrink, soft ones grow up to ``max``, and all are ``max``
+    when even that fits under the bound (``s_i = 1`` where ``D_i = 0``). ``sum_i s_i**2 D_i`` is
+    the expected curvature along a random ``Delta``, and an SP step is stable along ``Delta``
+    only while ``a_k`` times it stays below 2. So one coordinate far stiffer than the others
+    (such as a large initial spin) no longer blocks every step of its start, and the soft
+    coordinates take steps the stiff ones would otherwise forbid. Needs :class:`Blocking` (it
+    uses ``H(theta_k)``), and every start of a batch must be at the same iteration ``k`` (as
+    from :meth:`SPSA.init_batch`). All fields are static.
+
+    Attributes:
+        every: the refresh interval ``N`` [iterations], an int >= 1 (50 is a good value).
+        rho: the bound on ``a_k`` times the expected curvature along a perturbation [-],
+            finite and ``> 0`` (default 1).
+        max: the cap ``s_max`` of the scales [-], finite and ``>= 1`` (default 10; 1 only
+            shrinks the stiff coordinates).
+        step: the second differences' step [normalised units], finite and ``> 0`` (default 0.01).
+        Old spelling: ``SPSA(rescale_every=..., rescale_rho=..., rescale_max=..., rescale_step=...)``.
+    """
+
+    every: int = eqx.field(static=True, converter=_count("CurvatureScaling.every (rescale_every)"))
+    rho: float = eqx.field(default=1.0, static=True,
+                           converter=_static_number("CurvatureScaling.rho (rescale_rho)", 0.0, strict=True))
+    max: float = eqx.field(default=10.0, static=True,
+                           converter=_static_number("CurvatureScaling.max (rescale_max)", 1.0, strict=False))
+    step: float = eqx.field(default=0.01, static=True,
+                            converter=_static_number("CurvatureScaling.step (rescale_step)", 0.0, strict=True))
+
+
+#: The old flat keywords of :class:`SPSA` (still accepted, silently): ``keyword: (the option
+#: family, i.e. SPSA field, it belongs to, its default)`` (:func:`spsa_options`).
+FLAT_OPTIONS = {
+    "blocking": ("blocking", True), "block_tolerance": ("blocking", 0.0),  # Blocking(tolerance)
+    "averaging": ("averaging", None), "n_average": ("averaging", 10),  # TailAveraging(n) with averaging="tail"
+    # GainCalibration(n, target_step) with calibrate=True
+    "calibrate": ("calibration", False), "n_calibration": ("calibration", 10), "target_step": ("calibration", 0.05),
+    # CurvatureScaling(every, rho, max, step) with rescale_every=every
+    "rescale_every": ("scaling", None), "rescale_rho": ("scaling", 1.0), "rescale_max": ("scaling", 10.0),
+    "rescale_step": ("scaling", 0.01),
+}
+
+
+def spsa_options(**flat) -> dict:
+    """The option objects that the old flat keywords (:data:`FLAT_OPTIONS`, each defaulting to
+    its default there) stand for: ``{"blocking", "averaging", "calibration", "scaling"}``, each an
+    option object or ``None`` (off). The settings of a family that is off are checked all the
+    same (``ValueError`` naming the keyword), as :class:`SPSA` always did."""
+    unknown = set(flat) - set(FLAT_OPTIONS)
+    if unknown:
+        raise TypeError(f"unknown SPSA option keyword(s) {sorted(unknown)}; the flat ones are {list(FLAT_OPTIONS)}")
+    f = {**{k: default for k, (_, default) in FLAT_OPTIONS.items()}, **flat}
+    if f["averaging"] not in (None, "tail"):
+        raise ValueError(f"averaging must be None, 'tail' or a TailAveraging, got {f['averaging']!r}")
+    if f["blocking"] not in (True, False, None):
+        raise ValueError(f"blocking must be True or False (the old spelling), got {f['blocking']!r}")
+    blocking = Blocking(f["block_tolerance"])
+    averaging = TailAveraging(f["n_average"])
+    calibration = GainCalibration(f["n_calibration"], f["target_step"])
+    # checks rho, max and step also while the scaling is off (every = None)
+    scaling = CurvatureScaling(1 if f["rescale_every"] is None else f["rescale_every"], f["rescale_rho"],
+                               f["rescale_max"], f["rescale_step"])
+    return dict(
+        blocking=blocking if f["blocking"] else None,
+        averaging=averaging if f["averaging"] == "tail" else None,
+        calibration=calibration if f["calibrate"] else None,
+        scaling=None if f["rescale_every"] is None else scaling,
+    )
+
+
+_BLOCKING_DEFAULT = Blocking()  # SPSA's default; the old keywords may set blocking only while it stands
+
+
 class SPSA(eqx.Module):
-    """Constrained SPSA with optional blocking, tail averaging and gain calibration.
+    """Constrained SPSA with optional blocking, tail averaging, gain calibration, gradient
+    averaging and curvature scaling.
+
+    Each optional part is one small option object, ``None`` meaning off:
+    ``SPSA(blocking=Blocking(0.0), averaging=TailAveraging(10), calibration=None, scaling=None,
+    gradient_averages=1)``. The default is the paper's algorithm (blocking with tolerance 0, and
+    nothing else).
+
+    The old flat keywords are still accepted and mean the same (:data:`FLAT_OPTIONS`,
+    :func:`spsa_options`): ``blocking=True/False`` with ``block_tolerance``;
+    ``averaging="tail"`` with ``n_average``; ``calibrate`` with ``n_calibration`` and
+    ``target_step``; ``rescale_every`` with ``rescale_rho``, ``rescale_max`` and
+    ``rescale_step``. ``SPSA(calibrate=True, target_step=0.1)`` equals
+    ``SPSA(calibration=GainCalibration(target_step=0.1))`` (the same pytree). One family may not
+    be given both ways (``ValueError``).
 
     Attributes:
         gains: :class:`GainSchedule` (the paper's defaults).
         perturbation: distribution of ``Delta_k`` (Bernoulli +-1).
         num_iterations: iterations ``K`` run by :func:`minimize` / :func:`multistart` (static).
-        blocking: evaluate ``H(theta_{k+1})`` (third evaluation) and reject a step that raises
-            the cost by more than ``block_tolerance`` or gives a non-finite cost (static).
-        block_tolerance: allowed cost increase of an accepted step [cost units].
-        averaging: ``None`` or ``"tail"`` (static). ``"tail"`` is Polyak-Ruppert averaging
-            restricted to the last ``n_average`` iterates: ``theta_average`` is the arithmetic
-            mean of the iterates produced by iterations ``k > num_iterations - n_average``,
-            i.e. of ``theta_{K-n_average+2}, ..., theta_{K+1}`` (blocked iterations contribute
-            the unchanged iterate). It is reported alongside, never fed back into, the
-            iteration. Iterations beyond ``num_iterations`` (extra :meth:`run_chunk` calls)
-            keep adding to the average.
-        n_average: size of the averaging window (static).
-        calibrate: Spall's (1998, Sec. III, step 1) choice of ``a`` (static): at ``theta_0``,
-            draw ``n_calibration`` perturbations, form the gradient estimates with
-            ``c_1 = c``, take the mean magnitude ``m`` of all their elements (over
-            perturbations and components; non-finite estimates skipped), and set
-            ``a = target_step * (A + 1)**alpha / m`` so that ``a_1 * m = target_step``.
-            If ``m`` is zero or not finite the given ``a`` is kept. Costs
-            ``2 * n_calibration`` evaluations (counted).
-        n_calibration: perturbations used by the calibration (static).
-        target_step: desired magnitude of the first steps' components [normalised units].
+        blocking: :class:`Blocking` (the paper's third evaluation; default ``Blocking()``) or
+            ``None``.
+        averaging: :class:`TailAveraging` or ``None`` (default).
+        calibration: :class:`GainCalibration` (Spall's choice of ``a``) or ``None`` (default).
+        scaling: :class:`CurvatureScaling` (this library's heuristic; needs blocking) or
+            ``None`` (default).
         gradient_averages: ``q``, the simultaneous-perturbation gradient estimates averaged in
             every iteration (static; Spall 1998, Sec. III). Each has its own ``Delta``; an
             iteration then costs ``2 q`` evaluations (+1 with blocking), all in one batch.
             Averaging lowers the estimate's error from the other components' cross-talk
             (``g_j Delta_j / Delta_i``) by ``sqrt(q)``. 1 (default) is the paper's algorithm;
             the calibration is unchanged by it.
-        rescale_every: ``None`` (default, the paper's algorithm) or ``N``: diagonal
-            curvature scaling, a heuristic of this library (static). Before iterations
-            1, N + 1, 2N + 1, ... every start measures its cost's curvature along each coordinate,
-            ``D_i = H''`` by central second differences with step ``rescale_step`` (``2 p``
-            evaluations, counted; 0 where the box cuts a difference short), and sets the scales
-            ``s_i`` of its perturbations and steps (``theta +- c_k s Delta``,
-            ``theta - a_k s g_k``, ``g_k`` the SP gradient in the scaled coordinates) so that
-            ``a_k sum_i s_i**2 D_i = rescale_rho``, making the scaled curvatures
-            ``s_i**2 D_i = min(tau, s_max**2 D_i)`` as equal as the cap ``s_max = rescale_max``
-            allows (a capped Jacobi preconditioner): stiff coordinates shrink, soft ones grow
-            up to ``s_max``, and all are ``s_max`` when even that fits under the bound
-            (``s_i = 1`` where ``D_i = 0``). ``sum_i s_i**2 D_i`` is the expected curvature along
-            a random ``Delta``, and an SP step is stable along ``Delta`` only while ``a_k`` times
-            it stays below 2. So one coordinate far stiffer than the others (such as a large
-            initial spin) no longer blocks every step of its start, and the soft coordinates
-            take steps the stiff ones would otherwise forbid. ``rescale_max = 1`` only
-            shrinks. Needs blocking (it uses ``H(theta_k)``). Every start of a batch must be at
-            the same iteration ``k`` (as from :meth:`init_batch`).
-        rescale_rho: the bound ``rho`` above (``> 0``).
-        rescale_max: the cap ``s_max`` (``>= 1``).
-        rescale_step: the second differences' step [normalised units] (``> 0``).
     """
 
-    gains: GainSchedule = GainSchedule()
-    perturbation: AbstractPerturbation = Rademacher()
-    num_iterations: int = eqx.field(default=100, static=True)
-    blocking: bool = eqx.field(default=True, static=True)
-    block_tolerance: Float[Array, ""] = eqx.field(default=0.0, converter=_as_float)
-    averaging: Literal["tail"] | None = eqx.field(default=None, static=True)
-    n_average: int = eqx.field(default=10, static=True)
-    calibrate: bool = eqx.field(default=False, static=True)
-    n_calibration: int = eqx.field(default=10, static=True)
-    target_step: Float[Array, ""] = eqx.field(default=0.05, converter=_as_float)
-    gradient_averages: int = eqx.field(default=1, static=True)
-    rescale_every: int | None = eqx.field(default=None, static=True)
-    rescale_rho: float = eqx.field(default=1.0, static=True)
-    rescale_max: float = eqx.field(default=10.0, static=True)
-    rescale_step: float = eqx.field(default=0.01, static=True)
+    gains: GainSchedule
+    perturbation: AbstractPerturbation
+    num_iterations: int = eqx.field(static=True)
+    blocking: Blocking | None
+    averaging: TailAveraging | None
+    calibration: GainCalibration | None
+    scaling: CurvatureScaling | None
+    gradient_averages: int = eqx.field(static=True)
+
+    def __init__(
+        self,
+        gains: GainSchedule = GainSchedule(),
+        perturbation: AbstractPerturbation = Rademacher(),
+        num_iterations: int = 100,
+        *,
+        blocking: Blocking | bool | None = _BLOCKING_DEFAULT,
+        averaging: TailAveraging | Literal["tail"] | None = None,
+        calibration: GainCalibration | None = None,
+        scaling: CurvatureScaling | None = None,
+        gradient_averages: int = 1,
+        **flat,
+    ):
+        new = dict(blocking=blocking, averaging=averaging, calibration=calibration, scaling=scaling)
+        # the old spelling: blocking=True/False, averaging="tail"/None, and the flat keywords
+        old = dict(flat)
+        if isinstance(blocking, (bool, np.bool_)):
+            old["blocking"], new["blocking"] = blocking, _BLOCKING_DEFAULT
+        if isinstance(averaging, str):
+            old["averaging"], new["averaging"] = averaging, None
+        if old:
+            mapped = spsa_options(**old)
+            for family in sorted({FLAT_OPTIONS[k][0] for k in old}):
+                if new[family] is not (_BLOCKING_DEFAULT if family == "blocking" else None):
+                    keywords = ", ".join(k for k in old if FLAT_OPTIONS[k][0] == family)
+                    raise ValueError(f"SPSA: give {family}= or the old keyword(s) {keywords}, not both")
+                new[family] = mapped[family]
+        self.gains = gains
+        self.perturbation = perturbation
+        self.num_iterations = num_iterations
+        self.blocking = new["blocking"]
+        self.averaging = new["averaging"]
+        self.calibration = new["calibration"]
+        self.scaling = new["scaling"]
+        # a numpy integer as the plain int it stands for (anything else is refused below)
+        self.gradient_averages = int(gradient_averages) if _is_int(gradient_averages) else gradient_averages
 
     def __check_init__(self):
-        if self.averaging not in (None, "tail"):
-            raise ValueError(f"averaging must be None or 'tail', got {self.averaging!r}")
-        if not isinstance(self.num_iterations, (int, np.integer)) or self.num_iterations < 0:
+        if not _is_int(self.num_iterations) or self.num_iterations < 0:
             raise ValueError(f"num_iterations must be an int >= 0, got {self.num_iterations!r}")
-        if self.n_average < 1:
-            raise ValueError(f"n_average must be >= 1, got {self.n_average}")
-        if self.n_calibration < 1:
-            raise ValueError(f"n_calibration must be >= 1, got {self.n_calibration}")
+        for name, kind in (("blocking", Blocking), ("averaging", TailAveraging), ("calibration", GainCalibration),
+                           ("scaling", CurvatureScaling)):
+            value = getattr(self, name)
+            if value is not None and not isinstance(value, kind):
+                raise ValueError(f"SPSA {name} must be None or a {kind.__name__}"
+                                 + (" (or True/False, the old spelling)" if name == "blocking" else "")
+                                 + (" (or 'tail', the old spelling)" if name == "averaging" else "")
+                                 + f", got {value!r}")
         check_gradient_averages(self.gradient_averages)
-        check_rescale(self.rescale_every, self.rescale_rho, self.rescale_max, self.rescale_step, self.blocking)
+        if self.scaling is not None and self.blocking is None:
+            raise ValueError("curvature scaling (rescale_every) needs blocking (the curvatures use H(theta_k))")
 
     # -- building blocks -------------------------------------------------------------------
 
@@ -361,7 +559,7 @@ class SPSA(eqx.Module):
             lower, upper: box bounds ``(p,)`` or scalars; ``None`` means unbounded.
 
         Returns:
-            :class:`SPSAState` with ``k = 1``; ``n_evaluations = 1`` (+ ``2 n_calibration``).
+            :class:`SPSAState` with ``k = 1``; ``n_evaluations = 1`` (+ ``2 n`` with :class:`GainCalibration`).
 
         Raises:
             ValueError: ``theta0`` is not a vector, or the bounds do not broadcast to it.
@@ -390,7 +588,7 @@ class SPSA(eqx.Module):
         n, p = theta0s.shape
         lower, upper = _bounds(lower, upper, (p,), theta0s.dtype)
         theta0s = jnp.clip(theta0s, lower, upper)
-        if self.calibrate:
+        if self.calibration is not None:
             keys, deltas = jax.vmap(self._calibration_perturbations)(keys, theta0s)
             c1 = self.gains.perturbation_size(1)
             # H(theta0) rides in the same batch as the calibration points: one compiled solve
@@ -399,11 +597,11 @@ class SPSA(eqx.Module):
         else:
             points = theta0s[:, None]
         y_all = _evaluate(cost, points)
-        if self.calibrate:
+        if self.calibration is not None:
             gains = jax.vmap(self._calibrated_gains)(deltas, y_all[:, :-1])
         else:
             gains = jax.tree.map(lambda g: jnp.broadcast_to(g, (n,)), self.gains)
-        n_eval = 1 + (2 * self.n_calibration if self.calibrate else 0)
+        n_eval = 1 + (0 if self.calibration is None else 2 * self.calibration.n)
         zero = jnp.zeros((n,), dtype=jnp.result_type(int))
         return SPSAState(
             k=zero + 1,
@@ -423,20 +621,20 @@ class SPSA(eqx.Module):
 
     def _calibration_perturbations(self, key, theta0):
         key, sub = jr.split(key)
-        # the (n_calibration, 2, p) perturbed points are built from these as in an iteration
-        return key, self.perturbation.sample(sub, (self.n_calibration,) + theta0.shape, theta0.dtype)
+        # the (n, 2, p) perturbed points are built from these as in an iteration
+        return key, self.perturbation.sample(sub, (self.calibration.n,) + theta0.shape, theta0.dtype)
 
     def _calibrated_gains(self, deltas, y) -> GainSchedule:
-        """Spall's ``a`` from the calibration costs ``y`` (``(n_calibration * 2,)``, the
+        """Spall's ``a`` from the calibration costs ``y`` (``(n * 2,)``, the
         ``+`` and ``-`` point of each perturbation in turn)."""
         gains = self.gains
         c1 = gains.perturbation_size(1)
-        y = y.reshape(self.n_calibration, 2)
+        y = y.reshape(self.calibration.n, 2)
         ghat = jax.vmap(lambda yi, d: _gradient(yi, c1, d))(y, deltas)
         finite = jnp.all(jnp.isfinite(ghat), axis=1, keepdims=True)
         n_finite = jnp.sum(finite)
         mag = jnp.sum(jnp.where(finite, jnp.abs(ghat), 0.0)) / jnp.maximum(n_finite * deltas.shape[1], 1)
-        a_new = self.target_step * (gains.A + 1) ** gains.alpha / mag
+        a_new = self.calibration.target_step * (gains.A + 1) ** gains.alpha / mag
         ok = (n_finite > 0) & (mag > 0) & jnp.isfinite(a_new)
         return eqx.tree_at(lambda g: g.a, gains, jnp.where(ok, a_new, gains.a))
 
@@ -452,16 +650,16 @@ class SPSA(eqx.Module):
         over the ``n`` candidates, so the cost's solver is batched once, not once per level
         of nesting (which would double its tracing time).
         """
-        if self.rescale_every is not None:
+        if self.scaling is not None:
             # one predicate for the batch: its starts are all at the same iteration
-            states = jax.lax.cond((states.k[0] - 1) % self.rescale_every == 0, lambda s: self.rescale_batch(cost, s),
+            states = jax.lax.cond((states.k[0] - 1) % self.scaling.every == 0, lambda s: self.rescale_batch(cost, s),
                                   lambda s: s, states)
         key, sub = jax.vmap(jr.split, out_axes=1)(states.key)
         kf = states.k.astype(states.theta.dtype)
         a_k = jax.vmap(lambda g, k: g.step_size(k))(states.gains, kf)
         c_k = jax.vmap(lambda g, k: g.perturbation_size(k))(states.gains, kf)
         delta = jax.vmap(self._iteration_perturbations)(sub, states.theta)  # (n, q, p)
-        scaled = delta if self.rescale_every is None else delta * states.scale[:, None]
+        scaled = delta if self.scaling is None else delta * states.scale[:, None]
         # (n, q, 2, p): every start's theta, c_k and box broadcast over its q perturbations
         points = _perturbed_points(states.theta[:, None], scaled, c_k[:, None, None], states.lower[:, None, None],
                                    states.upper[:, None, None])
@@ -470,27 +668,27 @@ class SPSA(eqx.Module):
         candidate, finite = jax.vmap(self._candidate)(states, a_k, c_k, delta, y)
         # only "worse than H(theta_k) + tolerance" matters for a candidate, so a cost that can
         # stop a simulation early (evaluate_batch's threshold) may do so once it is known
-        y_new = (_evaluate(cost, candidate[:, None], states.cost + self.block_tolerance)[:, 0]
-                 if self.blocking else None)
+        y_new = (_evaluate(cost, candidate[:, None], states.cost + self.blocking.tolerance)[:, 0]
+                 if self.blocking is not None else None)
         return jax.vmap(self._advance)(states, key, a_k, c_k, y, candidate, finite, y_new)
 
     def rescale_batch(self, cost: Cost, states: SPSAState) -> SPSAState:
-        """Measure every start's coordinate curvatures and set its scales (``rescale_every``).
+        """Measure every start's coordinate curvatures and set its scales (:class:`CurvatureScaling`).
 
-        The ``2 p n`` points ``theta_k +- rescale_step e_i`` (projected into the box) are one
+        The ``2 p n`` points ``theta_k +- step e_i`` (projected into the box) are one
         batch of evaluations, added to ``n_evaluations``. See :class:`SPSA` for the rule.
         """
         theta = states.theta
         n, p = theta.shape
-        h = self.rescale_step * jnp.eye(p, dtype=theta.dtype)
+        h = self.scaling.step * jnp.eye(p, dtype=theta.dtype)
         points = jnp.clip(jnp.concatenate([theta[:, None] + h, theta[:, None] - h], axis=1),
                           states.lower[:, None], states.upper[:, None])  # (n, 2p, p)
         y = _evaluate(cost, points)
         curvature = jax.vmap(_coordinate_curvature)(theta, points, y, states.cost)
         kf = states.k.astype(theta.dtype)
         a_k = jax.vmap(lambda g, k: g.step_size(k))(states.gains, kf)
-        scale = jax.vmap(_water_filled_scale, in_axes=(0, 0, None))(curvature, self.rescale_rho / a_k,
-                                                                    self.rescale_max)
+        scale = jax.vmap(_water_filled_scale, in_axes=(0, 0, None))(curvature, self.scaling.rho / a_k,
+                                                                    self.scaling.max)
         return eqx.tree_at(lambda s: (s.scale, s.n_evaluations), states,
                            (scale, states.n_evaluations + 2 * p))
 
@@ -506,7 +704,7 @@ class SPSA(eqx.Module):
         """``P(theta_k - a_k g_k)`` and whether it is finite (else the step is zero); ``g_k`` is
         the mean of the gradient estimates of ``delta`` ``(q, p)`` and ``y`` ``(q, 2)``."""
         g = jnp.mean(jax.vmap(_gradient, in_axes=(0, None, 0))(y, c_k, delta), axis=0)
-        if self.rescale_every is not None:
+        if self.scaling is not None:
             g = state.scale * g  # the step -a_k s g_k of the scaled coordinates, in theta
         candidate = jnp.clip(state.theta - a_k * g, state.lower, state.upper)
         # A non-finite difference (or an overflowing step with infinite bounds) gives a zero step.
@@ -516,9 +714,9 @@ class SPSA(eqx.Module):
     def _advance(self, state, key, a_k, c_k, y, candidate, finite, y_new):
         """The state after the iteration: blocking (given ``y_new = H(candidate)``), averaging."""
         theta = state.theta
-        if self.blocking:
+        if self.blocking is not None:
             # Written as "not worse" so that a NaN H(theta_k) accepts any finite new cost.
-            accept = finite & jnp.isfinite(y_new) & ~(y_new > state.cost + self.block_tolerance)
+            accept = finite & jnp.isfinite(y_new) & ~(y_new > state.cost + self.blocking.tolerance)
             blocked = finite & ~accept
             theta_next = jnp.where(accept, candidate, theta)
             cost_next = jnp.where(accept, y_new, state.cost)
@@ -528,8 +726,8 @@ class SPSA(eqx.Module):
             theta_next = candidate
             cost_next = jnp.full_like(state.cost, jnp.nan)
             n_eval = 2 * self.gradient_averages
-        if self.averaging == "tail":
-            inside = state.k > self.num_iterations - self.n_average
+        if self.averaging is not None:
+            inside = state.k > self.num_iterations - self.averaging.n
             average_sum = state.average_sum + jnp.where(inside, theta_next, 0.0)
             average_count = state.average_count + inside.astype(state.average_count.dtype)
         else:
@@ -611,19 +809,19 @@ class SPSA(eqx.Module):
         """The points :meth:`finalise` evaluates, ``(m, p)`` or ``None``: the final iterate
         without blocking, then the tail-averaged iterate with averaging."""
         points = []
-        if not self.blocking:
+        if self.blocking is None:
             points.append(state.theta)
-        if self.averaging == "tail":
+        if self.averaging is not None:
             count = state.average_count.astype(state.theta.dtype)
             points.append(jnp.where(count > 0, state.average_sum / jnp.maximum(count, 1.0), state.theta))
         return jnp.stack(points) if points else None
 
     def _result(self, state, history, points, y):
         n_extra = 0 if y is None else y.shape[0]
-        final_cost = state.cost if self.blocking else y[0]
-        theta_average = points[-1] if self.averaging == "tail" else None
-        cost_average = y[-1] if self.averaging == "tail" else None
-        if not self.blocking:
+        final_cost = state.cost if self.blocking is not None else y[0]
+        theta_average = None if self.averaging is None else points[-1]
+        cost_average = None if self.averaging is None else y[-1]
+        if self.blocking is None:
             history = eqx.tree_at(lambda h: h.cost, history, history.cost.at[-1].set(final_cost))
             state = eqx.tree_at(lambda s: s.cost, state, final_cost)
         n_evaluations = state.n_evaluations + n_extra
@@ -644,20 +842,6 @@ class SPSA(eqx.Module):
             gains=state.gains,
             state=state,
         )
-
-
-def check_rescale(every, rho, s_max=10.0, step=1.0, blocking=True) -> None:
-    """Raise ``ValueError`` unless ``every`` is ``None`` or an int >= 1 (and then ``blocking`` is
-    on), ``rho`` and ``step`` are finite numbers > 0 and ``s_max`` one >= 1 (the ``rescale_*``
-    settings of :class:`SPSA`)."""
-    if every is not None and (isinstance(every, bool) or not isinstance(every, (int, np.integer)) or every < 1):
-        raise ValueError(f"rescale_every must be None or an int >= 1, got {every!r}")
-    if every is not None and not blocking:
-        raise ValueError("rescale_every needs blocking (the curvatures use H(theta_k))")
-    for name, v, low in (("rescale_rho", rho, 0.0), ("rescale_max", s_max, 1.0), ("rescale_step", step, 0.0)):
-        if isinstance(v, bool) or not isinstance(v, (int, float, np.integer, np.floating)) or not (
-                math.isfinite(v) and (v >= low if low else v > 0)):
-            raise ValueError(f"{name} must be a finite number {'>= 1' if low else '> 0'}, got {v!r}")
 
 
 def _coordinate_curvature(theta, points, y, y0):
@@ -803,7 +987,7 @@ def _finalise_batch(spsa, cost, states, histories):
 def _spsa_postfix(spsa):
     """The progress bar's postfix after a chunk: the best (and median) current cost, known
     only with blocking (without it the iterate's cost is never evaluated)."""
-    if not spsa.blocking:
+    if spsa.blocking is None:
         return None
 
     def postfix(state):
@@ -875,7 +1059,7 @@ def minimize(
         progress: show a progress bar.
 
     Returns:
-        :class:`SPSAResult`. ``n_evaluations = 1 + 2 n_calibration (if calibrating)
+        :class:`SPSAResult`. ``n_evaluations = 1 + 2 n (with GainCalibration(n))
         + (2 q + 1 if blocking else 2 q) K + (1 if not blocking) + (1 if averaging)``, with
         ``q = spsa.gradient_averages``.
 

@@ -5,7 +5,6 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
-import math
 import os
 import time
 from pathlib import Path
@@ -20,9 +19,8 @@ from ._parameters import MODEL_PARAMETER_NAMES, ParameterSpace, paper_parameters
 from ._pool import check_pool_slots
 from .._interrupt import Interrupted
 from ._gradient import STOP_INTERRUPTED, FitResult, LeastSquaresFit, fit_multistart
-from ._spsa import (SPSA, GainSchedule, SPSAResult, _chunk_batch, _drive, _finalise_batch, _init_batch,
-                    _interrupted_if_short, check_gradient_averages,
-                    check_rescale)
+from ._spsa import (FLAT_OPTIONS, SPSA, GainSchedule, SPSAResult, _chunk_batch, _drive, _finalise_batch,
+                    _init_batch, _interrupted_if_short, spsa_options)
 
 TABLE1_LABELS = {
     "cd_offset": "C_d offset",
@@ -54,6 +52,12 @@ class StudyConfig:
     :func:`run_study` and of ``python -m parasim_jax.run``: Spall's calibrated gain and a short
     Levenberg-Marquardt polish, which takes the starts to the noise floor; see
     ``docs/study.md``). Keyword arguments of either override single fields.
+
+    The SPSA options are flat fields, spelled as :class:`SPSA`'s old keywords (``blocking``,
+    ``block_tolerance``, ``calibrate``, ``target_step``, ``averaging``, ``rescale_*``: the
+    names of ``summary.json``'s ``config`` and of a checkpoint's fingerprint);
+    :meth:`spsa_options` turns them into SPSA's option objects
+    (:class:`~parasim_jax.estimate.Blocking`, ...) and :meth:`spsa` builds the optimiser.
 
     Attributes:
         n_starts: number of SPSA starts (40).
@@ -116,13 +120,10 @@ class StudyConfig:
             raise ValueError("n_starts >= 1, n_iterations >= 0 and chunk_size >= 1 are required")
         if not all(v > 0 for v in (self.a, self.c, self.alpha, self.gamma)) or self.A < 0:
             raise ValueError("SPSA gains need a, c, alpha, gamma > 0 and A >= 0")
-        if not (math.isfinite(self.block_tolerance) and self.block_tolerance >= 0):
-            raise ValueError(f"block_tolerance must be finite and >= 0 [cost units], got {self.block_tolerance}")
         if not (isinstance(self.polish_iterations, (int, np.integer)) and self.polish_iterations >= 0):
             raise ValueError(f"polish_iterations must be an int >= 0, got {self.polish_iterations!r}")
         check_pool_slots(self.pool_slots)
-        check_gradient_averages(self.gradient_averages)
-        check_rescale(self.rescale_every, self.rescale_rho, self.rescale_max, blocking=self.blocking)
+        self.spsa()  # checks every SPSA option (ValueError naming the field)
 
     @classmethod
     def paper(cls, **overrides) -> "StudyConfig":
@@ -152,15 +153,24 @@ class StudyConfig:
                 return name
         return "custom"
 
+    def spsa_options(self) -> dict:
+        """SPSA's option objects from this config's flat fields (the old :class:`SPSA` keywords it
+        shares, :data:`SPSA_FIELDS`): ``{"blocking", "averaging", "calibration", "scaling"}``,
+        each a :class:`~parasim_jax.estimate.Blocking`, ... or ``None`` (off)."""
+        return spsa_options(**{k: getattr(self, k) for k in SPSA_FIELDS})
+
     def spsa(self) -> SPSA:
-        return SPSA(
-            gains=GainSchedule(a=self.a, c=self.c, A=self.A, alpha=self.alpha, gamma=self.gamma),
-            num_iterations=self.n_iterations, blocking=self.blocking, block_tolerance=self.block_tolerance,
-            calibrate=self.calibrate, target_step=self.target_step, averaging=self.averaging,
-            gradient_averages=int(self.gradient_averages),
-            rescale_every=None if self.rescale_every is None else int(self.rescale_every),
-            rescale_rho=float(self.rescale_rho), rescale_max=float(self.rescale_max),
-        )
+        """The :class:`SPSA` these settings describe (``ValueError`` for a bad one)."""
+        return SPSA(gains=GainSchedule(**{k: getattr(self, k) for k in GAIN_FIELDS}), num_iterations=self.n_iterations,
+                    gradient_averages=self.gradient_averages, **self.spsa_options())
+
+
+#: The :class:`GainSchedule` fields that are StudyConfig fields of the same name.
+GAIN_FIELDS = ("a", "c", "A", "alpha", "gamma")
+#: The StudyConfig fields that are SPSA's flat option keywords (:data:`~._spsa.FLAT_OPTIONS`);
+#: ``n_average``, ``n_calibration`` and ``rescale_step`` are not among them and keep SPSA's
+#: defaults.
+SPSA_FIELDS = tuple(f.name for f in dataclasses.fields(StudyConfig) if f.name in FLAT_OPTIONS)
 
 
 #: What :meth:`StudyConfig.recommended` changes from the paper's settings. Measured on the
