@@ -9,12 +9,14 @@ the effective C_d within 2 %.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import subprocess
 import sys
 from pathlib import Path
 
+import equinox as eqx
 import numpy as np
 import pytest
 
@@ -93,3 +95,19 @@ def test_default_study_meets_its_targets(tmp_path):
     cm = s["table1"]["cm_scale"]
     assert cm["estimate"]["std"] > 0.5 * cm["initial"]["std"]
     assert "--paper" in (out / "report.md").read_text()
+
+
+def test_the_cli_table_maps_every_study_option_onto_a_field():
+    parser = run.build_parser()
+    dests = {a.dest for a in parser._actions}
+    fields = {f.name for f in dataclasses.fields(StudyConfig)}
+    for dest, field, _ in run.STUDY_OPTIONS:
+        assert dest in dests and field in fields
+    # every StudyConfig field but the outlier rule has its option
+    assert fields - {field for _, field, _ in run.STUDY_OPTIONS} == {"outlier_factor"}
+    args = parser.parse_args(["--no-blocking", "--averaging", "tail", "--gradient-averages", "2", "--paper"])
+    assert eqx.tree_equal(run.study_config(parser, args).spsa(),
+                          ps.SPSA(blocking=None, averaging=ps.TailAveraging(), gradient_averages=2))
+    args = parser.parse_args(["--rescale-every", "50", "--rescale-max", "4", "--block-tolerance", "0.01"])
+    spsa = run.study_config(parser, args).spsa()
+    assert spsa.scaling == ps.CurvatureScaling(50, max=4.0) and float(spsa.blocking.tolerance) == 0.01

@@ -164,17 +164,36 @@ def _fmt_cd(eff: dict, truth: dict | None) -> str:
     return s
 
 
+#: How the study options map onto :class:`StudyConfig` fields, in one table: ``(option's dest,
+#: field, option value -> field value or None for "as is")``. An option whose value is ``None``
+#: was left out, and the preset's value of its field stands.
+STUDY_OPTIONS = (
+    ("starts", "n_starts", None), ("iterations", "n_iterations", None), ("seed", "seed", None),
+    ("channels", "channels", tuple), ("chunk_size", "chunk_size", None), ("pool_slots", "pool_slots", None),
+    ("polish", "polish_iterations", None),
+    ("a", "a", None), ("c", "c", None), ("A", "A", None), ("alpha", "alpha", None), ("gamma", "gamma", None),
+    ("no_blocking", "blocking", lambda off: not off), ("block_tolerance", "block_tolerance", None),
+    ("calibrate", "calibrate", None), ("target_step", "target_step", None),
+    ("averaging", "averaging", lambda v: None if v == "none" else v),
+    ("gradient_averages", "gradient_averages", None),
+    ("rescale_every", "rescale_every", None), ("rescale_rho", "rescale_rho", None), ("rescale_max", "rescale_max", None),
+)
+
+
 def study_config(parser: argparse.ArgumentParser, args: argparse.Namespace):
     """The :class:`StudyConfig` the options ask for: ``--paper``'s or the recommended preset,
-    with every option given on the command line overriding its field. Options that would be
-    ignored (``--a`` under calibration, ``--target-step`` without it) exit 2."""
+    with every option given on the command line overriding its field (:data:`STUDY_OPTIONS`).
+    Options that would be ignored (``--a`` under calibration, ``--target-step`` without it)
+    exit 2."""
     from ..estimate._study import StudyConfig
 
     preset = StudyConfig.paper if args.paper else StudyConfig.recommended
-    given = {field: value for field, value in (
-        ("a", args.a), ("c", args.c), ("A", args.A), ("alpha", args.alpha), ("gamma", args.gamma),
-        ("calibrate", args.calibrate), ("target_step", args.target_step), ("polish_iterations", args.polish),
-        ("rescale_rho", args.rescale_rho), ("rescale_max", args.rescale_max)) if value is not None}
+    given = {}
+    for dest, field, convert in STUDY_OPTIONS:
+        value = getattr(args, dest)
+        value = value if value is None or convert is None else convert(value)
+        if value is not None:
+            given[field] = value
     calibrate = given.get("calibrate", preset().calibrate)
     which = "--paper's" if args.paper else "the default's"
     if args.target_step is not None and not calibrate:
@@ -184,12 +203,7 @@ def study_config(parser: argparse.ArgumentParser, args: argparse.Namespace):
         parser.error(f"--a is replaced by the calibration, which is on here ({which} setting): add --no-calibrate "
                      f"to use a = {args.a:g}, or drop --a")
     try:
-        return preset(
-            n_starts=args.starts, n_iterations=args.iterations, seed=args.seed, blocking=not args.no_blocking,
-            block_tolerance=args.block_tolerance, averaging=None if args.averaging == "none" else args.averaging,
-            channels=tuple(args.channels), chunk_size=args.chunk_size, pool_slots=args.pool_slots,
-            gradient_averages=args.gradient_averages, rescale_every=args.rescale_every, **given,
-        )
+        return preset(**given)
     except ValueError as e:
         parser.error(str(e))
 
