@@ -96,12 +96,24 @@ def run_once(label: str, cache: str, args, work: Path, extra=()) -> dict:
                study_compile_s=s["compile_s"], study_run_s=s["run_s"], **ev,
                load_average_1=os.getloadavg()[0])
     row["files"] = {name: (out_dir / name).read_bytes() for name in ("starts.csv", "table1.csv")}
-    keep = {k: v for k, v in s.items() if k not in ("created_utc", "wall_s", "compile_s", "run_s", "extra")}
-    row["summary_numbers"] = json.dumps(keep, sort_keys=True)
+    row["summary_numbers"] = json.dumps(_without_times(s), sort_keys=True)
     print(f"{label}: study {s['wall_s']:.1f} s (compile about {s['compile_s']:.1f} s), XLA compile "
           f"{ev['xla_compile_s']:.2f} s over {ev['programs']} programs, {ev['cache_hits']} cache hits, "
           f"process {wall:.1f} s", flush=True)
     return row
+
+
+#: keys of summary.json that are times or the run's own details, at any depth (the polish
+#: section has its own wall_s): everything else must be equal between runs
+_NOT_RESULTS = ("created_utc", "wall_s", "compile_s", "run_s", "extra")
+
+
+def _without_times(x):
+    if isinstance(x, dict):
+        return {k: _without_times(v) for k, v in x.items() if k not in _NOT_RESULTS}
+    if isinstance(x, list):
+        return [_without_times(v) for v in x]
+    return x
 
 
 def time_tests(test_file: str, work: Path) -> list[dict]:
