@@ -230,7 +230,10 @@ def simulate(
         solver: a diffrax solver (default adaptive ``Tsit5``).
         rtol, atol: tolerances of the default PID step-size controller.
         max_steps: solver step budget; beyond it the status is ``MAX_STEPS_REACHED``.
-        dt0: initial (or fixed) step [s] (``None``: chosen automatically).
+        dt0: initial (or fixed) step [s]. ``None``: the step controller's own start; with
+            diffrax 0.7 that is 0.01 s, since ``diffeqsolve`` wraps the term and
+            ``PIDController`` runs its automatic initial-step selection only on a bare
+            ``ODETerm`` (``benchmarks/_numba_reference.py`` takes the same first step).
         stepsize_controller: a diffrax controller to use instead of
             ``PIDController(rtol, atol)``, e.g. ``diffrax.ConstantStepSize()`` with ``dt0``
             for fixed steps. Solvers without an error estimate default to constant steps.
