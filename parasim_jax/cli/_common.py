@@ -1,4 +1,5 @@
-"""What every command-line tool shares: argument types, the help formatter, exit codes.
+"""What every command-line tool shares: argument types, the help formatter, exit codes, the
+option rules (:func:`check_rules`).
 
 The CLIs live in :mod:`parasim_jax.cli` (``python -m parasim_jax.<name>`` is kept for each).
 """
@@ -6,8 +7,10 @@ The CLIs live in :mod:`parasim_jax.cli` (``python -m parasim_jax.<name>`` is kep
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import math
 from pathlib import Path
+from typing import Callable
 
 from .. import datasets
 
@@ -117,6 +120,86 @@ def new_parser(command: str, module: str, description: str, epilog: str | tuple[
 # the names the older CLI modules import
 _number = number
 _HelpFormatter = HelpFormatter
+
+
+# --- option rules: a CLI's pure flag-combination checks, as a table beside its parser -------
+#
+# Each CLI keeps its rules in ``OPTION_RULES`` next to ``build_parser`` and checks them with
+# :func:`check_rules` right after parsing; checks that read files or need computed values (the
+# data's channels, a checkpoint) stay code. An option counts as given when its value differs
+# from its default (so ``--block-tolerance 0`` is not given: 0 is the default).
+
+
+@dataclasses.dataclass(frozen=True)
+class Setting:
+    """A state of the options that a rule tests, beyond one option being given: ``test(args)``,
+    computed from ``options`` (named, so that a test can check that the parser has them).
+    ``name`` is for reading the table (``"calibration"``)."""
+
+    name: str
+    options: tuple[str, ...]
+    test: Callable[[argparse.Namespace], bool]
+
+
+@dataclasses.dataclass(frozen=True)
+class Requires:
+    """``option`` only acts with ``needs`` (an option that must be given too, or a
+    :class:`Setting` that must hold): ``option`` given without it exits 2 with ``message``
+    (the text, or ``args -> text`` for one that quotes a value)."""
+
+    option: str
+    needs: str | Setting
+    message: str | Callable[[argparse.Namespace], str]
+
+    def fires(self, parser: argparse.ArgumentParser, args: argparse.Namespace) -> bool:
+        return given(parser, args, self.option) and not holds(parser, args, self.needs)
+
+
+@dataclasses.dataclass(frozen=True)
+class Excludes:
+    """``option`` and ``other`` (an option, or a :class:`Setting`) exclude each other: both
+    given exits 2 with ``message`` (the text, or ``args -> text``)."""
+
+    option: str
+    other: str | Setting
+    message: str | Callable[[argparse.Namespace], str]
+
+    def fires(self, parser: argparse.ArgumentParser, args: argparse.Namespace) -> bool:
+        return given(parser, args, self.option) and holds(parser, args, self.other)
+
+
+def option_action(parser: argparse.ArgumentParser, option: str) -> argparse.Action:
+    """The action of ``parser`` that takes ``option`` (``"--no-blocking"``); a name the parser
+    does not have raises ``ValueError`` (a rule table out of step with its parser)."""
+    for action in parser._actions:
+        if option in action.option_strings:
+            return action
+    raise ValueError(f"{parser.prog} has no option {option}")
+
+
+def given(parser: argparse.ArgumentParser, args: argparse.Namespace, option: str) -> bool:
+    """Whether ``option`` was given: its value differs from its default."""
+    action = option_action(parser, option)
+    return getattr(args, action.dest) != parser.get_default(action.dest)
+
+
+def holds(parser: argparse.ArgumentParser, args: argparse.Namespace, what: str | Setting) -> bool:
+    """``what`` given (an option) or true (a :class:`Setting`)."""
+    return bool(what.test(args)) if isinstance(what, Setting) else given(parser, args, what)
+
+
+def rule_options(rule: Requires | Excludes) -> tuple[str, ...]:
+    """Every option a rule names: its own, and the other one's or its setting's."""
+    other = rule.needs if isinstance(rule, Requires) else rule.other
+    return (rule.option, *(other.options if isinstance(other, Setting) else (other,)))
+
+
+def check_rules(parser: argparse.ArgumentParser, args: argparse.Namespace, rules) -> None:
+    """Check ``rules`` (:class:`Requires`, :class:`Excludes`) in their order: the first that
+    fires exits through ``parser.error`` (status 2) with its message."""
+    for rule in rules:
+        if rule.fires(parser, args):
+            parser.error(rule.message(args) if callable(rule.message) else rule.message)
 
 
 def add_model_options(parser: argparse.ArgumentParser) -> None:

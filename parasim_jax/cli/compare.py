@@ -19,7 +19,7 @@ import sys
 from pathlib import Path
 
 from ..estimate._compare import METHODS
-from ._common import EXIT_INTERRUPTED, MAX_SEED, add_data_check_options, add_model_options, check_data, load_model
+from ._common import EXIT_INTERRUPTED, MAX_SEED, add_data_check_options, add_model_options, check_data, check_rules, load_model
 from ._common import DEFAULT_DATA, _channels, _number, add_output_option, comma_list, load_data_and_truth, new_parser
 
 _methods = comma_list(METHODS, "method")
@@ -66,6 +66,11 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+#: The options that only act with others, or exclude each other (:func:`~._common.check_rules`,
+#: checked right after parsing); none yet: a new rule goes here, not in ``main``.
+OPTION_RULES: tuple = ()
+
+
 def compare_keeping_finished(data, config, **kwargs):
     """:func:`~parasim_jax.estimate._compare.compare_methods` one method after another (the same
     starts and simulation-equivalents as one call), so that an interrupt (Ctrl-C, SIGTERM)
@@ -100,6 +105,7 @@ def compare_keeping_finished(data, config, **kwargs):
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    check_rules(parser, args, OPTION_RULES)
     from ._common import run_folder
 
     out_dir = run_folder(parser, args.output, "compare")  # before any work: a bad folder exits 2 now

@@ -14,7 +14,7 @@ import sys
 from pathlib import Path
 
 from .. import datasets
-from ._common import EXIT_BAD_INPUT, EXIT_INTERRUPTED, add_output_option, new_parser, number
+from ._common import EXIT_BAD_INPUT, EXIT_INTERRUPTED, add_output_option, check_rules, new_parser, number
 from .ingest import _window
 
 TOOL = "python -m parasim_jax.descent"  # the summary's "tool", however it was started
@@ -52,6 +52,11 @@ def build_parser():
     return p
 
 
+#: The options that only act with others, or exclude each other (:func:`~._common.check_rules`,
+#: checked right after parsing); none yet: a new rule goes here, not in ``main``.
+OPTION_RULES: tuple = ()
+
+
 def load_data(parser, path: Path, window):
     """A FlightData from ``flight.csv`` or a raw log (ingested); errors exit with status 2."""
     from ..data._flightdata import read_flight_data
@@ -72,6 +77,7 @@ def load_data(parser, path: Path, window):
 def main(argv=None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    check_rules(parser, args, OPTION_RULES)
     from ._common import run_folder
 
     out = run_folder(parser, args.output, "descent")

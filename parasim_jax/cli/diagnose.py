@@ -21,7 +21,7 @@ from pathlib import Path
 from .. import datasets
 from ..model._library import EFFECT_LIBRARY
 from ._common import EXIT_INTERRUPTED, add_data_check_options, add_model_options, check_data, load_effects_file, load_model
-from ._common import MAX_SEED, _channels, _number, add_output_option, comma_list, load_data_and_truth, new_parser
+from ._common import MAX_SEED, _channels, _number, add_output_option, check_rules, comma_list, load_data_and_truth, new_parser
 
 DEFAULT_DATA = datasets.path("hidden_effects/wind_shear.csv")  # bundled (parasim_jax.datasets)
 _effects = comma_list(tuple(EFFECT_LIBRARY), "effect")
@@ -78,9 +78,15 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+#: The options that only act with others, or exclude each other (:func:`~._common.check_rules`,
+#: checked right after parsing); none yet: a new rule goes here, not in ``main``.
+OPTION_RULES: tuple = ()
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    check_rules(parser, args, OPTION_RULES)
     from ._common import run_folder
 
     out_dir = run_folder(parser, args.output, "diagnose")

@@ -18,7 +18,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from ._common import EXIT_BAD_INPUT, EXIT_INTERRUPTED, new_parser, number
+from ._common import EXIT_BAD_INPUT, EXIT_INTERRUPTED, check_rules, new_parser, number
 
 TOOL = "python -m parasim_jax.ingest"  # the summary's "tool", however it was started
 
@@ -77,9 +77,15 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+#: The options that only act with others, or exclude each other (:func:`~._common.check_rules`,
+#: checked right after parsing); none yet: a new rule goes here, not in ``main``.
+OPTION_RULES: tuple = ()
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    check_rules(parser, args, OPTION_RULES)
     from ._common import run_folder
 
     out = run_folder(parser, args.output, "ingest")  # before the log is read: a bad folder exits 2 now

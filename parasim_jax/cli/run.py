@@ -39,7 +39,8 @@ from pathlib import Path
 from .._io import write_stopped_run
 from ._common import (  # noqa: F401 (DATA_DIR .. load_data_and_truth: their old home, kept importable)
     CHANNELS, DATA_DIR, DEFAULT_DATA, MAX_SEED, _channels, _number, add_data_check_options, add_model_options,
-    add_output_option, check_data, comma_list, load_data_and_truth, load_model, new_parser, truth_path_for,
+    Excludes, Requires, Setting, add_output_option, check_data, check_rules, comma_list, load_data_and_truth,
+    load_model, new_parser, truth_path_for,
 )
 
 EXIT_INTERRUPTED = 130  # the shell's code for a run stopped by Ctrl-C (128 + SIGINT)
@@ -152,6 +153,39 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def _calibrates(args: argparse.Namespace) -> bool:
+    """Whether the study calibrates a: ``--calibrate``/``--no-calibrate``, else the preset's."""
+    if args.calibrate is not None:
+        return args.calibrate
+    from ..estimate._study import StudyConfig
+
+    return (StudyConfig.paper if args.paper else StudyConfig.recommended)().calibrate
+
+
+def _a_replaced(args: argparse.Namespace) -> str:
+    which = "--paper's" if args.paper else "the default's"
+    return (f"--a is replaced by the calibration, which is on here ({which} setting): add --no-calibrate to use "
+            f"a = {args.a:g}, or drop --a")
+
+
+CALIBRATION = Setting("calibration", ("--calibrate", "--paper"), _calibrates)
+
+#: The options that only act with others, checked in this order (:func:`check_rules`) by
+#: :func:`study_config` before the config is made: each would otherwise be ignored.
+OPTION_RULES = (
+    Excludes("--block-tolerance", "--no-blocking",
+             "--block-tolerance only acts with blocking (drop --no-blocking or --block-tolerance)"),
+    Excludes("--rescale-every", "--no-blocking", "--rescale-every needs blocking (drop --no-blocking or --rescale-every)"),
+    Requires("--rescale-rho", "--rescale-every",
+             "--rescale-rho only acts with --rescale-every (add --rescale-every N or drop --rescale-rho)"),
+    Requires("--rescale-max", "--rescale-every",
+             "--rescale-max only acts with --rescale-every (add --rescale-every N or drop --rescale-max)"),
+    Requires("--target-step", CALIBRATION,
+             "--target-step only acts with calibration, which is off here (add --calibrate or drop --target-step)"),
+    Excludes("--a", CALIBRATION, _a_replaced),
+)
+
+
 def _fmt_cd(eff: dict, truth: dict | None) -> str:
     med = eff["estimate"]["median"]
     s = f"effective C_d at alpha_T = {eff['alpha_T_typical_deg']:.1f} deg: {med:.4f} (median of inliers)" \
@@ -183,10 +217,11 @@ STUDY_OPTIONS = (
 def study_config(parser: argparse.ArgumentParser, args: argparse.Namespace):
     """The :class:`StudyConfig` the options ask for: ``--paper``'s or the recommended preset,
     with every option given on the command line overriding its field (:data:`STUDY_OPTIONS`).
-    Options that would be ignored (``--a`` under calibration, ``--target-step`` without it)
-    exit 2."""
+    Options that would be ignored (:data:`OPTION_RULES`: ``--a`` under calibration,
+    ``--target-step`` without it, ...) exit 2, checked first."""
     from ..estimate._study import StudyConfig
 
+    check_rules(parser, args, OPTION_RULES)
     preset = StudyConfig.paper if args.paper else StudyConfig.recommended
     given = {}
     for dest, field, convert in STUDY_OPTIONS:
@@ -194,14 +229,6 @@ def study_config(parser: argparse.ArgumentParser, args: argparse.Namespace):
         value = value if value is None or convert is None else convert(value)
         if value is not None:
             given[field] = value
-    calibrate = given.get("calibrate", preset().calibrate)
-    which = "--paper's" if args.paper else "the default's"
-    if args.target_step is not None and not calibrate:
-        parser.error("--target-step only acts with calibration, which is off here (add --calibrate or drop "
-                     "--target-step)")
-    if args.a is not None and calibrate:
-        parser.error(f"--a is replaced by the calibration, which is on here ({which} setting): add --no-calibrate "
-                     f"to use a = {args.a:g}, or drop --a")
     try:
         return preset(**given)
     except ValueError as e:
@@ -249,15 +276,7 @@ def main(argv: list[str] | None = None) -> int:
     if resume:
         argv = _resumed_argv(parser, argv, args.resume)
         args = parser.parse_args(argv)
-    if args.block_tolerance > 0 and args.no_blocking:
-        parser.error("--block-tolerance only acts with blocking (drop --no-blocking or --block-tolerance)")
-    if args.rescale_every is not None and args.no_blocking:
-        parser.error("--rescale-every needs blocking (drop --no-blocking or --rescale-every)")
-    for opt in ("rescale_rho", "rescale_max"):
-        if getattr(args, opt) is not None and args.rescale_every is None:
-            flag = "--" + opt.replace("_", "-")
-            parser.error(f"{flag} only acts with --rescale-every (add --rescale-every N or drop {flag})")
-    config = study_config(parser, args)
+    config = study_config(parser, args)  # OPTION_RULES first: an option that would be ignored exits 2
     from ._common import run_folder
 
     out_dir = run_folder(parser, args.output, "study")  # before any work: a bad folder exits 2 now

@@ -25,7 +25,7 @@ from pathlib import Path
 import numpy as np
 
 from .. import datasets
-from ._common import EXIT_INTERRUPTED, add_output_option, new_parser, number
+from ._common import EXIT_INTERRUPTED, add_output_option, check_rules, new_parser, number
 
 DATA_DIR = datasets.root()  # the bundled datasets (parasim_jax.datasets)
 DEFAULT_WIND = datasets.path("default_wind.csv")
@@ -97,6 +97,11 @@ def build_parser() -> argparse.ArgumentParser:
                    help="the day's atmosphere ({model: isa|site|sounding, ...}; parasim_jax.read_atmosphere) "
                    "(default: the ISA); the datum (Z = 0) is then the site's elevation for a 'site' atmosphere")
     return p
+
+
+#: The options that only act with others, or exclude each other (:func:`~._common.check_rules`,
+#: checked right after parsing); none yet: a new rule goes here, not in ``main``.
+OPTION_RULES: tuple = ()
 
 
 def _jsonable(x):
@@ -202,6 +207,7 @@ def main(argv: list[str] | None = None) -> int:
     wall0 = time.perf_counter()
     parser = build_parser()
     args = parser.parse_args(argv)
+    check_rules(parser, args, OPTION_RULES)
     from ._common import run_folder
 
     out_dir = run_folder(parser, args.output, "simulate")  # before any work: a bad folder exits 2 now
