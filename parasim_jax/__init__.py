@@ -108,6 +108,7 @@ from .model._dynamics import (
 )
 from .model._effects import AbstractEffect as AbstractEffect
 from .model._library import (
+    EFFECT_CLASSES as EFFECT_CLASSES,
     EFFECT_LIBRARY as EFFECT_LIBRARY,
     AntennaOffset as AntennaOffset,
     Breathing as Breathing,

@@ -5,8 +5,11 @@ Every class is a small :class:`AbstractEffect` whose estimable fields are listed
 an effect at its defaults leaves every prediction unchanged (tested). Each docstring says
 which physics the effect stands for and what signature it leaves in position/velocity data.
 
-The labels of :data:`EFFECT_LIBRARY` (``wind_bias``, ...) become the parameter prefixes
-(``wind_bias.north``) of :func:`parasim_jax.effect_parameters`.
+The labels of :data:`EFFECT_CLASSES` (``wind_bias``, ...) become the parameter prefixes
+(``wind_bias.north``) of :func:`parasim_jax.effect_parameters`. Two names, two kinds of value:
+:data:`EFFECT_CLASSES` maps each label to the effect's *class*; :func:`effect_library` returns
+fresh *instances* at their "no effect" defaults (what :func:`parasim_jax.diagnose` takes).
+:data:`EFFECT_LIBRARY` is the old name of :data:`EFFECT_CLASSES` (the same dict).
 """
 
 from __future__ import annotations
@@ -486,8 +489,9 @@ class WindProfile(AbstractEffect):
         return wind_ned + jnp.stack([n, e, jnp.zeros_like(n)]).astype(wind_ned.dtype)
 
 
-#: The candidate effects by label (the parameter prefix), in the order they are reported.
-EFFECT_LIBRARY: dict[str, type[AbstractEffect]] = {
+#: The candidate effects' CLASSES by label (the parameter prefix), in the order they are
+#: reported: ``{label: class}``. :func:`effect_library` gives instances instead.
+EFFECT_CLASSES: dict[str, type[AbstractEffect]] = {
     "wind_bias": WindBias,
     "wind_scale": WindScale,
     "wind_shear": WindShear,
@@ -503,18 +507,25 @@ EFFECT_LIBRARY: dict[str, type[AbstractEffect]] = {
     "coning": Coning,
 }
 
+#: The old name of :data:`EFFECT_CLASSES`, kept for compatibility: the same dict object
+#: (``{label: class}``, classes not instances; :func:`effect_library` gives instances).
+EFFECT_LIBRARY: dict[str, type[AbstractEffect]] = EFFECT_CLASSES
+
 
 def effect_library(labels=None) -> dict[str, AbstractEffect]:
-    """Fresh library effects at their "no effect" defaults, ``{label: effect}``.
+    """Fresh library effects, INSTANCES at their "no effect" defaults: ``{label: effect}``.
+
+    The instances of the classes in :data:`EFFECT_CLASSES` (``{label: class}``; its old name
+    :data:`EFFECT_LIBRARY`), e.g. for :func:`parasim_jax.diagnose`'s candidates.
 
     Args:
-        labels: a subset of :data:`EFFECT_LIBRARY`'s labels (default all, in library order).
+        labels: a subset of :data:`EFFECT_CLASSES`' labels (default all, in library order).
 
     Raises:
         KeyError: an unknown label (the message lists the library).
     """
-    labels = list(EFFECT_LIBRARY) if labels is None else list(labels)
-    unknown = [k for k in labels if k not in EFFECT_LIBRARY]
+    labels = list(EFFECT_CLASSES) if labels is None else list(labels)
+    unknown = [k for k in labels if k not in EFFECT_CLASSES]
     if unknown:
-        raise KeyError(f"unknown effect(s) {unknown}; the library has {list(EFFECT_LIBRARY)}")
-    return {k: EFFECT_LIBRARY[k]() for k in labels}
+        raise KeyError(f"unknown effect(s) {unknown}; the library has {list(EFFECT_CLASSES)}")
+    return {k: EFFECT_CLASSES[k]() for k in labels}
