@@ -5,6 +5,14 @@ The optimiser knows nothing about parachutes: the cost is any pure JAX function
 estimation layer maps physical parameters to a box of order-one numbers; the gain defaults
 below, taken from the paper, assume that scaling).
 
+Names: inside this module ``theta`` is the *normalised* iterate, as in the SPSA literature
+(``SPSAState.theta``, ``SPSAResult.theta``, ``SPSAHistory.theta``; kept for compatibility).
+Everywhere else in parasim_jax ``theta`` means physical values and ``z`` the normalised box
+coordinates, so the starts of :func:`minimize` and :func:`multistart` are ``z0`` / ``z0s``
+(the old keywords ``theta0=`` / ``theta0s=`` still work, with a ``DeprecationWarning``). The
+one entry point for every optimiser, SPSA included, is :func:`~parasim_jax.estimate.fit` /
+:func:`~parasim_jax.estimate.fit_multistart`; these two are SPSA's own functions.
+
 Algorithm (Kothandaraman & Rotea 2005, "Simultaneous Perturbation Stochastic
 Approximation"; Spall 1998), iteration ``k = 1, 2, ...``:
 
@@ -52,6 +60,7 @@ from __future__ import annotations
 
 import abc
 import math
+import warnings
 from collections.abc import Callable
 from typing import Literal
 
@@ -1033,30 +1042,54 @@ def _interrupted_if_short(result, completed: int, requested: int):
     return result
 
 
+def _deprecated_start(func: str, new: str, old: str, value, old_value):
+    """The start given as ``new`` (``z0``/``z0s``) or, deprecated, as the keyword ``old``
+    (``theta0``/``theta0s``, with a ``DeprecationWarning``); ``TypeError`` if neither or both."""
+    if old_value is not None:
+        if value is not None:
+            raise TypeError(f"{func}() got the start twice: give {new}= (not also {old}=)")
+        warnings.warn(f"{func}({old}=...) is deprecated: the normalised start is called {new} "
+                      f"(theta means physical values elsewhere in parasim_jax); use {func}(cost, {new}, ...)",
+                      DeprecationWarning, stacklevel=3)
+        return old_value
+    if value is None:
+        raise TypeError(f"{func}() missing required argument: '{new}'")
+    return value
+
+
 def minimize(
     cost: Cost,
-    theta0: ArrayLike,
-    key: PRNGKeyArray,
+    z0: ArrayLike | None = None,
+    key: PRNGKeyArray | None = None,
     lower: ArrayLike | None = None,
     upper: ArrayLike | None = None,
     spsa: SPSA = SPSA(),
     chunk_size: int = 10,
     progress: bool = True,
+    *,
+    desc: str = "SPSA",
+    theta0: ArrayLike | None = None,
 ) -> SPSAResult:
     """Minimise ``cost`` over the box ``[lower, upper]`` with constrained SPSA.
 
     Runs ``spsa.num_iterations`` iterations in chunks of ``chunk_size`` from Python (one
     jitted chunk function, compiled once per chunk length -- at most twice), updating a tqdm
-    progress bar between chunks.
+    progress bar between chunks. SPSA's own function; :func:`~parasim_jax.estimate.fit`
+    with an :class:`SPSA` as the estimator calls it (``fit(spsa, cost, z0, key=key)`` is
+    ``minimize(cost, z0, key, 0, 1, spsa=spsa)``).
 
     Args:
         cost: pure JAX function ``(p,) -> ()`` [cost units]; must be vmappable.
-        theta0: start ``(p,)`` [normalised units]; projected into the box.
-        key: PRNG key.
+        z0: start ``(p,)`` [normalised units]; projected into the box. Required (its default
+            only lets the deprecated keyword ``theta0=`` stand in for it).
+        key: PRNG key. Required.
         lower, upper: box ``(p,)`` or scalars [normalised units]; ``None`` = unbounded.
         spsa: the :class:`SPSA` configuration.
         chunk_size: iterations per compiled chunk.
         progress: show a progress bar.
+        desc: the progress bar's label.
+        theta0: deprecated keyword for ``z0`` (``DeprecationWarning``); a positional start is
+            ``z0`` and gives no warning.
 
     Returns:
         :class:`SPSAResult`. ``n_evaluations = 1 + 2 n (with GainCalibration(n))
@@ -1064,53 +1097,72 @@ def minimize(
         ``q = spsa.gradient_averages``.
 
     Raises:
+        TypeError: no start or no key, or the start given both as ``z0`` and ``theta0=``.
         ValueError: structural mistakes (shapes, ``chunk_size < 1``).
         Interrupted: on Ctrl-C between chunks, carrying the result after the iterations done.
     """
-    state, row0 = _init(spsa, cost, theta0, key, lower, upper)
-    state, history, completed = _drive(spsa, cost, state, row0, _chunk, chunk_size, progress, "SPSA", axis=0)
+    z0 = _deprecated_start("minimize", "z0", "theta0", z0, theta0)
+    if key is None:
+        raise TypeError("minimize() missing required argument: 'key' (a PRNG key, e.g. jax.random.key(0))")
+    state, row0 = _init(spsa, cost, z0, key, lower, upper)
+    state, history, completed = _drive(spsa, cost, state, row0, _chunk, chunk_size, progress, desc, axis=0)
     return _interrupted_if_short(_finalise(spsa, cost, state, history), completed, spsa.num_iterations)
 
 
 def multistart(
     cost: Cost,
-    theta0s: ArrayLike,
-    keys: PRNGKeyArray,
+    z0s: ArrayLike | None = None,
+    keys: PRNGKeyArray | None = None,
     lower: ArrayLike | None = None,
     upper: ArrayLike | None = None,
     spsa: SPSA = SPSA(),
     chunk_size: int = 10,
     progress: bool = True,
+    *,
+    desc: str | None = None,
+    theta0s: ArrayLike | None = None,
 ) -> SPSAResult:
     """Run independent SPSA starts as one vmapped program per chunk.
 
     Every iteration of all starts is one batch of ``2 * n_starts`` cost evaluations (plus
     ``n_starts`` blocking evaluations). Start ``i`` gives the same result as
-    ``minimize(cost, theta0s[i], keys[i], ...)``. Calibration, if on, is per start.
+    ``minimize(cost, z0s[i], keys[i], ...)``. Calibration, if on, is per start. SPSA's own
+    function; :func:`~parasim_jax.estimate.fit_multistart` with an :class:`SPSA` as the
+    estimator calls it.
 
     Args:
         cost: pure JAX function ``(p,) -> ()``; must be vmappable.
-        theta0s: starts ``(n_starts, p)`` [normalised units].
+        z0s: starts ``(n_starts, p)`` [normalised units]. Required (its default only lets
+            the deprecated keyword ``theta0s=`` stand in for it).
         keys: PRNG keys, one per start (``(n_starts,)`` typed keys or ``(n_starts, 2)`` legacy).
+            Required.
         lower, upper: box shared by all starts; ``None`` = unbounded.
         spsa: the :class:`SPSA` configuration.
         chunk_size: iterations per compiled chunk.
         progress: show a progress bar across iterations.
+        desc: the progress bar's label (default ``"SPSA x<n_starts>"``).
+        theta0s: deprecated keyword for ``z0s`` (``DeprecationWarning``); positional starts
+            are ``z0s`` and give no warning.
 
     Returns:
         :class:`SPSAResult` whose leaves have a leading ``n_starts`` axis (history:
         ``(n_starts, K + 1, ...)``).
 
     Raises:
-        ValueError: ``theta0s`` is not 2-D or the number of keys differs.
+        TypeError: no starts or no keys, or the starts given both as ``z0s`` and ``theta0s=``.
+        ValueError: ``z0s`` is not 2-D or the number of keys differs.
         Interrupted: on Ctrl-C between chunks, carrying the result after the iterations done.
     """
-    theta0s = _as_float(theta0s)
-    if theta0s.ndim != 2:
-        raise ValueError(f"theta0s must have shape (n_starts, p), got {theta0s.shape}")
-    if jax.tree.leaves(keys)[0].shape[0] != theta0s.shape[0]:
-        raise ValueError(f"need one key per start: {theta0s.shape[0]} starts")
-    states, row0 = _init_batch(spsa, cost, theta0s, keys, lower, upper)
+    z0s = _deprecated_start("multistart", "z0s", "theta0s", z0s, theta0s)
+    if keys is None:
+        raise TypeError("multistart() missing required argument: 'keys' (one PRNG key per start, e.g. "
+                        "jax.random.split(jax.random.key(0), n_starts))")
+    z0s = _as_float(z0s)
+    if z0s.ndim != 2:
+        raise ValueError(f"z0s must have shape (n_starts, p), got {z0s.shape}")
+    if jax.tree.leaves(keys)[0].shape[0] != z0s.shape[0]:
+        raise ValueError(f"need one key per start: {z0s.shape[0]} starts")
+    states, row0 = _init_batch(spsa, cost, z0s, keys, lower, upper)
     states, history, completed = _drive(spsa, cost, states, row0, _chunk_batch, chunk_size, progress,
-                                        f"SPSA x{theta0s.shape[0]}", axis=1)
+                                        desc or f"SPSA x{z0s.shape[0]}", axis=1)
     return _interrupted_if_short(_finalise_batch(spsa, cost, states, history), completed, spsa.num_iterations)
