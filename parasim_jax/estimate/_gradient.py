@@ -1,7 +1,12 @@
 """Gradient-based estimators on the same normalised box as SPSA, through JAX autodiff.
 
 Three estimators, each an equinox Module with ``init`` / ``step`` (pure, vmappable), run
-from many starts at once by :func:`fit_multistart` in compiled chunks with a progress bar:
+from many starts at once by :func:`fit_multistart` in compiled chunks with a progress bar.
+:func:`fit` / :func:`fit_multistart` are the one entry point for every optimiser: given an
+:class:`~parasim_jax.estimate.SPSA` (and ``key=``) they call SPSA's own
+:func:`~parasim_jax.estimate.minimize` / :func:`~parasim_jax.estimate.multistart` and return
+its :class:`~parasim_jax.estimate.SPSAResult`. ``z`` is always the normalised point in the
+box (``theta`` means physical values, :class:`~parasim_jax.estimate.ParameterSpace`).
 
 * :class:`ProjectedAdam` -- optax Adam on ``H(z)``, each iterate projected (clipped) onto
   the box ``[lower, upper]``; one reverse-mode gradient per iteration.
@@ -61,6 +66,7 @@ from .._interrupt import Interrupted
 from .._parallel import batch_vmap
 from .._types import Array, ArrayLike, Bool, Float, Int
 from ._driver import drive
+from ._spsa import SPSA, SPSAResult, minimize, multistart
 from ._uncertainty import BOUND_TOLERANCE, _check_bound_tol, active_mask as active_mask  # noqa: F401 (its old home)
 
 STOP_RUNNING = 0
@@ -776,7 +782,7 @@ def _fit_postfix(states) -> dict:
 
 
 def fit_multistart(
-    estimator: AbstractEstimator,
+    estimator: AbstractEstimator | SPSA,
     fn: Callable,
     z0s: ArrayLike,
     lower: ArrayLike = 0.0,
@@ -789,11 +795,38 @@ def fit_multistart(
     loss: str | None = None,
     f_scale: float | None = None,
     bound_tol: float = BOUND_TOLERANCE,
-) -> FitResult:
-    """Run ``estimator`` from every row of ``z0s`` at once, in compiled chunks.
+    key=None,
+) -> FitResult | SPSAResult:
+    """Run ``estimator`` from every row of ``z0s`` at once, in compiled chunks: the one entry
+    point for every optimiser of the library.
+
+    **SPSA.** With an :class:`~parasim_jax.estimate.SPSA` as the estimator this calls SPSA's
+    own :func:`~parasim_jax.estimate.multistart` (``fn`` the scalar cost ``H(z)``; it needs no
+    derivatives) and returns *its* result, an :class:`~parasim_jax.estimate.SPSAResult` (a
+    leading ``n_starts`` axis on every leaf), not a :class:`FitResult`. Then ``key=`` is
+    required: one PRNG key, split as ``jax.random.split(key, n_starts)`` (so ``key=k`` is the
+    same run as ``key=jax.random.split(k, n_starts)``), or one key per start (``(n_starts,)``
+    typed keys or ``(n_starts, 2)`` legacy keys). The box must be shared by all starts
+    (scalars or ``(p,)``), and ``fn_axes``, a robust ``loss``, ``f_scale`` and ``bound_tol``
+    do not apply (``TypeError``/``ValueError``). The two results share these fields:
+
+    ============================  =============================================================
+    :class:`FitResult`            :class:`~parasim_jax.estimate.SPSAResult`
+    ============================  =============================================================
+    ``z``, ``cost``               ``best_theta``, ``best_cost`` (the best evaluated iterate;
+                                  ``theta``, ``cost`` are the final iterate, the same point
+                                  with the default ``Blocking(0)`` unless a step tied)
+    ``history``                   ``history`` (another type: :class:`FitHistory` /
+                                  :class:`~parasim_jax.estimate.SPSAHistory`)
+    ``n_iterations``              -- (SPSA runs ``spsa.num_iterations``)
+    ``n_cost``                    ``n_evaluations``
+    ============================  =============================================================
+
+    (``theta`` in SPSAResult is a normalised point, SPSA's historic name for what is ``z`` here.)
 
     Args:
-        estimator: :class:`ProjectedAdam`, :class:`BoundedLBFGS`, :class:`LeastSquaresFit`.
+        estimator: :class:`ProjectedAdam`, :class:`BoundedLBFGS`, :class:`LeastSquaresFit`,
+            or :class:`~parasim_jax.estimate.SPSA` (see above).
         fn: ``H(z)`` (pure JAX scalar function, differentiable) or, for
             :class:`LeastSquaresFit`, the residual vector ``r(z)``; e.g.
             ``cost.normalised`` / ``cost.normalised_residuals`` of a :class:`PEMCost`.
@@ -819,22 +852,37 @@ def fit_multistart(
             (noise sigmas for a cost weighted by ``1 / sigma^2``), finite and ``> 0``.
         bound_tol: the fraction of each box width within which a parameter counts as on
             its bound in ``FitResult.active_mask`` (default 1e-3).
+        key: SPSA's PRNG key(s), required with an :class:`~parasim_jax.estimate.SPSA` and
+            refused (``TypeError``) by the other estimators, which are deterministic.
 
     Returns:
         :class:`FitResult` with a leading ``n_starts`` axis (with ``plain_cost``,
-        ``active_mask``, ``loss`` and ``f_scale`` filled in).
+        ``active_mask``, ``loss`` and ``f_scale`` filled in); with an
+        :class:`~parasim_jax.estimate.SPSA`, :func:`~parasim_jax.estimate.multistart`'s
+        :class:`~parasim_jax.estimate.SPSAResult` instead.
 
     Raises:
+        TypeError: ``key=`` given to a gradient estimator, or missing for SPSA; ``fn_axes``
+            or ``f_scale`` given with SPSA.
         ValueError: ``z0s`` not 2-D, a box of the wrong shape, an upper bound below its
             lower bound, ``chunk_size < 1``, an unknown ``loss`` (the known ones listed),
-            a robust loss for a scalar-cost estimator, an ``f_scale`` not finite and
-            ``> 0``, a ``bound_tol`` outside ``[0, 0.5)``.
+            a robust loss for a scalar-cost estimator or SPSA, an ``f_scale`` not finite and
+            ``> 0``, a ``bound_tol`` outside ``[0, 0.5)``; with SPSA a box per start, a
+            ``bound_tol`` other than the default, keys of the wrong number or shape.
         Interrupted: on Ctrl-C between chunks, carrying the :class:`FitResult` so far
-            (starts still running then have stop code ``STOP_INTERRUPTED``).
+            (starts still running then have stop code ``STOP_INTERRUPTED``), or SPSA's
+            :class:`~parasim_jax.estimate.SPSAResult`.
     """
+    _check_key(estimator, key, "fit_multistart")
+    z0_given = z0s
     z0s = jnp.asarray(z0s, dtype=float)
     if z0s.ndim != 2:
         raise ValueError(f"z0s must have shape (n_starts, p), got {z0s.shape}")
+    if isinstance(estimator, SPSA):
+        _check_spsa_options(z0s.shape[1:], lower, upper, chunk_size, fn_axes, loss, f_scale, bound_tol)
+        keys = _start_keys(key, z0s.shape[0])
+        return multistart(fn, z0_given, keys, lower, upper, spsa=estimator, chunk_size=chunk_size,
+                          progress=progress, desc=desc)
     try:
         lower = jnp.broadcast_to(jnp.asarray(lower, dtype=float), z0s.shape)
         upper = jnp.broadcast_to(jnp.asarray(upper, dtype=float), z0s.shape)
@@ -1033,12 +1081,80 @@ def fit_pooled(
                      active_mask=active_mask(col["best_z"], lo_all, hi_all, bound_tol), loss=loss_name, f_scale=scale)
 
 
-def fit(estimator: AbstractEstimator, fn: Callable, z0: ArrayLike, lower: ArrayLike = 0.0,
-        upper: ArrayLike = 1.0, **kwargs) -> FitResult:
+def fit(estimator: AbstractEstimator | SPSA, fn: Callable, z0: ArrayLike, lower: ArrayLike = 0.0,
+        upper: ArrayLike = 1.0, *, key=None, **kwargs) -> FitResult | SPSAResult:
     """One start of :func:`fit_multistart` (same arguments, ``loss=``, ``f_scale=`` and
-    ``bound_tol=`` included; leaves without the start axis)."""
+    ``bound_tol=`` included; leaves without the start axis).
+
+    With an :class:`~parasim_jax.estimate.SPSA` as the estimator it needs ``key=`` (one PRNG
+    key, used as it is) and returns :func:`~parasim_jax.estimate.minimize`'s
+    :class:`~parasim_jax.estimate.SPSAResult`, not a :class:`FitResult` (the fields they
+    share are listed in :func:`fit_multistart`): ``fit(spsa, cost, z0, key=k)`` is
+    ``minimize(cost, z0, k, 0, 1, spsa=spsa)``, bit for bit. (``fit_multistart`` splits a
+    single key per start, so its one-start run differs from this unless it is given
+    ``key=k[None]``.) A gradient estimator refuses ``key=`` (``TypeError``).
+    """
+    _check_key(estimator, key, "fit")
+    z0_given = z0
     z0 = jnp.asarray(z0, dtype=float)
     if z0.ndim != 1:
         raise ValueError(f"z0 must have shape (p,), got {z0.shape}")
+    if isinstance(estimator, SPSA):
+        unknown = set(kwargs) - {"chunk_size", "progress", "desc", "fn_axes", "loss", "f_scale", "bound_tol"}
+        if unknown:
+            raise TypeError(f"fit() got unexpected keyword argument(s) {sorted(unknown)}")
+        chunk_size, progress = kwargs.get("chunk_size", 10), kwargs.get("progress", True)
+        _check_spsa_options(z0.shape, lower, upper, chunk_size, kwargs.get("fn_axes"), kwargs.get("loss"),
+                            kwargs.get("f_scale"), kwargs.get("bound_tol", BOUND_TOLERANCE))
+        return minimize(fn, z0_given, key, lower, upper, spsa=estimator, chunk_size=chunk_size, progress=progress,
+                        desc=kwargs.get("desc") or "SPSA")
     res = fit_multistart(estimator, fn, z0[None], lower, upper, **kwargs)
     return jax.tree.map(lambda a: a[0], res)
+
+
+# -- SPSA through fit / fit_multistart --------------------------------------------------------
+
+
+def _check_key(estimator, key, func: str) -> None:
+    """``key=`` is SPSA's: required for it, refused by the (deterministic) gradient estimators."""
+    if isinstance(estimator, SPSA):
+        if key is None:
+            raise TypeError(f"{func}() with an SPSA estimator needs key= (a PRNG key, e.g. jax.random.key(0)): "
+                            "SPSA draws random perturbations")
+    elif key is not None:
+        raise TypeError(f"{func}() got key=, but {type(estimator).__name__} is deterministic and takes no PRNG "
+                        "key (key= is for an SPSA estimator)")
+
+
+def _check_spsa_options(shape, lower, upper, chunk_size, fn_axes, loss, f_scale, bound_tol) -> None:
+    """Refuse the :func:`fit_multistart` options that SPSA's own functions do not have."""
+    if fn_axes is not None:
+        raise TypeError("fn_axes= (a function per start) is not supported with an SPSA estimator: "
+                        "its starts share one cost")
+    if loss not in (None, "linear"):
+        check_loss(loss, 1.0)
+        raise ValueError(f"loss={loss!r} needs a residual estimator (LeastSquaresFit); SPSA minimises a scalar cost")
+    if f_scale is not None:
+        raise TypeError("f_scale= (a robust loss's scale) does not apply to an SPSA estimator")
+    if bound_tol != BOUND_TOLERANCE:
+        raise ValueError("bound_tol= does not apply to an SPSA estimator: its SPSAResult has no active_mask")
+    if chunk_size < 1:
+        raise ValueError(f"chunk_size must be >= 1, got {chunk_size}")
+    for name, b in (("lower", lower), ("upper", upper)):
+        if b is not None and jnp.ndim(b) > 1:
+            raise ValueError(f"{name} must be a scalar or (p,) = {tuple(shape)} with an SPSA estimator (one box for "
+                             f"every start), got shape {jnp.shape(b)}")
+    if lower is not None and upper is not None and not bool(jnp.all(jnp.asarray(upper) >= jnp.asarray(lower))):
+        raise ValueError("every upper bound must be at or above its lower bound")
+
+
+def _start_keys(key, n_starts: int):
+    """One PRNG key per start: a single key split as ``jax.random.split(key, n_starts)``, or
+    ``n_starts`` keys as they are (typed ``(n,)`` or legacy ``(n, 2)``)."""
+    key = key if isinstance(key, jax.Array) else jnp.asarray(key)
+    one = 0 if jax.dtypes.issubdtype(key.dtype, jax.dtypes.prng_key) else 1  # a single key's ndim
+    if key.ndim == one:
+        return jax.random.split(key, n_starts)
+    if key.ndim == one + 1 and key.shape[0] == n_starts:
+        return key
+    raise ValueError(f"key must be one PRNG key or one per start ({n_starts}), got shape {key.shape}")
