@@ -808,19 +808,16 @@ def fit_multistart(
     same run as ``key=jax.random.split(k, n_starts)``), or one key per start (``(n_starts,)``
     typed keys or ``(n_starts, 2)`` legacy keys). The box must be shared by all starts
     (scalars or ``(p,)``), and ``fn_axes``, a robust ``loss``, ``f_scale`` and ``bound_tol``
-    do not apply (``TypeError``/``ValueError``). The two results share these fields:
+    do not apply (``TypeError``/``ValueError``). How the two results' fields correspond:
 
-    ============================  =============================================================
-    :class:`FitResult`            :class:`~parasim_jax.estimate.SPSAResult`
-    ============================  =============================================================
-    ``z``, ``cost``               ``best_theta``, ``best_cost`` (the best evaluated iterate;
-                                  ``theta``, ``cost`` are the final iterate, the same point
-                                  with the default ``Blocking(0)`` unless a step tied)
-    ``history``                   ``history`` (another type: :class:`FitHistory` /
-                                  :class:`~parasim_jax.estimate.SPSAHistory`)
-    ``n_iterations``              -- (SPSA runs ``spsa.num_iterations``)
-    ``n_cost``                    ``n_evaluations``
-    ============================  =============================================================
+    * ``FitResult.z``, ``.cost`` (the best point and its cost) are ``SPSAResult.best_theta``,
+      ``.best_cost`` (the best evaluated iterate); ``SPSAResult.theta``, ``.cost`` are the
+      final iterate (the same point with the default ``Blocking(0)``, unless a later step
+      tied the cost);
+    * ``FitResult.history`` is a :class:`FitHistory`, ``SPSAResult.history`` an
+      :class:`~parasim_jax.estimate.SPSAHistory`;
+    * ``FitResult.n_cost`` and ``SPSAResult.n_evaluations`` both count cost evaluations; SPSA has no
+      ``n_iterations`` (it runs ``spsa.num_iterations``), ``stop`` or ``active_mask``.
 
     (``theta`` in SPSAResult is a normalised point, SPSA's historic name for what is ``z`` here.)
 
