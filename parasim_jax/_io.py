@@ -168,8 +168,10 @@ def figures_failed_markdown(failed: Mapping[str, str]) -> str:
 def run_header(tool: str, schema_version: int = 1) -> dict:
     """The first keys of every run folder's ``summary.json``, in this order:
     ``schema_version``, ``tool`` (the command that wrote it), ``created_utc`` (ISO 8601,
-    seconds) and ``parasim_jax_version``. The one place they are made: the study, the
-    simulation and a stopped run's summary all start with it."""
+    seconds) and ``parasim_jax_version``. The one place they are made: the summaries of the
+    study, the simulation, the diagnosis (``diagnosis.json``), the ingest (``ingest.json``),
+    the descent fit (``descent.json``) and a stopped run all start with it (the ingest's and
+    the descent's keep their own ``format`` and ``version`` after it)."""
     from ._version import __version__
 
     return {"schema_version": int(schema_version), "tool": tool,

@@ -124,7 +124,7 @@ def main(argv=None) -> int:
             print(f"WARNING: {w.message}", file=sys.stderr)
         with signals.hold():  # the numbers are written whatever signal comes now
             write_descent_run(fit, out, command=" ".join([TOOL, *(argv or sys.argv[1:])]),
-                              extra={"data_check": data_check})
+                              extra={"data_check": data_check}, tool=TOOL)
     print(f"wrote {Path(out).resolve()}")
     print(fit.summary())
     return 0

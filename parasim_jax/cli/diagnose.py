@@ -194,7 +194,7 @@ def main(argv: list[str] | None = None) -> int:
                       f"diagnosis is complete; profiles computed: {len(profiles)} of {len(args.profile)}")
         with signals.hold():  # the numbers are written whatever comes now; a signal skips the figures left
             s = write_diagnosis_run(diag, out_dir, truth=truth_path, extra=extra, status=status,
-                                    status_reason=reason, signals=signals)
+                                    status_reason=reason, signals=signals, tool=tool)
             if profiles:
                 from .._io import atomic_write_json
 

@@ -129,7 +129,7 @@ def main(argv: list[str] | None = None) -> int:
                   f"holds too few samples of {', '.join(f'{c} ({n})' for c, n in short.items())}; a flight-data file "
                   f"needs at least {MIN_SAMPLES} per channel (choose a longer --window)", file=sys.stderr)
             return EXIT_BAD_INPUT
-        report = write_ingest(ing, out, signals=signals)
+        report = write_ingest(ing, out, signals=signals, tool=TOOL)
     if report["status"] == "interrupted":
         print(f"interrupted: wrote {out.resolve()} with the numbers; the figure was skipped", file=sys.stderr)
         return EXIT_INTERRUPTED

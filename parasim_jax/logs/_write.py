@@ -5,7 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from ..data._flightdata import write_flight_data
-from .._io import atomic_write_json, clear_run_folder, save_figures
+from .._io import atomic_write_json, clear_run_folder, run_header, save_figures
 
 #: Every file :func:`write_ingest` writes (removed first when a folder is reused), with the
 #: temporary names of the dataset's two files.
@@ -13,10 +13,12 @@ RUN_FILES = ("flight.csv", "flight.json", "ingest.json", "summary.json", "figure
              ".flight.tmp.csv", ".flight.tmp.json")
 
 
-def write_ingest(ing, out_dir, *, signals=None) -> dict:
+def write_ingest(ing, out_dir, *, signals=None, tool: str = "parasim_jax.logs.write_ingest") -> dict:
     """Write ``flight.csv`` + ``flight.json`` (the FlightData), ``ingest.json`` (the report,
     with ``status``; also as ``summary.json``, the run-folder contract's name) and
-    ``figures/ingest.png``; returns the ``ingest.json`` contents.
+    ``figures/ingest.png``; returns the ``ingest.json`` contents. ``ingest.json`` starts with
+    the run folders' header (:func:`parasim_jax._io.run_header`, ``tool``: the command that
+    wrote it), then its own ``format`` and ``version``.
 
     The folder's previous run files are removed first (a folder never mixes two runs); the
     JSON and CSV files are written to temporary names and renamed; a figure that fails to
@@ -36,7 +38,7 @@ def write_ingest(ing, out_dir, *, signals=None) -> dict:
         write_flight_data(ing.flight, tmp)
         tmp.replace(out / "flight.csv")
         tmp.with_suffix(".json").replace(out / "flight.json")
-        report = {"format": "parasim_jax.ingest", "version": 1, "status": "complete", **ing.report,
+        report = {**run_header(tool), "format": "parasim_jax.ingest", "version": 1, "status": "complete", **ing.report,
                   "flight": {"csv": "flight.csv", "json": "flight.json", "samples": len(ing.flight),
                              "t0": float(ing.flight.t[0]), "t1": float(ing.flight.t[-1])},
                   "figures": [], "figures_failed": {}}

@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 from matplotlib.figure import Figure
 
-from .._io import atomic_write_text, clear_run_folder
+from .._io import atomic_write_text, clear_run_folder, run_header
 
 _UNITS = {"X": "m", "Y": "m", "Z": "m", "Xdot": "m/s", "Ydot": "m/s", "Zdot": "m/s"}
 
@@ -44,15 +44,18 @@ def descent_figure(fit) -> Figure:
     return fig
 
 
-def write_descent_run(fit, out_dir, *, command: str = "", extra: dict | None = None) -> dict:
+def write_descent_run(fit, out_dir, *, command: str = "", extra: dict | None = None,
+                      tool: str = "parasim_jax.report.write_descent_run") -> dict:
     """Write ``descent.json`` (every number, ``status``), ``report.md`` and
     ``figures/descent.png``: numbers first, each file atomically; a figure that fails is
-    reported, never loses the numbers. Returns the ``descent.json`` contents."""
+    reported, never loses the numbers. ``descent.json`` starts with the run folders' header
+    (:func:`parasim_jax._io.run_header`, ``tool``: the command that wrote it), then its own
+    ``format`` and ``version``. Returns the ``descent.json`` contents."""
     out = Path(out_dir)
     clear_run_folder(out, ("descent.json", "report.md", "figures/descent.png"))
     (out / "figures").mkdir(parents=True, exist_ok=True)
-    summary = {"format": "parasim_jax.descent", "version": 1, "status": "complete", "data": fit.data.name,
-               "command": command, **fit.to_dict(), **(extra or {})}
+    summary = {**run_header(tool), "format": "parasim_jax.descent", "version": 1, "status": "complete",
+               "data": fit.data.name, "command": command, **fit.to_dict(), **(extra or {})}
     atomic_write_text(out / "descent.json", json.dumps(summary, indent=2, allow_nan=False) + "\n")
     figure_error = None
     try:

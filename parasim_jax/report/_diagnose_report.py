@@ -299,7 +299,7 @@ RUN_FILES = ("diagnosis.json", "summary.json", "ranking.csv", "report.md", "nomi
 
 
 def write_diagnosis_run(diag, out_dir, truth=None, status: str = "complete", extra=None, status_reason=None,
-                        signals=None) -> dict:
+                        signals=None, tool: str = "parasim_jax.report.write_diagnosis_run") -> dict:
     """Write a diagnosis run folder: the numbers first -- ``diagnosis.json`` (also as
     ``summary.json``) and ``ranking.csv`` -- then ``figures/*.png`` and ``report.md``. Every
     file is written under a temporary name and renamed; the files of an earlier run in the
@@ -307,10 +307,12 @@ def write_diagnosis_run(diag, out_dir, truth=None, status: str = "complete", ext
     (the numbers are kept). ``extra`` (JSON-ready: the command line, the data check) is kept
     under ``extra``. With ``signals`` (a :class:`~parasim_jax._interrupt.StopSignals`), a
     signal that arrives while the figures are drawn skips those left (``status``
-    interrupted; the numbers are complete). Returns the JSON dict (with ``status``)."""
+    interrupted; the numbers are complete). The JSON starts with the run folders' header
+    (:func:`parasim_jax._io.run_header`, ``tool``: the command that wrote it). Returns the JSON
+    dict (with ``status``)."""
     import io
 
-    from .._io import atomic_write_text, clear_run_folder
+    from .._io import atomic_write_text, clear_run_folder, run_header
 
     out = Path(out_dir)
     (out / "figures").mkdir(parents=True, exist_ok=True)
@@ -318,7 +320,7 @@ def write_diagnosis_run(diag, out_dir, truth=None, status: str = "complete", ext
     from ..data import read_truth
 
     truth_dict = read_truth(truth) if isinstance(truth, (str, Path)) else truth
-    s = diag.to_dict()
+    s = {**run_header(tool), **diag.to_dict()}
     s["status"] = status
     s["status_reason"] = status_reason
     if extra is not None:
