@@ -17,6 +17,7 @@ constant, and AIC = chi2 + 2 p, BIC = chi2 + p ln N.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import time
 from typing import Mapping, Sequence
@@ -183,6 +184,14 @@ def _first_line(obj) -> str:
     return doc.split("\n\n")[0].replace("\n", " ")
 
 
+@contextlib.contextmanager
+def _timed(timings: dict, key: str):
+    """Record the seconds the ``with`` block took as ``timings[key]`` (not when it raises)."""
+    t0 = time.perf_counter()
+    yield
+    timings[key] = time.perf_counter() - t0
+
+
 def diagnose(
     data,
     candidates: Mapping[str, AbstractEffect] | None = None,
@@ -214,6 +223,14 @@ def diagnose(
     """Diagnose what the model is missing for ``data``: residual analysis, identifiability,
     a score test of every candidate effect, refits of the top ones, a ranking in plain words,
     the library-independent force hint and (with ``add``) the cost ladder.
+
+    The stages, in order (each a private function of this module, timed under its key of
+    :attr:`Diagnosis.timings`): ``setup`` (the :class:`CandidateModels`), ``nominal_fit``
+    (:func:`_nominal_stage`; then the periodic candidates' periods, :func:`tune_periods`),
+    ``score_tests_and_identifiability`` (:func:`_score_stage`), ``refits``
+    (:func:`_refit_stage`), ``selection`` (:func:`_selection_stage`), ``hint``, ``ladder``
+    (:func:`_ladder_stage`), ``periodicity_and_localisation`` (:func:`_finish`), ``total``;
+    then the verdict.
 
     Args:
         data: :class:`~parasim_jax.data.FlightData` (measured channels and wind inputs).
@@ -257,11 +274,54 @@ def diagnose(
         :class:`Diagnosis`.
     """
     timings = {}
-    t0 = time.perf_counter()
-    if search is None:
-        search = CandidateModels(data, candidates, space=space, channels=channels, system=system,
-                                 atmosphere=atmosphere, batch=4, iterations=iterations, ftol=ftol, patience=patience)
-    add = list(add)
+    with _timed(timings, "setup"):
+        if search is None:
+            search = CandidateModels(data, candidates, space=space, channels=channels, system=system,
+                                     atmosphere=atmosphere, batch=4, iterations=iterations, ftol=ftol,
+                                     patience=patience)
+        add = list(add)
+        _check_options(search, add, top, max_effects)
+        warming = search.warm_up() if warm_up else None
+
+    with _timed(timings, "nominal_fit"):
+        theta0, yhat0 = _nominal_stage(search, theta, n_starts=n_starts, seed=seed, progress=progress)
+    if finished is not None:
+        finished["nominal_theta"] = {n: float(v) for n, v in zip(search.base.names, theta0[:search.n_base])}
+        finished["nominal_fit_s"] = timings["nominal_fit"]
+    periods = tune_periods(search, yhat0, level)
+
+    with _timed(timings, "score_tests_and_identifiability"):
+        results, ident, by_score = _score_stage(search, theta0)
+    with _timed(timings, "refits"):
+        nominal, z_start = _refit_stage(search, results, by_score, theta0, top=top,
+                                        refit_all_significant=refit_all_significant,
+                                        min_distinguishability=min_distinguishability,
+                                        also_from_estimate=also_from_estimate, level=level, progress=progress)
+    with _timed(timings, "selection"):
+        claims = _selection_stage(search, results, by_score, nominal, level=level, max_effects=max_effects,
+                                  aic_margin=aic_margin, progress=progress)
+    with _timed(timings, "hint"):
+        force = _hint(search, nominal) if hint else None
+    with _timed(timings, "ladder"):
+        ladder = _ladder_stage(search, nominal, add, z_start, progress=progress)
+
+    diag = Diagnosis(
+        dataset=data.name if hasattr(data, "name") else "data", channels=search.channels, names=search.names,
+        sigma=dict(zip(search.channels, map(float, search.sigma))), nominal=nominal, identifiability=ident,
+        verdict="", hint=force, ladder=ladder, timings=timings, level=level, aic_margin=aic_margin, search=search,
+        tuned_periods=periods, **claims,
+    )
+    with _timed(timings, "periodicity_and_localisation"):
+        _finish(diag, level)
+    timings["total"] = sum(v for k, v in timings.items() if k != "total")
+    diag.verdict = verdict(diag)
+    if warming is not None:
+        warming.join()  # long done by now; no compiling thread is left running at exit
+    return diag
+
+
+def _check_options(search: CandidateModels, add: list, top: int, max_effects: int) -> None:
+    """Refuse ``add`` labels that are not candidates, ``top < 1`` and ``max_effects < 0``."""
     unknown = [a for a in add if a not in search.groups]
     if unknown:
         raise KeyError(f"--add: unknown effect(s) {unknown}; candidates are {list(search.groups)}")
@@ -269,11 +329,17 @@ def diagnose(
         raise ValueError(f"top must be >= 1, got {top}")
     if max_effects < 0:
         raise ValueError(f"max_effects must be >= 0, got {max_effects}")
-    warming = search.warm_up() if warm_up else None
-    timings["setup"] = time.perf_counter() - t0
 
-    # 1. the nominal fit
-    t0 = time.perf_counter()
+
+def _nominal_stage(search: CandidateModels, theta, *, n_starts: int, seed: int,
+                   progress: bool) -> tuple[np.ndarray, np.ndarray]:
+    """Stage 1, the nominal fit: Levenberg-Marquardt from ``n_starts`` starts (the nominal
+    model and random theta_1..7 drawn from ``seed``) keeping the lowest PEM cost, or the given
+    base estimate ``theta`` (vector or ``{name: value}``) with the effects off. Sets the noise
+    ``search.sigma`` from that estimate's residuals.
+
+    Returns ``(theta0, yhat0)``: the full (augmented) parameter vector and its prediction
+    ``(n, k)``. Raises ValueError on a ``theta`` of the wrong shape or a failing simulation."""
     nb = search.n_base
     if theta is None:
         z0 = np.tile(search.z_off, (max(n_starts, 1), 1))
@@ -292,39 +358,62 @@ def diagnose(
     if int(status0[0]) != 0:
         raise ValueError("the nominal model's simulation fails at the starting estimate; check the data and theta")
     search.set_noise(yhat0[0])
-    timings["nominal_fit"] = time.perf_counter() - t0
-    if finished is not None:
-        finished["nominal_theta"] = {n: float(v) for n, v in zip(search.base.names, theta0[:nb])}
-        finished["nominal_fit_s"] = timings["nominal_fit"]
-    periods = tune_periods(search, yhat0[0], level)
+    return theta0, yhat0[0]
 
-    # 2. score tests and identifiability at the nominal estimate
-    t0 = time.perf_counter()
+
+def _score_stage(search: CandidateModels, theta0: np.ndarray) -> tuple[dict, Identifiability, list]:
+    """Stage 2, at the nominal estimate ``theta0``: every candidate's score test and the base
+    parameters' identifiability.
+
+    Returns ``(results, ident, by_score)``: ``{label: CandidateResult}`` (not yet refitted),
+    the :class:`Identifiability` and the labels by the score's predicted reduction, largest
+    first."""
     scores = search.score_tests(theta0)
     ident = search.identifiability(theta0)
-    timings["score_tests_and_identifiability"] = time.perf_counter() - t0
     results = {lab: CandidateResult(label=lab, description=_first_line(search.candidates[lab]),
                                     parameters=tuple(search.names[i] for i in search.groups[lab]),
                                     score=s[0], score_dof=s[1], score_p=s[2], distinguishability=s[3],
                                     mimicked_by=s[4], predicted_reduction=s[5], relative_se=s[6])
                for lab, s in scores.items()}
-    m = len(results)
     by_score = sorted(results, key=lambda k: -results[k].predicted_reduction)
+    return results, ident, by_score
 
-    # 3. polish the nominal model, then refit the candidates from its optimum. The score
-    #    test is local (a glide, for one, barely shows at "effect off" when the fitted
-    #    heading is arbitrary), so by default every candidate whose score is significant and
-    #    that the base parameters cannot mimic is refitted, and at least the `top` by score.
-    t0 = time.perf_counter()
-    if refit_all_significant:
-        chosen = by_score[:top] + [k for k in by_score[top:] if results[k].score_p < level / m
-                                   and results[k].distinguishability >= min_distinguishability
-                                   and results[k].relative_se < 1.0]
-        # an effect that is not testable at "effect off" (it declares refit starts: a layer
-        # whose centre is unidentifiable while its strength is 0) is always refitted
-        chosen += [k for k in by_score if k not in chosen and hasattr(search.candidates[k], "refit_starts")]
-    else:
-        chosen = by_score[:top]
+
+def _refit_choice(search: CandidateModels, results: dict, by_score: list, *, top: int, refit_all_significant: bool,
+                  min_distinguishability: float, level: float) -> list:
+    """The candidates to refit: the ``top`` by score and (``refit_all_significant``) every
+    other whose score is significant (Bonferroni over the candidates), that the base
+    parameters cannot mimic and whose relative SE is below 1, and every one that declares
+    refit starts."""
+    if not refit_all_significant:
+        return by_score[:top]
+    m = len(results)
+    chosen = by_score[:top] + [k for k in by_score[top:] if results[k].score_p < level / m
+                               and results[k].distinguishability >= min_distinguishability
+                               and results[k].relative_se < 1.0]
+    # an effect that is not testable at "effect off" (it declares refit starts: a layer
+    # whose centre is unidentifiable while its strength is 0) is always refitted
+    chosen += [k for k in by_score if k not in chosen and hasattr(search.candidates[k], "refit_starts")]
+    return chosen
+
+
+def _refit_stage(search: CandidateModels, results: dict, by_score: list, theta0: np.ndarray, *, top: int,
+                 refit_all_significant: bool, min_distinguishability: float, also_from_estimate: bool, level: float,
+                 progress: bool) -> tuple[ModelFit, np.ndarray]:
+    """Stage 3: polish the nominal model, then refit the chosen candidates
+    (:func:`_refit_choice`) from its optimum, all in one work pool; the refits are judged into
+    ``results`` (updated in place: each refitted :class:`CandidateResult` gets its ``refit``).
+
+    The score test is local (a glide, for one, barely shows at "effect off" when the fitted
+    heading is arbitrary), so by default every candidate whose score is significant and that
+    the base parameters cannot mimic is refitted, and at least the ``top`` by score.
+
+    Returns ``(nominal, z_start)``: the polished nominal :class:`ModelFit` (the best of the
+    polish and ``theta0``) and the normalised start the refits used (the ladder's too)."""
+    nb = search.n_base
+    m = len(results)
+    chosen = _refit_choice(search, results, by_score, top=top, refit_all_significant=refit_all_significant,
+                           min_distinguishability=min_distinguishability, level=level)
     # The polish starts from the current estimate's model factors (theta_1..7, pulled 2 %
     # inside the box: a factor the nominal fit pushed onto a bound cannot leave it in the
     # sine coordinates of the box) with the initial states re-initialised from the data's
@@ -359,10 +448,21 @@ def diagnose(
     later = iter(out[n_pol + len(chosen):])
     fits = [early[lab] if k == 1 else next(later) for lab, k, _ in plan["jobs"]]
     _judge_best(search, results, chosen, plan["jobs"], fits, nominal, level=level, m=m)
-    timings["refits"] = time.perf_counter() - t0
+    return nominal, z_start
 
-    # 4. forward selection: the best claimable effect, then the best addition to it, ...
-    t0 = time.perf_counter()
+
+def _selection_stage(search: CandidateModels, results: dict, by_score: list, nominal: ModelFit, *, level: float,
+                     max_effects: int, aic_margin: float, progress: bool) -> dict:
+    """Stage 4, forward selection (:func:`forward_selection`): the best claimable effect,
+    then the best addition to it, ...; then the claims: the effects added are ``found`` only
+    if together they explain at least :data:`MIN_EXPLAINED` of the nominal misfit above the
+    noise (else they are ``partial``), and the refitted claimable candidates whose AIC is
+    within ``aic_margin`` of the first found are ``indistinguishable`` from it.
+
+    Returns the :class:`Diagnosis` fields ``candidates`` (``results`` in ranking order: the
+    refitted by AIC, then the others by score), ``ranking``, ``found``, ``indistinguishable``,
+    ``selection``, ``partial`` and ``explained`` (0 when nothing was added) as a dict."""
+    m = len(results)
     selection = forward_selection(search, results, nominal, level=level, m=m, max_effects=max_effects,
                                   progress=progress)
     refitted = sorted([k for k in results if results[k].refit is not None], key=lambda k: results[k].refit.aic)
@@ -378,41 +478,32 @@ def diagnose(
         a0 = results[found[0]].refit.aic
         alike = [k for k in refitted if k != found[0] and k not in found and results[k].claimable
                  and results[k].refit.aic - a0 < aic_margin]
-    results = {k: results[k] for k in ranking}
-    timings["selection"] = time.perf_counter() - t0
+    return dict(candidates={k: results[k] for k in ranking}, ranking=ranking, found=found, indistinguishable=alike,
+                selection=selection, partial=partial, explained=explained if (found or partial) else 0.0)
 
-    # 5. the library-independent hint
-    t0 = time.perf_counter()
-    force = _hint(search, nominal) if hint else None
-    timings["hint"] = time.perf_counter() - t0
 
-    # 6. the ladder
-    t0 = time.perf_counter()
-    ladder = []
-    if add:
-        steps = [tuple(add[: i + 1]) for i in range(len(add))]
-        ladder = [nominal] + search.fit([(s, z_start, {}) for s in steps], progress=progress, desc="ladder")
-    timings["ladder"] = time.perf_counter() - t0
+def _ladder_stage(search: CandidateModels, nominal: ModelFit, add: list, z_start: np.ndarray, *,
+                  progress: bool) -> list:
+    """Stage 6, the cost ladder: the nominal fit, then the models with the first 1, 2, ...
+    effects of ``add`` switched on, each fitted from ``z_start``. Returns ``[ModelFit]``
+    (empty without ``add``)."""
+    if not add:
+        return []
+    steps = [tuple(add[: i + 1]) for i in range(len(add))]
+    return [nominal] + search.fit([(s, z_start, {}) for s in steps], progress=progress, desc="ladder")
 
-    diag = Diagnosis(
-        dataset=data.name if hasattr(data, "name") else "data", channels=search.channels, names=search.names,
-        sigma=dict(zip(search.channels, map(float, search.sigma))), nominal=nominal, identifiability=ident,
-        candidates=results, ranking=ranking, found=found, indistinguishable=alike, verdict="", hint=force,
-        ladder=ladder, timings=timings, level=level, aic_margin=aic_margin, search=search, selection=selection,
-        tuned_periods=periods, partial=partial, explained=explained if (found or partial) else 0.0,
-    )
-    t0 = time.perf_counter()
+
+def _finish(diag: Diagnosis, level: float) -> None:
+    """The last stage, on the best model's fit (:attr:`Diagnosis.best_fit`): its residuals'
+    periodicity, its identifiability (only when effects were found: else it is the nominal's)
+    and where its residuals depart from the noise. Sets ``diag.periodic``,
+    ``diag.best_identifiability`` and ``diag.localisation``; returns nothing."""
+    search = diag.search
     best_fit = diag.best_fit
     diag.periodic = _periodic_residuals(search, best_fit, level)
-    if found:
-        diag.best_identifiability = search.identifiability(best_fit.theta, effects=tuple(found))
+    if diag.found:
+        diag.best_identifiability = search.identifiability(best_fit.theta, effects=tuple(diag.found))
     diag.localisation = localise_fit(search, best_fit, level)
-    timings["periodicity_and_localisation"] = time.perf_counter() - t0
-    timings["total"] = sum(v for k, v in timings.items() if k != "total")
-    diag.verdict = verdict(diag)
-    if warming is not None:
-        warming.join()  # long done by now; no compiling thread is left running at exit
-    return diag
 
 
 def tune_periods(search: "CandidateModels", yhat: np.ndarray, level: float) -> dict:
