@@ -413,6 +413,8 @@ def test_compare_interrupted_keeps_the_methods_that_finished(short_data, tmp_pat
         s = json.loads((out / name).read_text())
         assert s["status"] == "interrupted" and s["methods_not_run"] == ["adam", "lbfgs"]
         assert list(s["methods"]) == ["lm"] and s["config"]["methods"] == ["lm"]
+        assert list(s)[:5] == ["schema_version", "tool", "created_utc", "parasim_jax_version", "config"]
+        assert s["tool"] == "python -m parasim_jax.compare"
     assert (out / "costs.csv").read_text().count("\nlm,") == 2
     assert (out / "figures" / "compare.png").read_bytes()[:4] == b"\x89PNG"
     assert "**Interrupted:" in (out / "compare.md").read_text()

@@ -163,7 +163,7 @@ def main(argv: list[str] | None = None) -> int:
             print(f"interrupted ({how}): writing the run folder with the methods that finished "
                   f"({', '.join(result.runs)})", file=sys.stderr)
         s = write_compare_run(result, out_dir, truth=truth_path, status="interrupted" if not_run else "complete",
-                              status_reason=reason, not_run=not_run, signals=signals)
+                              status_reason=reason, not_run=not_run, signals=signals, tool=tool)
     print(f"wrote {Path(out_dir).resolve()}")
     print(compare_table(s))
     w = s["fastest_autodiff_to_spsa_median"]

@@ -179,7 +179,8 @@ RUN_FILES = ("compare.json", "summary.json", "costs.csv", "compare.md", "figures
 
 
 def write_compare_run(result, out, truth: Mapping | str | None = None, *, status: str = "complete",
-                      status_reason: str | None = None, not_run=(), signals=None) -> dict:
+                      status_reason: str | None = None, not_run=(), signals=None,
+                      tool: str = "parasim_jax.report.write_compare_run") -> dict:
     """Write the comparison's run folder, the numbers first: ``compare.json`` (also as
     ``summary.json``, the run-folder contract's name) and ``costs.csv``, then
     ``figures/compare.png``, then ``compare.md``; returns the summary.
@@ -192,7 +193,8 @@ def write_compare_run(result, out, truth: Mapping | str | None = None, *, status
     while the numbers are written.
     """
     from .._interrupt import NoSignals
-    from .._io import STATUSES, atomic_write_json, atomic_write_text, clear_run_folder, figures_failed_markdown, save_figures
+    from .._io import (STATUSES, atomic_write_json, atomic_write_text, clear_run_folder, figures_failed_markdown,
+                       run_header, save_figures)
 
     if status not in STATUSES:
         raise ValueError(f"status must be one of {STATUSES}, got {status!r}")
@@ -202,7 +204,7 @@ def write_compare_run(result, out, truth: Mapping | str | None = None, *, status
         out.mkdir(parents=True, exist_ok=True)
         clear_run_folder(out, RUN_FILES)
         truth_d = _load_truth(truth)[0]
-        s = compare_summary(result, truth_d)
+        s = {**run_header(tool), **compare_summary(result, truth_d)}
         floor = None
         if truth_d is not None:
             from ..data._synthetic import noise_floor
