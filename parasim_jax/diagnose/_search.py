@@ -70,6 +70,10 @@ class Diagnosis:
             best refit, else the nominal fit): :func:`~parasim_jax.diagnose._periodic.spectral_peak`,
             with ``significant`` (p <= level / number of channels, and an amplitude above twice
             the noise sigma).
+        air_profile, force_profile: the library-free corrections :func:`diagnose` ran with
+            ``profiles=("air", ...)`` / ``("force", ...)`` (an
+            :class:`~parasim_jax.diagnose._nonparametric.AirProfile` in height, a
+            :class:`~parasim_jax.diagnose._nonparametric.ForceProfile` in time), else None.
     """
 
     dataset: str
@@ -94,6 +98,7 @@ class Diagnosis:
     selection: list = dataclasses.field(default_factory=list)
     localisation: object = None
     air_profile: object = None
+    force_profile: object = None
     tuned_periods: dict = dataclasses.field(default_factory=dict)
     partial: list = dataclasses.field(default_factory=list)
     explained: float = 0.0
@@ -156,6 +161,7 @@ class Diagnosis:
             "residual_periods": self.periodic,
             "localisation": None if self.localisation is None else self.localisation.to_dict(),
             "air_profile": None if self.air_profile is None else self.air_profile.to_dict(),
+            "force_profile": None if self.force_profile is None else self.force_profile.to_dict(),
             "found": self.found,
             "claims": ("found lists the effects claimed, in the order the forward selection added them; partial the "
                        "effects it added that together explain less than MIN_EXPLAINED of the misfit above the noise"),
@@ -219,6 +225,7 @@ def diagnose(
     max_effects: int = 3,
     finished: dict | None = None,
     warm_up: bool = True,
+    profiles: Sequence[str] = (),
 ) -> Diagnosis:
     """Diagnose what the model is missing for ``data``: residual analysis, identifiability,
     a score test of every candidate effect, refits of the top ones, a ranking in plain words,
@@ -229,8 +236,8 @@ def diagnose(
     (:func:`_nominal_stage`; then the periodic candidates' periods, :func:`tune_periods`),
     ``score_tests_and_identifiability`` (:func:`_score_stage`), ``refits``
     (:func:`_refit_stage`), ``selection`` (:func:`_selection_stage`), ``hint``, ``ladder``
-    (:func:`_ladder_stage`), ``periodicity_and_localisation`` (:func:`_finish`), ``total``;
-    then the verdict.
+    (:func:`_ladder_stage`), ``periodicity_and_localisation`` (:func:`_finish`), ``profiles``
+    (:func:`_profile_stage`; only with ``profiles``), ``total``; then the verdict.
 
     Args:
         data: :class:`~parasim_jax.data.FlightData` (measured channels and wind inputs).
@@ -269,10 +276,27 @@ def diagnose(
         warm_up: compile the later stages' programs in a background thread while the
             nominal fit runs (:meth:`CandidateModels.warm_up`; same results, a shorter
             first call).
+        profiles: library-free discovery after the search: ``"air"`` runs
+            :func:`~parasim_jax.air_profile` (a smooth air-velocity correction in height),
+            ``"force"`` :func:`~parasim_jax.force_profile` (a smooth force in time), each with
+            this diagnosis's base space, channels, system, atmosphere and ``iterations``
+            (their own nominal fit and defaults otherwise: they take no start estimate), into
+            :attr:`Diagnosis.air_profile` / :attr:`Diagnosis.force_profile`, with their
+            sentences in the verdict and their ``to_dict`` in :meth:`Diagnosis.to_dict`;
+            timed under ``timings["profiles"]``. Default none (each is a fit of its own:
+            tens of seconds to minutes).
 
     Returns:
         :class:`Diagnosis`.
+
+    Raises:
+        ValueError: a ``profiles`` name other than ``"air"`` and ``"force"``, ``"air"`` on
+            data without a ``Z`` channel or ``iterations < 2`` with ``profiles`` (all before
+            any fit); a ``theta`` of the wrong shape, a failing nominal simulation, ``top < 1``
+            or ``max_effects < 0``.
+        KeyError: an ``add`` label that is not a candidate.
     """
+    profiles = _check_profiles(profiles, data, iterations)
     timings = {}
     with _timed(timings, "setup"):
         if search is None:
@@ -313,11 +337,34 @@ def diagnose(
     )
     with _timed(timings, "periodicity_and_localisation"):
         _finish(diag, level)
+    if profiles:
+        with _timed(timings, "profiles"):
+            _profile_stage(diag, data, profiles, iterations=iterations, progress=progress)
     timings["total"] = sum(v for k, v in timings.items() if k != "total")
     diag.verdict = verdict(diag)
     if warming is not None:
         warming.join()  # long done by now; no compiling thread is left running at exit
     return diag
+
+
+#: The library-free profiles :func:`diagnose` can run (``profiles=``), with their function.
+PROFILES = ("air", "force")
+
+
+def _check_profiles(profiles, data, iterations: int) -> tuple[str, ...]:
+    """``profiles`` as a tuple without repeats (a single name may be given as a string);
+    ValueError, before any work, for a name not in :data:`PROFILES`, ``"air"`` on data
+    without a ``Z`` channel, or ``iterations < 2`` (the profiles' fits need 2)."""
+    names = (profiles,) if isinstance(profiles, str) else tuple(profiles)
+    unknown = [p for p in names if p not in PROFILES]
+    if unknown:
+        raise ValueError(f"profiles: unknown {unknown}; the allowed values are {list(PROFILES)}")
+    names = tuple(dict.fromkeys(names))
+    if "air" in names and "Z" not in getattr(data, "channels", {}):
+        raise ValueError("profiles: 'air' needs a Z channel for the heights; the data has none")
+    if names and not (isinstance(iterations, (int, np.integer)) and iterations >= 2):
+        raise ValueError(f"profiles: the profiles' fits need iterations >= 2 (an integer), got {iterations!r}")
+    return names
 
 
 def _check_options(search: CandidateModels, add: list, top: int, max_effects: int) -> None:
@@ -491,6 +538,24 @@ def _ladder_stage(search: CandidateModels, nominal: ModelFit, add: list, z_start
         return []
     steps = [tuple(add[: i + 1]) for i in range(len(add))]
     return [nominal] + search.fit([(s, z_start, {}) for s in steps], progress=progress, desc="ladder")
+
+
+def _profile_stage(diag: Diagnosis, data, profiles: tuple[str, ...], *, iterations: int, progress: bool) -> None:
+    """After the search, the library-free profiles named in ``profiles`` (see
+    :func:`diagnose`): :func:`~parasim_jax.air_profile` into ``diag.air_profile`` and
+    :func:`~parasim_jax.force_profile` into ``diag.force_profile``, on the same base space,
+    channels, system and atmosphere as the search (``diag.search``), ``iterations`` LM steps
+    per fit and their own defaults otherwise. Their fits start from their own nominal fit:
+    their API takes no start estimate. Returns nothing."""
+    from ._nonparametric import air_profile, force_profile
+
+    search = diag.search
+    common = dict(system=search.cost.system, atmosphere=search.cost.atmosphere, space=search.base,
+                  channels=search.channels, iterations=int(iterations), progress=progress)
+    if "air" in profiles:
+        diag.air_profile = air_profile(data, **common)
+    if "force" in profiles:
+        diag.force_profile = force_profile(data, **common)
 
 
 def _finish(diag: Diagnosis, level: float) -> None:

@@ -79,7 +79,7 @@ def verdict(diag: Diagnosis) -> str:
         else:
             lines.append("Nothing in the library explains the misfit. No effect is claimed: " + (why + "." if why else "")
                          + tail)
-        if not nom.residuals.passes:
+        if not nom.residuals.passes and getattr(diag, "air_profile", None) is None:
             lines.append("Library-free next steps: ps.air_profile(data) estimates a smoothing-spline air-velocity "
                          "correction against height with the parameters (with SE bands, plain words and a ready-to-"
                          "paste AbstractEffect template); the localisation below says where to look.")
@@ -93,6 +93,12 @@ def verdict(diag: Diagnosis) -> str:
         sent = prof.sentences()
         if sent:
             lines.append("Library-free air-velocity profile (a smoothing spline in height fitted with the parameters): "
+                         + " ".join(sent))
+    prof = getattr(diag, "force_profile", None)
+    if prof is not None:
+        sent = prof.sentences()
+        if sent:
+            lines.append("Library-free force profile (a smoothing spline in time fitted with the parameters): "
                          + " ".join(sent))
     weak = [r for r in c.values() if r.distinguishability < 0.2 and r.mimicked_by and not r.claimable
             and r.label not in diag.found]

@@ -1,0 +1,82 @@
+"""diagnose() as a sequence of stage functions, and its ``profiles=`` option (the library-free
+air / force profiles run after the search, attached to the Diagnosis and told in its verdict).
+
+The run here is kept short: the hidden wind-shear flight's first 40 s, the current estimate
+given (the truth, so no nominal fit), one candidate, a few LM steps, no selection, no hint.
+Bit-identity of the stage split with the former one-function diagnose() was checked outside
+the suite (a whole diagnosis compared field by field before and after the split).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import time
+from pathlib import Path
+
+import pytest
+
+import parasim_jax as ps
+from parasim_jax.data import read_flight_data, read_truth
+from parasim_jax.diagnose import _search
+from parasim_jax.model._library import effect_library
+
+DATA = Path(__file__).resolve().parents[1] / "data" / "hidden_effects"
+
+#: diagnose's timings keys, in the order its stages run (``profiles`` only with profiles=)
+STAGE_KEYS = ["setup", "nominal_fit", "score_tests_and_identifiability", "refits", "selection", "hint", "ladder",
+              "periodicity_and_localisation"]
+
+
+@pytest.fixture(scope="module")
+def short():
+    data = read_flight_data(DATA / "wind_shear.csv").subset(t_max=40.0)
+    truth = read_truth(DATA / "wind_shear.truth.json")
+    return data, {**truth["params"], **truth["y0"]}
+
+
+def _quick(data, theta, **kw):
+    return ps.diagnose(data, effect_library(["wind_bias"]), theta=theta, iterations=3, top=1,
+                       refit_all_significant=False, max_effects=0, hint=False, progress=False, warm_up=False, **kw)
+
+
+def test_the_stages_are_functions():
+    for name in ("_nominal_stage", "_score_stage", "_refit_stage", "_selection_stage", "_ladder_stage", "_finish",
+                 "_profile_stage"):
+        fn = getattr(_search, name)
+        assert callable(fn) and fn.__doc__, name
+
+
+def test_unknown_profiles_are_refused_before_any_work(short):
+    data, theta = short
+    t0 = time.perf_counter()
+    for bad in (("bogus",), ("air", "wind")):
+        with pytest.raises(ValueError, match="allowed values are \\['air', 'force'\\]"):
+            _quick(data, theta, profiles=bad)
+    no_z = dataclasses.replace(data, channels={k: v for k, v in data.channels.items() if k != "Z"},
+                               units={k: v for k, v in data.units.items() if k != "Z"})
+    with pytest.raises(ValueError, match="Z channel"):
+        ps.diagnose(no_z, profiles=("air",), progress=False)
+    with pytest.raises(ValueError, match="iterations >= 2"):
+        ps.diagnose(data, profiles=("force",), iterations=1, progress=False)
+    assert time.perf_counter() - t0 < 5.0  # refused before the search is built
+
+
+def test_air_profile_is_attached_timed_and_told(short):
+    data, theta = short
+    diag = _quick(data, theta, profiles=("air",))
+    assert list(diag.timings) == STAGE_KEYS + ["profiles", "total"]
+    assert diag.timings["profiles"] > 0
+    assert diag.timings["total"] == pytest.approx(sum(v for k, v in diag.timings.items() if k != "total"))
+    prof = diag.air_profile
+    assert isinstance(prof, ps.AirProfile) and diag.force_profile is None
+    assert prof.components == ("north", "east", "up")
+    assert tuple(prof.sigma) == diag.channels  # the diagnosis's channels
+    sent = prof.sentences()
+    assert sent and " ".join(sent) in diag.verdict
+    assert "Library-free air-velocity profile" in diag.verdict
+    d = json.loads(json.dumps(diag.to_dict()))
+    assert d["air_profile"] == json.loads(json.dumps(prof.to_dict()))
+    assert d["force_profile"] is None
+    assert d["verdict"] == diag.verdict
+    assert "profiles" in d["timings_s"]
