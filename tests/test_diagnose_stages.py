@@ -80,3 +80,24 @@ def test_air_profile_is_attached_timed_and_told(short):
     assert d["force_profile"] is None
     assert d["verdict"] == diag.verdict
     assert "profiles" in d["timings_s"]
+
+
+def test_the_cli_passes_library_free_to_diagnose(tmp_path, monkeypatch):
+    import importlib
+
+    from parasim_jax.cli import diagnose as cli
+
+    seen = {}
+
+    def stop(*a, **k):  # the options reach diagnose; stop there (the interrupted path writes a summary)
+        seen.update(k)
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(importlib.import_module("parasim_jax.diagnose._search"), "diagnose", stop)
+    data = ps.datasets.path("hidden_effects/wind_shear.csv")
+    rc = cli.main(["--data", str(data), "--quiet", "--library-free", "force", "--library-free", "air",
+                   "--output", str(tmp_path / "d")])
+    assert rc == 130 and seen["profiles"] == ("force", "air")
+    with pytest.raises(SystemExit) as e:
+        cli.build_parser().parse_args(["--library-free", "wind"])
+    assert e.value.code == 2

@@ -66,6 +66,10 @@ def build_parser() -> argparse.ArgumentParser:
                         "distinguishable one)")
     p.add_argument("--profile", action="append", default=[], metavar="PARAM",
                    help="also compute the profile likelihood of this base parameter (repeatable)")
+    p.add_argument("--library-free", action="append", default=[], choices=("air", "force"),
+                   help="after the search, also fit a library-free correction: 'air' a smoothing-spline air "
+                        "velocity in height, 'force' a force in time, each with standard-error bands and an "
+                        "AbstractEffect template (repeatable; ps.diagnose(profiles=...))")
     p.add_argument("--channels", type=_channels, default="X,Y,Z,Xdot,Ydot,Zdot", metavar="X,Y,...",
                    help="measured channels fitted")
     p.add_argument("--starts", type=_number(int, minimum=1), default=4, metavar="N",
@@ -158,7 +162,8 @@ def main(argv: list[str] | None = None) -> int:
             diag = diagnose(data, candidates, theta=theta, channels=tuple(args.channels), finished=finished,
                             top=args.top, refit_all_significant=not args.only_top, add=args.add,
                             n_starts=args.starts, iterations=args.iterations, seed=args.seed, progress=not args.quiet,
-                            system=system, atmosphere=atmosphere, max_effects=args.max_effects)
+                            system=system, atmosphere=atmosphere, max_effects=args.max_effects,
+                            profiles=tuple(args.library_free))
         except (ValueError, KeyError) as e:
             parser.error(f"the diagnosis cannot run on {args.data}: {e}")
         except KeyboardInterrupt:

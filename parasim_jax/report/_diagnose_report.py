@@ -295,7 +295,8 @@ def diagnosis_markdown(diag, truth_summary=None) -> str:
 #: The files a diagnosis run writes (a reused folder is cleared of them first).
 RUN_FILES = ("diagnosis.json", "summary.json", "ranking.csv", "report.md", "nominal_estimate.json",
              *(f"figures/{f}.png" for f in ("residuals", "whiteness", "cross_correlation", "ranking", "identifiability",
-                                             "ladder", "force_hint", "localisation", "air_profile")))
+                                             "ladder", "force_hint", "localisation", "air_profile",
+                                             "force_profile")))
 
 
 def write_diagnosis_run(diag, out_dir, truth=None, status: str = "complete", extra=None, status_reason=None,
@@ -360,6 +361,8 @@ def write_diagnosis_run(diag, out_dir, truth=None, status: str = "complete", ext
         plots["localisation"] = plot_localisation_of
     if getattr(diag, "air_profile", None) is not None:
         plots["air_profile"] = lambda d, path: d.air_profile.figure(path)
+    if getattr(diag, "force_profile", None) is not None:
+        plots["force_profile"] = lambda d, path: d.force_profile.figure(path)
     failed = {}
     n0 = len(signals.received) if signals is not None else 0
     for name, fn in plots.items():
