@@ -5,7 +5,7 @@ For each dataset, each code version runs in a fresh Python process that calls
 call is *cold* (every compile included), the second *warm* (the same process, every compiled
 program reused). Both versions are ``git worktree``s of ``--new`` (default HEAD), imported through
 ``PYTHONPATH``; in the old one the diagnosis files (:data:`OWN_FILES`) are those of
-``--old-files-from`` (default 3b8c1f4, before the work pool), so the rest of the library is the
+``--old-files-from`` (default :data:`OLD_FILES_FROM`), so the rest of the library is the
 same in both and the ratio is the diagnosis's own. The
 versions alternate per dataset (old, then new) so that both see the machine in about the same
 state; the load average is recorded beside each run. Each child also reports its XLA
@@ -35,10 +35,13 @@ from _common import RESULTS_DIR, machine_info
 REPO = Path(__file__).resolve().parents[1]
 TARGET_COLD_S = 60.0
 TARGET_WARM_S = 20.0
-#: the commit before the work pool; its versions of OWN_FILES are the old code
-OLD_FILES_FROM = "3b8c1f4"
+#: the old code's commit (earlier runs compared against 3b8c1f4, before the work pool, and
+#: 053e021, before the fit stopping rule: pass --old-files-from; every file of OWN_FILES must
+#: exist in that commit, and _models/_claims/_verdict exist from 098254d on)
+OLD_FILES_FROM = "9ccb219"
 #: the files of the diagnosis this benchmark is about (the rest of the library is the same in both versions)
-OWN_FILES = ("parasim_jax/diagnose/_search.py", "parasim_jax/diagnose/_periodic.py", "parasim_jax/diagnose/_stats.py",
+OWN_FILES = ("parasim_jax/diagnose/_search.py", "parasim_jax/diagnose/_models.py", "parasim_jax/diagnose/_claims.py",
+             "parasim_jax/diagnose/_verdict.py", "parasim_jax/diagnose/_periodic.py", "parasim_jax/diagnose/_stats.py",
              "parasim_jax/diagnose/_residuals.py", "parasim_jax/diagnose/_localise.py", "parasim_jax/diagnose/_hint.py",
              "parasim_jax/diagnose/_identifiability.py", "parasim_jax/estimate/_gradient.py")
 DATASETS = {

@@ -559,11 +559,25 @@ class LeastSquaresFit(AbstractEstimator):
             ``weights="noise"`` or given sigmas); default 1 (as scipy's). Ignored by
             ``"linear"``.
         patience_counts_rejected: ``True`` (default): every step without an improvement
-            of ``ftol`` counts towards ``patience``. ``False`` (``"linear"`` loss only): a
+            of ``ftol`` counts towards ``patience``. ``False``: a
             rejected step (the damping grows and the point stays where it was) does not
             count, so a fit whose first steps are rejected while the damping adapts is not
             stopped by ``patience`` before it has moved; only accepted steps that gain less
             than ``ftol`` stop it.
+        normal_equations: ``False`` (default): the ``"linear"`` loss is solved by ``solver``
+            (optimistix). ``True``: by the Levenberg-Marquardt iteration written here for
+            the robust losses, with unit weights: one forward-mode Jacobian per step (at the
+            trial point, reused when the step is accepted), the damped normal equations
+            ``(J^T J + lam I) du = -J^T r`` solved directly, Nielsen's damping rule and the
+            same stopping rules (``rtol``, ``atol`` of ``solver``; ``ftol``/``patience``).
+            Each step is capped at a Euclidean length of :data:`MAX_ROBUST_STEP` in ``u``
+            (optimistix's first trust radius) and the damping starts at Madsen and Nielsen's
+            ``1e-3 max diag(J^T J)``. On the 19-parameter PEM fit it compiles and steps
+            faster than optimistix's QR-based ``LevenbergMarquardt``
+            (``benchmarks/results/lm_variants.md``), but it has no trust region of its own:
+            from the same starts it can end in another local minimum where the model has
+            periodic or phase-like parameters (the diagnosis's coning refit), so it is an
+            option, not the default.
 
     Raises:
         ValueError: an unknown ``loss`` (the known ones are listed) or an ``f_scale`` that
@@ -577,6 +591,7 @@ class LeastSquaresFit(AbstractEstimator):
     loss: str = eqx.field(static=True, default="linear")
     f_scale: float = eqx.field(static=True, default=1.0)
     patience_counts_rejected: bool = eqx.field(static=True, default=True)
+    normal_equations: bool = eqx.field(static=True, default=False)
     shardable: ClassVar[bool] = False  # lineax's QR rejects shard_map's vma metadata
     objective: ClassVar[str] = "residuals"
 
@@ -596,8 +611,12 @@ class LeastSquaresFit(AbstractEstimator):
             return fresh
         return eqx.combine(arrays, eqx.filter(fresh, eqx.is_array, inverse=True))
 
+    def _native(self) -> bool:
+        """The Levenberg-Marquardt iteration written here (a robust loss, or ``normal_equations``)."""
+        return self.loss != "linear" or self.normal_equations
+
     def init(self, fn, z0, lower, upper):
-        if self.loss != "linear":
+        if self._native():
             return self._robust_init(fn, z0, lower, upper)
         to_box, from_box = _box_map(lower, upper)
         u0 = from_box(z0)
@@ -608,7 +627,7 @@ class LeastSquaresFit(AbstractEstimator):
         return _common_init(to_box(u0), jnp.sum(r0 * r0), inner, n_cost=1)
 
     def step(self, fn, state, lower, upper):
-        if self.loss != "linear":
+        if self._native():
             return self._robust_step(fn, state, lower, upper)
         to_box, _ = _box_map(lower, upper)
         f = self._fn(fn, lower, upper)
@@ -650,6 +669,8 @@ class LeastSquaresFit(AbstractEstimator):
         return jnp.where(ok, self.f_scale**2 * jnp.sum(rho), jnp.inf)
 
     def _robust_model(self, r, jac):
+        if self.loss == "linear":  # unit weights (normal_equations=True)
+            return jac.T @ jac, jac.T @ r
         rs, js = robust_rescale(r, jac, self.loss, self.f_scale)
         return js.T @ js, js.T @ rs
 
@@ -658,11 +679,19 @@ class LeastSquaresFit(AbstractEstimator):
         u0 = from_box(z0)
         r0, j0, ok = self._residuals_and_jacobian(fn, to_box, u0)
         A, g = self._robust_model(jnp.where(ok, r0, 0.0), j0)
-        # Madsen-Nielsen's 1e-3 max diag(A); at least |g|_inf, so that the first step is at
-        # most ~1 rad where the rescaled J^T J nearly vanishes (every residual an outlier)
-        lam0 = jnp.maximum(jnp.maximum(1e-3 * jnp.max(jnp.diag(A)), jnp.max(jnp.abs(g))), jnp.finfo(r0.dtype).tiny)
+        # Madsen-Nielsen's 1e-3 max diag(A); with a robust loss at least |g|_inf, so that the
+        # first step is at most ~1 rad where the rescaled J^T J nearly vanishes (every
+        # residual an outlier). Not for the linear loss: there |g|_inf of a poor start is
+        # orders of magnitude above diag(A), and lam, shrinking by at most 3 per accepted step,
+        # took most of the 40 steps to come down
+        lam0 = 1e-3 * jnp.max(jnp.diag(A))
+        if self.loss != "linear":
+            lam0 = jnp.maximum(lam0, jnp.max(jnp.abs(g)))
+        lam0 = jnp.maximum(lam0, jnp.finfo(r0.dtype).tiny)
         inner = _RobustLMState(u=u0, r=r0, jac=j0, lam=lam0, nu=jnp.asarray(2.0, r0.dtype))
         state = _common_init(to_box(u0), self._robust_h(r0, ok), inner, n_jac=1)
+        if self.loss == "linear":  # the cost is the plain sum of squares
+            return state
         return dataclasses.replace(state, best_plain=jnp.where(ok, jnp.sum(r0 * r0), jnp.inf))
 
     def _robust_step(self, fn, state, lower, upper):
@@ -674,7 +703,11 @@ class LeastSquaresFit(AbstractEstimator):
         A, g = self._robust_model(jnp.where(ok0, r, 0.0), jac)
         du = jnp.linalg.solve(A + inner.lam * jnp.eye(A.shape[0], dtype=A.dtype), -g)
         du = jnp.where(jnp.all(jnp.isfinite(du)), du, 0.0)
-        du = du * jnp.minimum(1.0, MAX_ROBUST_STEP / jnp.maximum(jnp.max(jnp.abs(du)), MAX_ROBUST_STEP))
+        if self.loss == "linear":  # normal_equations: the Euclidean length capped, as optimistix's first radius
+            size = jnp.sqrt(jnp.sum(du * du))
+        else:
+            size = jnp.max(jnp.abs(du))
+        du = du * jnp.minimum(1.0, MAX_ROBUST_STEP / jnp.maximum(size, MAX_ROBUST_STEP))
         u_t = u + du
         r_t, j_t, ok = self._residuals_and_jacobian(fn, to_box, u_t)
         H_t = self._robust_h(r_t, ok)
@@ -693,6 +726,8 @@ class LeastSquaresFit(AbstractEstimator):
         plain_new = jnp.where(accept, jnp.sum(r_t * r_t), jnp.sum(r * r))
         z_new = to_box(u_new)
         best_z, best_cost, stall = _track_best(state, z_new, H_new, self.ftol)
+        if not self.patience_counts_rejected:  # a rejected step leaves the point and its cost as they were
+            stall = jnp.where(accept, stall, state.stall)
         better = jnp.isfinite(H_new) & (H_new < state.best_cost)
         rtol, atol = self.solver.rtol, self.solver.atol
         converged = accept & (jnp.max(jnp.abs(du)) < atol + rtol * jnp.max(jnp.abs(u_t))) \
@@ -701,7 +736,7 @@ class LeastSquaresFit(AbstractEstimator):
             z=z_new, best_z=best_z, best_cost=best_cost, stall=stall, iteration=state.iteration + 1,
             done=state.done, stop=state.stop, n_cost=state.n_cost, n_grad=state.n_grad,
             n_jac=state.n_jac + 1, scale=state.scale, inner=new_inner,
-            best_plain=jnp.where(better, plain_new, state.best_plain),
+            best_plain=None if state.best_plain is None else jnp.where(better, plain_new, state.best_plain),
         )
         state = self._finish(state, converged, STOP_SOLVER)
         return self._stop_if_stalled(state)
