@@ -6,6 +6,8 @@ by its own trust-region method (``trf``, with the box as bounds, where ours work
 sin-transformed coordinates), so agreeing minimisers test the loss, its rescaling and the
 iteration. The flight is the bundled synthetic G-12 drop cut to 40 s (41 samples at 1 Hz;
 truth ``Z0 = -1200 m``), with one 500 m spike put into its Z channel.
+The flight's tests run under the ``slow`` marker (``make test-all``); the default suite
+checks every loss against scipy on an analytic problem.
 """
 
 from __future__ import annotations
@@ -320,6 +322,7 @@ def _theta(flight, z):
     return np.asarray(flight["space"].from_normalised(np.asarray(z)))
 
 
+@pytest.mark.slow  # fits of the 40 s spiked flight to 1e-13 (the flight_fits fixture: 136 s in a loaded default suite)
 def test_spike_biases_least_squares_and_soft_l1_recovers_the_truth(flight, flight_fits):
     iz = FREE.index("Z0")
     se = flight_fits["se"][iz]
@@ -344,6 +347,7 @@ def test_spike_biases_least_squares_and_soft_l1_recovers_the_truth(flight, fligh
     assert float(spiked_soft.plain_cost) > 20 * float(spiked_soft.cost)  # the spike's square dominates r . r
 
 
+@pytest.mark.slow  # fits of the 40 s spiked flight to 1e-13 (the flight_fits fixture: 136 s in a loaded default suite)
 @pytest.mark.parametrize("loss", ["linear", "soft_l1"])
 def test_flight_estimates_agree_with_scipy(flight, flight_fits, loss):
     ours, ref = flight_fits["spiked", loss], flight_fits["scipy", loss]
@@ -355,6 +359,7 @@ def test_flight_estimates_agree_with_scipy(flight, flight_fits, loss):
     np.testing.assert_array_equal(np.asarray(ours.active_mask), ref.active_mask)
 
 
+@pytest.mark.slow  # fits of the 40 s spiked flight to 1e-13 (the flight_fits fixture: 136 s in a loaded default suite)
 def test_flight_parameter_on_its_bound_is_reported(flight, flight_fits):
     # a Z0 box whose top (-1195 m) lies between the truth and the spike-biased estimate: least
     # squares ends on it (+1), soft_l1 inside; scipy says the same

@@ -149,13 +149,12 @@ class ModelFit:
 #: The estimators' general default (1e-6 over 5 steps) kept most of the control flight's
 #: refits running to their 40-step cap while they crept along a flat direction
 #: (``benchmarks/results/diagnose.md``).
-#: The fits use optimistix's Levenberg-Marquardt. The normal-equations iteration
-#: (``LeastSquaresFit(normal_equations=True)``) cuts the control flight's diagnosis
-#: (``benchmarks/profile_diagnose.py --warm`` at idle: 51.6 s cold, 21.4 s warm, against 80.8 s
-#: and 27.8 s with optimistix) but its refits land in worse minima: the coning
-#: scenario's coning refit ends at 2.4-3.2 x the noise floor against 1.05 x, and with
-#: Nielsen's usual first damping the wind_bias refit at 1.26 x against 0.87 x
-#: (``benchmarks/results/lm_variants.md``); so it is not used here.
+#: The fits use optimistix's Levenberg-Marquardt, not the normal-equations iteration
+#: (``LeastSquaresFit(normal_equations=True)``): that one compiles faster (the control flight's
+#: 4-start nominal fit 12.9 s against 19.9 s cold) but converges less reliably: on wind_shear
+#: two of four starts ended 37 % and 46 % above scipy's optimum (optimistix within 0.5 %), and
+#: the coning scenario's coning refit at 2.4 x the noise floor against 1.05 x
+#: (``benchmarks/results/lm_variants.md``).
 FIT_FTOL = 1e-4
 #: see :data:`FIT_FTOL`
 FIT_PATIENCE = 3

@@ -572,12 +572,12 @@ class LeastSquaresFit(AbstractEstimator):
             same stopping rules (``rtol``, ``atol`` of ``solver``; ``ftol``/``patience``).
             Each step is capped at a Euclidean length of :data:`MAX_ROBUST_STEP` in ``u``
             (optimistix's first trust radius) and the damping starts at Madsen and Nielsen's
-            ``1e-3 max diag(J^T J)``. On the 19-parameter PEM fit it compiles and steps
-            faster than optimistix's QR-based ``LevenbergMarquardt``
-            (``benchmarks/results/lm_variants.md``), but it has no trust region of its own:
-            from the same starts it can end in another local minimum where the model has
-            periodic or phase-like parameters (the diagnosis's coning refit), so it is an
-            option, not the default.
+            ``1e-3 max diag(J^T J)``. On the 19-parameter PEM fit it compiles faster than
+            optimistix's QR-based ``LevenbergMarquardt`` (12.9 s against 19.9 s for the
+            control flight's 4 starts) but, with no trust region of its own, converges less
+            reliably: from the same starts on wind_shear two of four ended 37 % and 46 %
+            above scipy's optimum, optimistix's within 0.5 %
+            (``benchmarks/results/lm_variants.md``). An option, not the default.
 
     Raises:
         ValueError: an unknown ``loss`` (the known ones are listed) or an ``f_scale`` that
