@@ -17,11 +17,27 @@ from typing import Callable, Iterable, Sequence
 import numpy as np
 
 
-def read_text(path, what: str = "file") -> str:
+#: The largest JSON file read (system, atmosphere, mapping, estimate, sidecar and truth files
+#: are a few kB): a bigger one is refused, naming the file, before it is parsed (a 64 MB file
+#: took about 6 s to parse before it was refused as the wrong thing).
+MAX_JSON_BYTES = 4 * 2**20
+
+
+def read_text(path, what: str = "file", max_bytes: int | None = None) -> str:
     """The text of ``path`` as UTF-8; a UTF-8 byte-order mark (Excel's "CSV UTF-8") is
     skipped. A UTF-16/UTF-32 file or any other bytes that are not UTF-8 give a
-    ``ValueError`` that names the file (and the byte), never a bare ``UnicodeDecodeError``."""
+    ``ValueError`` that names the file (and the byte), never a bare ``UnicodeDecodeError``.
+    ``max_bytes``: a larger file is refused (``ValueError`` naming it and its size) before
+    it is read."""
     path = Path(path)
+    if max_bytes is not None:
+        try:
+            size = path.stat().st_size
+        except OSError as e:
+            raise ValueError(f"{path}: cannot read the {what} ({e.strerror or e})") from None
+        if size > max_bytes:
+            raise ValueError(f"{path}: the {what} is {size / 2**20:.1f} MiB, more than the {max_bytes / 2**20:g} MiB "
+                             f"a {what} can be; is it the right file?")
     try:
         raw = path.read_bytes()
     except OSError as e:
@@ -122,3 +138,8 @@ def _parse_numeric_csv(path, text, select, what, missing_ok):
                 )
             values[c].append(v)
     return header, {c: np.asarray(v, dtype=float) for c, v in values.items()}
+
+
+def read_json_text(path, what: str = "JSON file") -> str:
+    """:func:`read_text` of a JSON file, refused above :data:`MAX_JSON_BYTES`."""
+    return read_text(path, what, max_bytes=MAX_JSON_BYTES)

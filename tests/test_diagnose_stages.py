@@ -62,6 +62,54 @@ def test_unknown_profiles_are_refused_before_any_work(short):
     assert time.perf_counter() - t0 < 5.0  # refused before the search is built
 
 
+class _FakeProfile:
+    """Stands in for an AirProfile / ForceProfile where only the stage's wiring is tested (the
+    profiles themselves are tested in test_nonparametric.py and, through diagnose, in the slow
+    test below)."""
+
+    def __init__(self, kind, kwargs):
+        self.kind, self.kwargs = kind, kwargs
+
+    def sentences(self):
+        return [f"the {self.kind} profile's sentence."]
+
+    def to_dict(self):
+        return {"kind": self.kind}
+
+
+def test_profiles_run_after_the_search_are_timed_attached_and_told(short, monkeypatch):
+    from parasim_jax.diagnose import _nonparametric
+
+    seen = {}
+
+    def fake(kind):
+        def run(data, **kw):
+            seen[kind] = (data, kw)
+            return _FakeProfile(kind, kw)
+        return run
+
+    monkeypatch.setattr(_nonparametric, "air_profile", fake("air"))
+    monkeypatch.setattr(_nonparametric, "force_profile", fake("force"))
+    data, theta = short
+    diag = _quick(data, theta, profiles=("force", "air", "force"))
+    assert list(diag.timings) == STAGE_KEYS + ["profiles", "total"]
+    assert diag.timings["total"] == pytest.approx(sum(v for k, v in diag.timings.items() if k != "total"))
+    assert sorted(seen) == ["air", "force"]
+    for kind, (d, kw) in seen.items():  # the diagnosis's own data, base space, channels, model and iterations
+        assert d is data
+        assert kw["space"] is diag.search.base and tuple(kw["channels"]) == diag.channels
+        assert kw["system"] is diag.search.cost.system and kw["atmosphere"] is diag.search.cost.atmosphere
+        assert kw["iterations"] == 3
+    assert diag.air_profile.kind == "air" and diag.force_profile.kind == "force"
+    for kind in ("air", "force"):
+        assert f"the {kind} profile's sentence." in diag.verdict
+    assert "Library-free next steps: ps.air_profile" not in diag.verdict
+    d = json.loads(json.dumps(diag.to_dict()))
+    assert d["air_profile"] == {"kind": "air"} and d["force_profile"] == {"kind": "force"}
+    assert "profiles" in d["timings_s"]
+
+
+@pytest.mark.slow  # the real air profile's fit: about a minute on a fresh clone (its programs compile)
 def test_air_profile_is_attached_timed_and_told(short):
     data, theta = short
     diag = _quick(data, theta, profiles=("air",))

@@ -58,6 +58,46 @@ def test_a_deeply_nested_json_option_exits_2_naming_it_and_the_file(cli, args, o
     assert not (tmp_path / "out").exists()
 
 
+@pytest.mark.parametrize("cli, args, option", [
+    ("descent", ["--data", DATA, "--quiet"], "--system"),
+    ("simulate", ["--duration", "2"], "--atmosphere"),
+    ("diagnose", ["--data", DATA, "--quiet"], "--estimate"),
+    ("ingest", [LOG], "--mapping"),
+], ids=["descent-system", "simulate-atmosphere", "diagnose-estimate", "ingest-mapping"])
+def test_an_oversized_json_option_is_refused_unread_naming_it_and_the_file(cli, args, option, tmp_path, capsys):
+    import importlib
+    import time
+
+    from parasim_jax._csv import MAX_JSON_BYTES
+
+    f = tmp_path / "big.json"
+    f.write_bytes(b"{" + b" " * MAX_JSON_BYTES + b"}")  # valid JSON, one byte over the limit
+    main = importlib.import_module(f"parasim_jax.cli.{cli}").main
+    t0 = time.perf_counter()
+    _exit_2(main, [*args, option, f, "--output", tmp_path / "out"], capsys, option, f, "MiB")
+    assert time.perf_counter() - t0 < 5.0
+    assert not (tmp_path / "out").exists()
+
+
+def test_an_oversized_sidecar_or_truth_file_is_refused_naming_it(tmp_path):
+    import shutil
+
+    from parasim_jax._csv import MAX_JSON_BYTES
+
+    for suffix, read in ((".json", ps.read_flight_data), (".truth.json", None)):
+        stem = tmp_path / "flight"
+        shutil.copy(DATA, stem.with_suffix(".csv"))
+        shutil.copy(Path(DATA).with_suffix(".json"), stem.with_suffix(".json"))
+        big = Path(str(stem) + suffix)
+        big.write_bytes(b"{" + b" " * MAX_JSON_BYTES + b"}")
+        with pytest.raises(ValueError, match="MiB") as e:
+            if read is not None:
+                read(stem.with_suffix(".csv"))
+            else:
+                ps.read_truth(big)
+        assert str(big) in str(e.value)
+
+
 @pytest.mark.parametrize("cli, args, words", [
     ("diagnose", ["--seed", "1" + "0" * 19], ["--seed", "<="]),
     ("diagnose", ["--starts", "1000000000"], ["--starts/--iterations", "GiB of memory"]),

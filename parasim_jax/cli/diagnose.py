@@ -129,10 +129,10 @@ def main(argv: list[str] | None = None) -> int:
         parser.error(f"--profile: {', '.join(map(repr, bad))} not base parameter(s) ({', '.join(base_names)})")
     theta = None
     if args.estimate is not None:
-        from .._csv import read_text
+        from .._csv import read_json_text
 
         try:
-            theta = json.loads(read_text(args.estimate, "estimate file"))
+            theta = json.loads(read_json_text(args.estimate, "estimate file"))
         except json.JSONDecodeError as e:
             parser.error(f"--estimate: cannot read {args.estimate}: {e}")
         except RecursionError:

@@ -27,7 +27,7 @@ from typing import Iterable, Mapping
 
 import numpy as np
 
-from .._csv import _where, read_numeric_csv, read_text  # the shared readers (importable from here too)
+from .._csv import _where, read_json_text, read_numeric_csv, read_text  # noqa: F401 (read_text re-exported); the shared readers (importable from here too)
 from .._simulate import OUTPUT_NAMES, OUTPUT_UNITS
 from ..model._wind import TimeTableWind
 
@@ -434,7 +434,7 @@ def write_flight_data(data: FlightData, path: str | os.PathLike) -> tuple[Path, 
 
 def _read_sidecar(json_path: Path, csv_path: Path) -> dict:
     try:
-        side = json.loads(read_text(json_path, "JSON sidecar"))
+        side = json.loads(read_json_text(json_path, "JSON sidecar"))
     except json.JSONDecodeError as e:
         raise ValueError(f"{json_path}: not valid JSON ({e})") from None
     except RecursionError:

@@ -21,6 +21,7 @@ from typing import Mapping, Sequence
 import jax
 import numpy as np
 
+from .._csv import read_json_text
 from .._simulate import OUTPUT_NAMES, simulate
 from ..model._atmosphere import ISA, AbstractAtmosphere
 from ..model._dynamics import STATE_UNITS, body_to_ned
@@ -490,7 +491,7 @@ def read_truth(path: str | os.PathLike) -> dict:
     if not path.is_file():
         raise FileNotFoundError(f"truth file {str(path)!r} does not exist")
     try:
-        truth = json.loads(path.read_text())
+        truth = json.loads(read_json_text(path, "truth file"))
     except json.JSONDecodeError as e:
         raise ValueError(f"{path}: not valid JSON ({e})") from None
     if not isinstance(truth, dict) or truth.get("format") != TRUTH_FORMAT:

@@ -23,7 +23,7 @@ from typing import Mapping
 
 import numpy as np
 
-from .._csv import read_text
+from .._csv import read_json_text, read_text
 
 #: The highest air pressure a logger can read [Pa] (twice sea level's; the record is 108.5 kPa):
 #: a barometer value above it (one 1e308 cell) is refused with its row, like one <= 0.
@@ -372,7 +372,7 @@ def read_mapping(path: str | os.PathLike) -> dict:
     if not path.is_file():
         raise FileNotFoundError(f"mapping file {str(path)!r} does not exist")
     try:
-        spec = json.loads(read_text(path, "mapping file"))  # BOM accepted; UTF-16 etc. named with the file
+        spec = json.loads(read_json_text(path, "mapping file"))  # BOM accepted; UTF-16 etc. named with the file
     except json.JSONDecodeError as e:
         raise _mapping_error(path, f"not valid JSON ({e})") from None
     except RecursionError:

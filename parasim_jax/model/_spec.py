@@ -125,13 +125,13 @@ def read_sounding(
 def _load_json_object(path: Path, what: str) -> dict:
     if not path.is_file():
         raise FileNotFoundError(f"{what} {str(path)!r} does not exist")
+    from .._csv import read_json_text
+
+    text = read_json_text(path, what)  # size, encoding and NUL bytes checked, naming the file
     try:
-        with open(path, encoding="utf-8-sig") as f:
-            obj = json.load(f)
+        obj = json.loads(text)
     except json.JSONDecodeError as e:
         raise ValueError(f"{path}: not valid JSON: {e}") from None
-    except UnicodeDecodeError as e:  # UTF-16 and other encodings: named with the file, not a bare decode error
-        raise ValueError(f"{path}: not UTF-8 text (byte {e.start}); save it as UTF-8") from None
     except RecursionError:
         raise ValueError(f"{path}: the JSON is nested too deeply") from None
     if not isinstance(obj, dict):
