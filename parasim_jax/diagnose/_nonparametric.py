@@ -52,7 +52,7 @@ import functools
 import json
 import math
 import time
-from typing import Sequence
+from typing import Mapping, Sequence
 
 import equinox as eqx
 import jax
@@ -745,12 +745,13 @@ def air_profile(
     iterations: int = 40,
     channels: Sequence[str] | None = None,
     start: str = "auto",
+    theta=None,
     progress: bool = False,
 ) -> AirProfile:
     """Estimate a smooth correction to the air velocity as a function of height (module docstring).
 
     Steps: (1) the nominal fit (base parameters only, knot values 0), Levenberg-Marquardt from
-    the nominal model at the data's first sample; (2) the stated noise ``sigma_c`` =
+    the nominal model at the data's first sample (or from ``theta``); (2) the stated noise ``sigma_c`` =
     :func:`noise_sigma` of its residuals, per channel (as :func:`~parasim_jax.diagnose.diagnose`
     does), with which ``chi2_before`` and ``chi2_after`` are evaluated; (3) the penalised fit,
     from the nominal estimate (the nominal model is the profile at zero, so that start cannot
@@ -790,6 +791,17 @@ def air_profile(
             bent its parameters to mimic a large wind error, a slow place to start), the
             first sample too, keeping the lower penalised objective (the nominal start
             continued with the rest of the budget if it is lower).
+        theta: a start estimate of the base parameters (physical values: a vector in the order
+            of ``space.names``, or ``{name: value}``, missing names at their nominal value, as
+            :func:`~parasim_jax.diagnose.diagnose` takes; e.g. a diagnosis's nominal
+            estimate). The nominal fit (1) then starts there instead of at the space's nominal
+            values; it is still run (to its own stopping test), so the nominal estimate stays
+            an optimum of the same objective (the same weights) and the noise, ``chi2_before``
+            and the penalised fit's start come from it as without ``theta``: a start near that
+            optimum only saves steps. A value outside the space's box starts on its bound.
+            ``start="first_sample"`` (and ``"auto"``'s second start) still means the space's
+            nominal values; the PEM weights and the space are unchanged. Default ``None``:
+            the space's nominal values.
         progress: print a line per stage.
 
     Returns:
@@ -797,7 +809,9 @@ def air_profile(
 
     Raises:
         ValueError: no ``Z`` channel, fewer than 3 knots, bad components or smoothing, a
-            space with effect parameters, a simulation that fails at the start.
+            space with effect parameters, a ``theta`` of the wrong shape, with unknown names
+            or non-finite values (before anything compiles), a simulation that fails at the
+            start.
     """
     t_start = time.perf_counter()
     comps = _check_components(components)
@@ -811,8 +825,8 @@ def air_profile(
     knot_h = np.linspace(hm.min(), hm.max(), K)
     effect = height_profile_effect(knot_h, comps)
     fit = _fit_profile(data, effect, _LABEL, comps, K, system=system, atmosphere=atmosphere, space=space,
-                       smoothing=smoothing, iterations=iterations, channels=channels, start=start, prior_sd=PRIOR_SD,
-                       say=_sayer("air_profile", progress, t_start))
+                       smoothing=smoothing, iterations=iterations, channels=channels, start=start, theta=theta,
+                       prior_sd=PRIOR_SD, say=_sayer("air_profile", progress, t_start))
     grid = np.linspace(knot_h[0], knot_h[-1], N_HEIGHTS)
     prof, se, crit = _bands(grid, knot_h, fit["v"], fit["C"])
     rule = (f"REML, lambda = {fit['lam']:.4g}" + (" (the top of its grid: a straight line in height)" if fit["at_limit"] else "")
@@ -878,11 +892,42 @@ def _bands(grid, knots, v, C):
     return prof, se, crit
 
 
+def _check_theta(theta, space: ParameterSpace) -> np.ndarray | None:
+    """``theta`` (``None``, a vector in the order of ``space.names`` or ``{name: value}``, missing
+    names at their nominal value) as a physical vector of ``space``; ValueError naming the
+    problem for a wrong shape, unknown names or non-finite values. Nothing is compiled."""
+    if theta is None:
+        return None
+    names = space.names
+    if isinstance(theta, Mapping):
+        unknown = sorted(str(n) for n in theta if n not in names)
+        if unknown:
+            raise ValueError(f"theta: unknown parameter name(s) {unknown}; the space has {list(names)}")
+        try:
+            th = np.array([float(theta.get(n, p.nominal)) for n, p in zip(names, space.parameters)])
+        except (TypeError, ValueError) as e:
+            raise ValueError(f"theta: every value must be a number ({e})") from None
+    else:
+        try:
+            th = np.asarray(theta, dtype=float)
+        except (TypeError, ValueError) as e:
+            raise ValueError(f"theta must be a vector of numbers or a {{name: value}} mapping ({e})") from None
+        if th.shape != (len(names),):
+            raise ValueError(f"theta must hold the {len(names)} base parameters {list(names)} in that order, "
+                             f"got shape {th.shape}")
+    bad = [n for n, v in zip(names, th) if not np.isfinite(v)]
+    if bad:
+        raise ValueError(f"theta: non-finite value(s) for {bad}")
+    return th
+
+
 def _fit_profile(data, effect, label, comps, K, *, system, atmosphere, space, smoothing, iterations, channels, start,
-                 prior_sd, say) -> dict:
+                 prior_sd, say, theta=None) -> dict:
     """The nominal fit, the noise, the penalised fit (REML's lambda) and the Bayesian covariance
     of a profile effect with ``K`` knot values per component (``comps``), as :func:`air_profile`
-    describes; shared by :func:`air_profile` and :func:`force_profile`.
+    describes; shared by :func:`air_profile` and :func:`force_profile`. ``theta`` (validated
+    here, before anything compiles): the nominal fit's start (physical base parameters); the
+    first-sample start stays at the space's nominal values.
 
     Returns a record: ``v`` ``(n_c, K)`` the knot values, ``C`` their covariance, ``lam``,
     ``auto``, ``at_limit``, ``edf``, ``phi``, costs, chi2s, ``sigma``, ``cost_weights``,
@@ -896,6 +941,7 @@ def _fit_profile(data, effect, label, comps, K, *, system, atmosphere, space, sm
     dotted = [n for n in space.names if "." in n]
     if dotted:
         raise ValueError(f"space must hold base parameters only; it has effect parameters {dotted}")
+    theta_start = _check_theta(theta, space)
     if atmosphere is None:
         from ..model._spec import data_atmosphere
 
@@ -923,13 +969,19 @@ def _fit_profile(data, effect, label, comps, K, *, system, atmosphere, space, sm
     def pem(e):
         return float(np.sum(np.where(mask, e, 0.0) ** 2 * w_paper))
 
-    # 1. the nominal fit, weights from the data's own noise, knot values at 0 ("no effect")
+    # 1. the nominal fit, weights from the data's own noise, knot values at 0 ("no effect"),
+    # from the space's nominal values or the given theta (still fitted: the same optimum)
     t0 = time.perf_counter()
     z0 = np.clip(np.asarray(full.to_normalised(full.nominal), dtype=float), 0.0, 1.0)
+    z_start = z0
+    if theta_start is not None:
+        th_full = np.asarray(full.nominal, dtype=float).copy()
+        th_full[:nb] = theta_start
+        z_start = np.clip(np.asarray(full.to_normalised(th_full), dtype=float), 0.0, 1.0)
     obj = _Objective(cost, w0, lower, span, nb, S_root, 0.0, n_t, prior_sd)
-    say("nominal fit (the first evaluations compile the programs)")
-    z_nom, rd_nom, Jd_nom, msg, _ = _levenberg_marquardt(obj, z0, base_free, iterations, ftol=NOMINAL_FTOL)
-    stops.append(f"nominal fit: {msg}")
+    say("nominal fit (the first evaluations compile the programs)" + ("" if theta_start is None else ", from theta"))
+    z_nom, rd_nom, Jd_nom, msg, _ = _levenberg_marquardt(obj, z_start, base_free, iterations, ftol=NOMINAL_FTOL)
+    stops.append(f"nominal fit: {msg}" if theta_start is None else f"nominal fit from the given theta: {msg}")
     e_nom = obj.errors(rd_nom)
     sigma = np.array([max(noise_sigma(e_nom[mask[:, j], j]), 1e-12) for j in range(len(channels))])
     theta_nom = lower + z_nom * span
@@ -969,7 +1021,7 @@ def _fit_profile(data, effect, label, comps, K, *, system, atmosphere, space, sm
         stops.append(f"profile fit from {desc}: {out[3]}; lambda {obj.lam:.4g}")
         return out
 
-    z_first = z0.copy()
+    z_first = z0.copy()  # the space's nominal values, whatever theta was
     z_first[nb:] = z_nom[nb:]  # the knot values start at 0 ("no effect")
     say(f"penalised fit ({nv} knot values, lambda {'by REML' if auto else 'given'}: {lam:.4g})")
     if start == "first_sample":
@@ -1396,6 +1448,7 @@ def force_profile(
     iterations: int = 40,
     channels: Sequence[str] | None = None,
     start: str = "auto",
+    theta=None,
     progress: bool = False,
 ) -> ForceProfile:
     """Estimate a smooth correction force as a function of time, jointly with the base parameters.
@@ -1416,8 +1469,8 @@ def force_profile(
     Args:
         data: a :class:`~parasim_jax.data.FlightData`.
         system: default ``G12()``; its mass turns the profile into N.
-        atmosphere, space, smoothing, iterations, channels, start, progress: as
-            :func:`air_profile` (lambda [1/(m/s^2)^2]).
+        atmosphere, space, smoothing, iterations, channels, start, theta, progress: as
+            :func:`air_profile` (lambda [1/(m/s^2)^2]; ``theta``: the start of the nominal fit).
         knots: knot values per component (>= 3), evenly spaced over the sample times [s].
         components: a subset of ``("north", "east", "down")`` (NED).
 
@@ -1426,7 +1479,8 @@ def force_profile(
 
     Raises:
         ValueError: fewer than 3 knots or sample times spanning no range, bad components or
-            smoothing, a space with effect parameters, a simulation that fails at the start.
+            smoothing, a space with effect parameters, a bad ``theta`` (as :func:`air_profile`),
+            a simulation that fails at the start.
     """
     t_start = time.perf_counter()
     comps = _check_force_components(components)
@@ -1441,7 +1495,7 @@ def force_profile(
     knot_t = np.linspace(t[0], t[-1], K)
     effect = time_force_effect(knot_t, comps)
     fit = _fit_profile(data, effect, _FORCE_LABEL, comps, K, system=system, atmosphere=atmosphere, space=space,
-                       smoothing=smoothing, iterations=iterations, channels=channels, start=start,
+                       smoothing=smoothing, iterations=iterations, channels=channels, start=start, theta=theta,
                        prior_sd=FORCE_PRIOR_SD, say=_sayer("force_profile", progress, t_start))
     grid = np.linspace(knot_t[0], knot_t[-1], N_TIMES)
     prof, se, crit = _bands(grid, knot_t, fit["v"], fit["C"])

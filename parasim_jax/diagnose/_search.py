@@ -279,8 +279,9 @@ def diagnose(
         profiles: library-free discovery after the search: ``"air"`` runs
             :func:`~parasim_jax.air_profile` (a smooth air-velocity correction in height),
             ``"force"`` :func:`~parasim_jax.force_profile` (a smooth force in time), each with
-            this diagnosis's base space, channels, system, atmosphere and ``iterations``
-            (their own nominal fit and defaults otherwise: they take no start estimate), into
+            this diagnosis's base space, channels, system, atmosphere and ``iterations``, and
+            its nominal estimate's base parameters as ``theta=`` (the start of the profile's
+            own nominal fit, which then needs only a few steps; their defaults otherwise), into
             :attr:`Diagnosis.air_profile` / :attr:`Diagnosis.force_profile`, with their
             sentences in the verdict and their ``to_dict`` in :meth:`Diagnosis.to_dict`;
             timed under ``timings["profiles"]``. Default none (each is a fit of its own:
@@ -545,13 +546,18 @@ def _profile_stage(diag: Diagnosis, data, profiles: tuple[str, ...], *, iteratio
     :func:`diagnose`): :func:`~parasim_jax.air_profile` into ``diag.air_profile`` and
     :func:`~parasim_jax.force_profile` into ``diag.force_profile``, on the same base space,
     channels, system and atmosphere as the search (``diag.search``), ``iterations`` LM steps
-    per fit and their own defaults otherwise. Their fits start from their own nominal fit:
-    their API takes no start estimate. Returns nothing."""
+    per fit and their own defaults otherwise. Each profile's nominal fit starts at the
+    diagnosis's nominal estimate (``theta=`` the base parameters of ``diag.nominal``, in the
+    order of ``search.base.names``) instead of the space's nominal values; it still runs to its
+    own stopping test (the profiles weight the data by its own noise estimate, not by the
+    search's weights), so a profile's nominal estimate is its own objective's optimum and
+    the search's estimate only shortens that fit. Returns nothing."""
     from ._nonparametric import air_profile, force_profile
 
     search = diag.search
     common = dict(system=search.cost.system, atmosphere=search.cost.atmosphere, space=search.base,
-                  channels=search.channels, iterations=int(iterations), progress=progress)
+                  channels=search.channels, iterations=int(iterations), progress=progress,
+                  theta=np.asarray(diag.nominal.theta, dtype=float)[:search.n_base])
     if "air" in profiles:
         diag.air_profile = air_profile(data, **common)
     if "force" in profiles:
