@@ -14,6 +14,7 @@ import json
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 import parasim_jax as ps
@@ -100,6 +101,9 @@ def test_profiles_run_after_the_search_are_timed_attached_and_told(short, monkey
         assert kw["space"] is diag.search.base and tuple(kw["channels"]) == diag.channels
         assert kw["system"] is diag.search.cost.system and kw["atmosphere"] is diag.search.cost.atmosphere
         assert kw["iterations"] == 3
+        nb = diag.search.n_base  # the start: the nominal estimate's base parameters, in base-space order
+        assert diag.search.names[:nb] == diag.search.base.names
+        np.testing.assert_array_equal(kw["theta"], np.asarray(diag.nominal.theta)[:nb])
     assert diag.air_profile.kind == "air" and diag.force_profile.kind == "force"
     for kind in ("air", "force"):
         assert f"the {kind} profile's sentence." in diag.verdict

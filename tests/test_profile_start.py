@@ -17,7 +17,6 @@ import pytest
 
 import parasim_jax as ps
 from parasim_jax.data import read_flight_data, read_truth
-from parasim_jax.diagnose import _nonparametric
 from parasim_jax.diagnose._nonparametric import _check_theta
 from parasim_jax.estimate._parameters import paper_parameters
 from parasim_jax.estimate._study import first_samples
@@ -104,6 +103,7 @@ def test_a_previous_estimate_as_start_is_no_worse_and_shorter(short, from_nomina
     assert b.cost_before <= a.cost_before * (1 + 1e-6)
 
 
+@pytest.mark.slow  # a second profile fit (14 s cold); the air profile's start is tested above, the same _fit_profile
 def test_force_profile_starts_its_nominal_fit_at_theta(short, from_nominal):
     # the same nominal objective as the air profile's (data weights; a zero profile is no
     # effect), so it starts at the value the air profile's nominal fit ended on
@@ -116,35 +116,7 @@ def test_force_profile_starts_its_nominal_fit_at_theta(short, from_nominal):
     assert f0_f == pytest.approx(f_a, rel=1e-5) and f_f <= f0_f and n_f <= 3
 
 
-def test_diagnose_passes_its_nominal_estimate_to_the_profiles(short, monkeypatch):
-    seen = {}
-
-    class Fake:
-        def sentences(self):
-            return []
-
-        def to_dict(self):
-            return {}
-
-    def fake(kind):
-        def run(data, **kw):
-            seen[kind] = kw
-            return Fake()
-        return run
-
-    monkeypatch.setattr(_nonparametric, "air_profile", fake("air"))
-    monkeypatch.setattr(_nonparametric, "force_profile", fake("force"))
-    data, truth = short
-    diag = ps.diagnose(data, effect_library(["wind_bias"]), theta=truth, iterations=3, top=1,
-                       refit_all_significant=False, max_effects=0, hint=False, progress=False, warm_up=False,
-                       profiles=("air", "force"))
-    nb = diag.search.n_base
-    assert diag.search.names[:nb] == diag.search.base.names  # the base parameters come first
-    for kind in ("air", "force"):
-        th = seen[kind]["theta"]
-        assert th.shape == (nb,)
-        np.testing.assert_array_equal(th, np.asarray(diag.nominal.theta)[:nb])
-        assert seen[kind]["space"] is diag.search.base
+# diagnose(profiles=) passing its nominal estimate as theta: tests/test_diagnose_stages.py
 
 
 @pytest.mark.slow  # the real air profile after a diagnosis (about a minute on a cold cache)
