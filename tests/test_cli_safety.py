@@ -230,7 +230,7 @@ def test_huge_requests_are_refused_before_any_work(cli, args, words, short_data,
 
 @pytest.mark.parametrize("option", ["--system", "--atmosphere", "--truth"])
 @pytest.mark.parametrize("content, words", [
-    (json.dumps({"preset": "G12"}).encode("utf-16"), "not UTF-8 text"),
+    (json.dumps({"preset": "G12"}).encode("utf-16"), "UTF-16 encoded; save it as UTF-8"),  # named as the sidecar is
     (b"[" * 200_000 + b"]" * 200_000, "nested too deeply"),
 ], ids=["utf-16", "deep"])
 def test_bad_json_files_exit_2_naming_the_option_and_the_file(option, content, words, short_data, tmp_path, capsys):
