@@ -14,6 +14,7 @@ import math
 from pathlib import Path
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -185,6 +186,60 @@ def test_work_pool_fits_each_start_as_a_batch_would():
     alone = ps.fit_multistart(est, Bumpy(centre[5:6]), (pooled.z[2] + 0.1)[None], lo[5:6], hi[5:6], progress=False,
                               fn_axes=Bumpy(0))
     np.testing.assert_array_equal(fed.z[n], np.asarray(alone.z)[0])
+
+
+def test_work_pool_threads_fit_each_start_as_it_would_alone():
+    # workers=2 one-lane threads (each on its own host device, as the diagnosis runs on a CPU):
+    # every start ends exactly where a one-start fit_multistart leaves it, whichever thread
+    # ran it; a start fed from a thread joins the queue; an error in feed reaches the caller
+    # and a thread per device is the most there can be
+    from parasim_jax.estimate._gradient import fit_pooled, pool_shape
+
+    class Bumpy(eqx.Module):
+        centre: jnp.ndarray
+
+        def __call__(self, z):
+            return jnp.concatenate([z - self.centre, 0.3 * jnp.sin(7 * z) * z])
+
+    if jax.local_device_count() < 2:
+        pytest.skip("needs two host devices (PARASIM_JAX_CPU_DEVICES)")
+    rng = np.random.default_rng(4)
+    n = 9
+    centre, z0 = rng.random((n, 3)), rng.random((n, 3))
+    lo, hi = np.zeros((n, 3)), np.ones((n, 3))
+    est = ps.LeastSquaresFit(max_iterations=30)
+    alone = [ps.fit_multistart(est, Bumpy(centre[i:i + 1]), z0[i:i + 1], lo[i:i + 1], hi[i:i + 1], progress=False,
+                               fn_axes=Bumpy(0)) for i in range(n)]
+
+    def lane_fn(rows):
+        return Bumpy(np.stack([centre[r if r < n else 5] for r in rows]))
+
+    fed_from = []
+
+    def feed(j, z):
+        fed_from.append(j)
+        return [(z + 0.1, lo[5], hi[5])] if j == 2 else []
+
+    pooled = fit_pooled(est, None, z0, lo, hi, fn_axes=Bumpy(0), lane_fn=lane_fn, feed=feed, lanes=1, workers=2,
+                        chunk_size=3)
+    np.testing.assert_array_equal(pooled.z[:n], np.concatenate([np.asarray(r.z) for r in alone]))
+    np.testing.assert_array_equal(pooled.n_iterations[:n], np.concatenate([np.asarray(r.n_iterations) for r in alone]))
+    assert sorted(fed_from) == list(range(n + 1))  # every start, the fed one too, reached feed once
+    extra = ps.fit_multistart(est, Bumpy(centre[5:6]), (pooled.z[2] + 0.1)[None], lo[5:6], hi[5:6], progress=False,
+                              fn_axes=Bumpy(0))
+    np.testing.assert_array_equal(pooled.z[n], np.asarray(extra.z)[0])
+    assert sum(k for k, _ in pooled.chunk_times) == int(np.sum(pooled.n_iterations))  # chunks end when their lane stops
+
+    def bad_feed(j, z):
+        raise RuntimeError(f"feed failed on start {j}")
+
+    with pytest.raises(RuntimeError, match="feed failed on start"):
+        fit_pooled(est, Bumpy(centre), z0, lo, hi, fn_axes=Bumpy(0), feed=bad_feed, lanes=1, workers=2, chunk_size=3)
+    with pytest.raises(ValueError, match="local devices"):
+        fit_pooled(est, Bumpy(centre), z0, lo, hi, fn_axes=Bumpy(0), lanes=1, workers=jax.local_device_count() + 1)
+    assert pool_shape(4, 2) == (2, 2)
+    if jax.default_backend() == "cpu":
+        assert pool_shape(4) == (1, min(4, jax.local_device_count()))
 
 
 def test_spectral_peak_null_is_cached_per_sample_times():

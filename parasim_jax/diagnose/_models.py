@@ -19,7 +19,7 @@ import numpy as np
 
 from ..data._flightdata import PAPER_CHANNELS
 from ..estimate._cost import PEMCost, make_pem_cost
-from ..estimate._gradient import LeastSquaresFit, fit_pooled
+from ..estimate._gradient import LeastSquaresFit, fit_pooled, pool_shape
 from ..estimate._parameters import MODEL_PARAMETER_NAMES, Parameter, ParameterSpace, paper_parameters
 from ..estimate._study import first_samples
 from ..model._dynamics import body_to_ned, flight_conditions, vector_field
@@ -171,8 +171,12 @@ class CandidateModels:
         channels: fitted channels (default the paper's positions and velocities).
         system: the parachute (default ``G12()``).
         atmosphere: the day's atmosphere (default the dataset's own: :func:`~parasim_jax.data_atmosphere`).
-        batch: models fitted at once: the lanes of the fits' work pool (one compiled program of
-            that width serves any number of models; a lane whose fit stopped takes the next).
+        batch: models fitted at once by the fits' work pool (a lane whose fit stopped takes
+            the next). On a CPU they run as one-lane programs in one thread per core (at most
+            ``batch``); on an accelerator as one program of ``batch`` vmapped lanes
+            (:func:`~parasim_jax.estimate._gradient.pool_shape`).
+        workers: the pool's threads instead (each with ``batch // workers`` lanes); None
+            (default) as above.
         iterations: Levenberg-Marquardt steps per fit (at most).
         ftol, patience: a fit also stops when its cost improved by less than ``ftol``
             (relative) over ``patience`` steps; default :data:`FIT_FTOL` over
@@ -185,7 +189,8 @@ class CandidateModels:
 
     def __init__(self, data, candidates: Mapping[str, AbstractEffect] | None = None, *,
                  space: ParameterSpace | None = None, channels: Sequence[str] = PAPER_CHANNELS, system=None, atmosphere=None,
-                 batch: int = 4, iterations: int = 40, ftol: float = None, patience: int = None):
+                 batch: int = 4, iterations: int = 40, ftol: float = None, patience: int = None,
+                 workers: int | None = None):
         self.data = data
         ftol = FIT_FTOL if ftol is None else float(ftol)
         patience = FIT_PATIENCE if patience is None else int(patience)
@@ -219,6 +224,8 @@ class CandidateModels:
         z = np.asarray(self.space.to_normalised(self.space.nominal), dtype=float)
         self.z_off = np.clip(z, 0.0, 1.0)
         self.batch = int(batch)
+        #: the fits' work pool: vmapped lanes per program and host threads (pool_shape)
+        self.lanes, self.workers = pool_shape(self.batch, workers)
         self.iterations = int(iterations)
         self.ftol = ftol
         self.patience = patience
@@ -410,10 +417,10 @@ class CandidateModels:
         axes = _Reduced(cost=None, lower=None, span=None, z_fixed=0, idx=0, active=0)
         w0, wlo, whi = (np.stack([r[j] for r in rows]) for j in range(3))
         t0 = time.perf_counter()
-        res = fit_pooled(est, None, w0, wlo, whi, fn_axes=axes, lane_fn=lane_fn, feed=feed, lanes=self.batch,
-                         chunk_size=self.chunk_size, progress=progress, desc=desc)
+        res = fit_pooled(est, None, w0, wlo, whi, fn_axes=axes, lane_fn=lane_fn, feed=feed, lanes=self.lanes,
+                         workers=self.workers, chunk_size=self.chunk_size, progress=progress, desc=desc)
         self.fit_log.append({"desc": desc, "n_models": len(models), "iterations": [int(v) for v in res.n_iterations],
-                             "lane_iterations": self.batch * sum(n for n, _ in res.chunk_times),
+                             "lane_iterations": self.lanes * sum(n for n, _ in res.chunk_times),
                              "seconds": time.perf_counter() - t0})
         thetas = self.theta(np.stack([z_of(j, w) for j, w in enumerate(np.asarray(res.z))]))
         return self.summarise([m[0] for m in models], thetas, [m[2] for m in models])

@@ -51,6 +51,7 @@ from __future__ import annotations
 
 import abc
 import dataclasses
+import functools
 import math
 import time
 from typing import Callable, ClassVar
@@ -981,6 +982,7 @@ def fit_pooled(
     lanes: int = 4,
     chunk_size: int = 5,
     feed: Callable | None = None,
+    workers: int = 1,
     progress: bool = False,
     desc: str | None = None,
     loss: str | None = None,
@@ -998,6 +1000,17 @@ def fit_pooled(
     batches each as long as its slowest start, and one compiled program of ``lanes`` lanes
     serves any number of starts.
 
+    With ``workers > 1`` that many host threads, each computing on its own local device (at
+    most one thread per device), hold their own ``lanes`` lanes and take starts from one
+    queue. A vmapped batch runs in lockstep (each iteration costs its slowest
+    lane's solver steps, and on a CPU the lanes of one program share one core), so on a CPU
+    ``lanes=1`` with one worker per core does the same fits in less time: on the project's
+    2-core machine a 4-lane forward-mode Jacobian of the diagnosis took 116 ms against 62 ms
+    for the four one-lane ones in two threads. A start's result does not depend on
+    ``workers`` or on which starts shared its program (only ``lanes``, the compiled width,
+    can move it by round-off); with several workers the order in which starts stop, and so
+    of ``feed``'s calls and of the fed starts' numbers, can vary between runs.
+
     Args:
         estimator, z0s, lower, upper: as :func:`fit_multistart` (``lower``/``upper`` of shape
             ``(n_starts, p)``).
@@ -1011,22 +1024,30 @@ def fit_pooled(
         feed: called as ``feed(j, z)`` with each start ``j`` as it stops and its best point
             ``z``; returns further starts ``[(z0, lower, upper), ...]`` (numbered on from the
             starts so far, in order; ``lane_fn(rows)`` must know them) that join the queue, e.g.
-            fits that depend on one that just ended.
+            fits that depend on one that just ended. Called under the pool's lock, one call
+            at a time.
+        workers: host threads serving the queue, each with ``lanes`` lanes (default 1).
         progress, desc: a tqdm bar of the finished starts.
         loss, f_scale, bound_tol: as :func:`fit_multistart`.
 
     Returns:
         :class:`FitResult` with a leading axis over every start, the fed ones last;
         ``history`` holds only each start's final row (``(n_starts, 1)`` leaves);
-        ``chunk_times`` the ``(iterations, seconds)`` of each compiled chunk the pool ran.
+        ``chunk_times`` the ``(iterations, seconds)`` of each compiled chunk the pool ran (a
+        chunk ends early once all its lanes have stopped; with several workers the chunks
+        of all threads, in the order they ended).
     """
     z0s = np.asarray(z0s, dtype=float)
     if z0s.ndim != 2 or z0s.shape[0] < 1:
         raise ValueError(f"z0s must have shape (n_starts, p) with n_starts >= 1, got {z0s.shape}")
     lower = np.broadcast_to(np.asarray(lower, dtype=float), z0s.shape)
     upper = np.broadcast_to(np.asarray(upper, dtype=float), z0s.shape)
-    if lanes < 1 or chunk_size < 1:
-        raise ValueError(f"lanes and chunk_size must be >= 1, got {lanes}, {chunk_size}")
+    if lanes < 1 or chunk_size < 1 or workers < 1:
+        raise ValueError(f"lanes, chunk_size and workers must be >= 1, got {lanes}, {chunk_size}, {workers}")
+    if workers > jax.local_device_count():
+        raise ValueError(f"workers={workers} needs as many local devices, there are {jax.local_device_count()}: each "
+                         "worker thread computes on its own device (on a CPU, parasim_jax makes one per core; "
+                         "PARASIM_JAX_CPU_DEVICES sets the count)")
     estimator = _with_loss(estimator, loss, f_scale)
     bound_tol = _check_bound_tol(bound_tol)
     # Not run by _driver.drive (which fit_multistart and SPSA use): between chunks the pool
@@ -1035,71 +1056,30 @@ def fit_pooled(
     # and it ends when the queue is empty, not at an iteration budget; its bar counts finished
     # starts, not iterations. The driver's loop has a fixed function and a fixed batch. A
     # Ctrl-C here propagates as a plain KeyboardInterrupt (the finished starts are spread over
-    # lanes and the queue, with no partial FitResult to hand back).
+    # lanes and the queue, with no partial FitResult to hand back); the worker threads finish
+    # their chunk and stop first.
     starts = [(z0s[j], lower[j], upper[j]) for j in range(z0s.shape[0])]
     if lane_fn is None:
         if fn is None:
             raise ValueError("give fn (with its per-start leaves stacked) or lane_fn")
         lane_fn = lambda rows: _take_lanes(fn, fn_axes, rows)  # noqa: E731
-    queue = list(range(len(starts)))
-    lane_job = np.full(lanes, -1)
-    rows = np.zeros(lanes, dtype=int)  # the start whose data each lane holds
-    out: dict = {}
-    states = fn_l = None
-    keys = ("best_z", "best_cost", "iteration", "n_cost", "n_grad", "n_jac", "stop", "done")
-    times = []
+    for z, lo, hi in starts:
+        if z.shape != starts[0][0].shape or not np.all(hi >= lo):
+            raise ValueError("every start must have the first one's shape, and upper >= lower")
+    pool = _Pool(estimator, starts, lane_fn, fn_axes, lanes, chunk_size, feed)
     bar = None
     if progress:
         from tqdm.auto import tqdm
 
-        bar = tqdm(total=len(starts), desc=f"{desc or type(estimator).__name__} ({lanes} lanes)", unit="fit")
+        shape = f"{lanes} lanes" if workers == 1 else f"{workers} x {lanes} lanes"
+        bar = tqdm(total=len(starts), desc=f"{desc or type(estimator).__name__} ({shape})", unit="fit")
+    pool.bar = bar
     try:
-        while True:
-            free = np.flatnonzero(lane_job < 0)
-            if queue and free.size:
-                take = np.zeros(lanes, dtype=bool)
-                new = queue[: free.size]
-                del queue[: free.size]
-                for lane, job in zip(free, new):
-                    lane_job[lane], rows[lane], take[lane] = job, job, True
-                if states is None:  # first fill: idle lanes repeat the last start (as padding did)
-                    rows[lane_job < 0] = new[-1]
-                for z, lo, hi in (starts[j] for j in new):
-                    if z.shape != starts[0][0].shape or not np.all(hi >= lo):
-                        raise ValueError("every start must have the first one's shape, and upper >= lower")
-                fn_l = lane_fn(rows.copy())
-                z_l, lo_l, hi_l = (jnp.asarray(np.stack([starts[j][i] for j in rows])) for i in range(3))
-                fresh, _ = _init_batch(estimator, fn_l, z_l, lo_l, hi_l, fn_axes)
-                states = fresh if states is None else _merge_lanes(jnp.asarray(take), fresh, states)
-                if states.best_plain is not None and "best_plain" not in keys:
-                    keys = keys + ("best_plain",)
-            done = np.asarray(states.done)
-            ready = np.flatnonzero((lane_job >= 0) & done)
-            if ready.size:
-                got = {k: np.asarray(getattr(states, k)) for k in keys}
-                for lane in ready:
-                    j = int(lane_job[lane])
-                    out[j] = {k: got[k][lane] for k in keys}
-                    lane_job[lane] = -1
-                    for z, lo, hi in (feed(j, out[j]["best_z"]) if feed is not None else []):
-                        starts.append((np.asarray(z, dtype=float), np.asarray(lo, dtype=float),
-                                       np.asarray(hi, dtype=float)))
-                        queue.append(len(starts) - 1)
-                        if bar is not None:
-                            bar.total += 1
-                if bar is not None:
-                    bar.update(int(ready.size))
-                if queue:
-                    continue
-            if not queue and np.all(lane_job < 0):
-                break
-            t0 = time.perf_counter()
-            states, _ = _chunk_batch(estimator, fn_l, states, lo_l, hi_l, chunk_size, fn_axes)
-            jax.block_until_ready(states.z)
-            times.append((chunk_size, time.perf_counter() - t0))
+        pool.run(workers)
     finally:
         if bar is not None:
             bar.close()
+    out, starts, keys = pool.out, pool.starts, pool.keys
     col = {k: np.stack([out[j][k] for j in range(len(starts))]) for k in keys}
     stop = np.where(col["stop"] == STOP_RUNNING, STOP_MAX_ITERATIONS, col["stop"])
     history = FitHistory(cost=col["best_cost"][:, None], z=col["best_z"][:, None], n_cost=col["n_cost"][:, None],
@@ -1108,9 +1088,194 @@ def fit_pooled(
     lo_all = np.stack([s_[1] for s_ in starts])
     hi_all = np.stack([s_[2] for s_ in starts])
     return FitResult(z=col["best_z"], cost=col["best_cost"], n_iterations=col["iteration"], n_cost=col["n_cost"],
-                     n_grad=col["n_grad"], n_jac=col["n_jac"], stop=stop, history=history, chunk_times=tuple(times),
-                     plain_cost=col.get("best_plain", col["best_cost"]),
+                     n_grad=col["n_grad"], n_jac=col["n_jac"], stop=stop, history=history,
+                     chunk_times=tuple(pool.times), plain_cost=col.get("best_plain", col["best_cost"]),
                      active_mask=active_mask(col["best_z"], lo_all, hi_all, bound_tol), loss=loss_name, f_scale=scale)
+
+
+def pool_shape(batch: int, workers: int | None = None) -> tuple[int, int]:
+    """``(lanes, workers)`` for :func:`fit_pooled` to fit ``batch`` starts at once: on a CPU
+    one lane per thread and a thread per host device (parasim_jax makes one per core; at most
+    ``batch``), since
+    there a vmapped batch gains nothing over one-lane programs run side by side and loses
+    to their lockstep; on an accelerator one thread with ``batch`` vmapped lanes. ``workers``
+    given: that many threads of ``max(1, batch // workers)`` lanes."""
+    batch = max(1, int(batch))
+    if workers is None:
+        if jax.default_backend() != "cpu":
+            return batch, 1
+        return 1, min(batch, jax.local_device_count())
+    workers = int(workers)
+    if workers < 1:
+        raise ValueError(f"workers must be >= 1, got {workers}")
+    return max(1, batch // workers), workers
+
+
+@eqx.filter_jit
+def _pool_chunk(est, fn, states, lower, upper, n, fn_axes=None):
+    """Up to ``n`` iterations of every lane, ending early once every lane has stopped (a
+    stopped lane stays exactly where it is, as in :func:`_chunk_batch`, whose iterates these
+    are; no history rows)."""
+    if fn_axes is None:
+        step = _vmapper(est)(lambda s, lo, hi: _chunk_impl(est, fn, s, lo, hi, 1)[0])
+        args = ()
+    else:
+        step = eqx.filter_vmap(lambda f, s, lo, hi: _chunk_impl(est, f, s, lo, hi, 1)[0], in_axes=(fn_axes, 0, 0, 0))
+        args = (fn,)
+
+    def cond(carry):
+        i, s = carry
+        return (i < n) & ~jnp.all(s.done)
+
+    def body(carry):
+        i, s = carry
+        return i + 1, step(*args, s, lower, upper)
+
+    steps, states = jax.lax.while_loop(cond, body, (jnp.asarray(0), states))
+    return states, steps
+
+
+class _Pool:
+    """The work pool of :func:`fit_pooled`: a queue of starts served by ``workers`` host
+    threads, each holding its own ``lanes`` lanes (one compiled program of that width). A thread collects its lanes whose start stopped, hands each result to
+    ``feed`` (under the pool's lock, so ``feed`` runs one at a time) and refills them from the
+    queue; a thread whose lanes are empty waits while another may still feed, and every
+    thread ends when the queue is empty and no lane holds a start. The calling thread is
+    worker 0. Each thread computes on its own device, so each compiles the programs for it
+    (in parallel, on a multi-core CPU)."""
+
+    KEYS = ("best_z", "best_cost", "iteration", "n_cost", "n_grad", "n_jac", "stop", "done")
+
+    def __init__(self, estimator, starts, lane_fn, fn_axes, lanes, chunk_size, feed):
+        import threading
+
+        self.estimator, self.starts, self.lane_fn, self.fn_axes = estimator, starts, lane_fn, fn_axes
+        self.lanes, self.chunk_size, self.feed = lanes, chunk_size, feed
+        self.queue = list(range(len(starts)))
+        self.out: dict = {}
+        self.times: list = []
+        self.keys = self.KEYS
+        self.bar = None
+        self.cond = threading.Condition()
+        self.holding = 0  # threads whose lanes hold a start (they may still feed)
+        self.abort = False
+        self.error: BaseException | None = None
+
+    def run(self, workers: int) -> None:
+        import threading
+
+        others = [threading.Thread(target=self._guarded, args=(w,), name=f"parasim_jax-pool-{w}", daemon=True)
+                  for w in range(1, workers)]
+        try:
+            for t in others:
+                t.start()
+            self._work(0)
+        except BaseException:
+            with self.cond:
+                self.abort = True
+                self.cond.notify_all()
+            for t in others:
+                t.join()
+            raise
+        for t in others:
+            t.join()
+        if self.error is not None:
+            raise self.error
+
+    def _guarded(self, w):
+        try:
+            self._work(w)
+        except BaseException as e:  # noqa: BLE001 (re-raised by run() in the calling thread)
+            with self.cond:
+                if self.error is None:
+                    self.error = e
+                self.abort = True
+                self.cond.notify_all()
+
+    def _take(self, lane_job) -> list | None:
+        """Under the lock: starts for the free lanes (``[]`` to run on with the lanes held),
+        or None when the pool is finished (or aborted)."""
+        held = bool(np.any(lane_job >= 0))
+        with self.cond:
+            while True:
+                if self.abort:
+                    return None
+                free = int(np.sum(lane_job < 0))
+                if self.queue and free:
+                    new = self.queue[:free]
+                    del self.queue[:free]
+                    if not held:
+                        self.holding += 1
+                    return new
+                if held:
+                    return []
+                if not self.queue and self.holding == 0:
+                    self.cond.notify_all()
+                    return None
+                self.cond.wait()
+
+    def _work(self, w):
+        device = jax.local_devices()[w]
+        with jax.default_device(device):
+            self._serve(w, device)
+
+    def _serve(self, w, device):
+        est, lanes = self.estimator, self.lanes
+        # Each thread computes on its own device (its inputs committed there): two programs
+        # executing at once on one XLA CPU device can deadlock its thread pool (seen with
+        # two-lane programs on the 2-core machine).
+        put = functools.partial(jax.device_put, device=device)
+        lane_job = np.full(lanes, -1)
+        rows = np.zeros(lanes, dtype=int)  # the start whose data each lane holds
+        states = fn_l = lo_l = hi_l = None
+        while True:
+            new = self._take(lane_job)
+            if new is None:
+                break
+            if new:
+                take = np.zeros(lanes, dtype=bool)
+                for lane, job in zip(np.flatnonzero(lane_job < 0), new):
+                    lane_job[lane], rows[lane], take[lane] = job, job, True
+                if states is None:  # first fill: idle lanes repeat the last start (as padding did)
+                    rows[lane_job < 0] = new[-1]
+                with self.cond:
+                    for j in new:
+                        z, lo, hi = self.starts[j]
+                        if z.shape != self.starts[0][0].shape or not np.all(hi >= lo):
+                            raise ValueError("every start must have the first one's shape, and upper >= lower")
+                    picked = [self.starts[j] for j in rows]
+                fn_l = jax.tree.map(lambda x: put(x) if eqx.is_array(x) else x, self.lane_fn(rows.copy()))
+                z_l, lo_l, hi_l = (put(np.stack([p[i] for p in picked])) for i in range(3))
+                fresh, _ = _init_batch(est, fn_l, z_l, lo_l, hi_l, self.fn_axes)
+                states = fresh if states is None or take.all() else _merge_lanes(jnp.asarray(take), fresh, states)
+                if states.best_plain is not None and "best_plain" not in self.keys:
+                    self.keys = self.keys + ("best_plain",)
+            ready = np.flatnonzero((lane_job >= 0) & np.asarray(states.done))
+            if ready.size:
+                got = {k: np.asarray(getattr(states, k)) for k in self.KEYS + (("best_plain",) if states.best_plain
+                                                                                 is not None else ())}
+                with self.cond:
+                    for lane in ready:
+                        j = int(lane_job[lane])
+                        self.out[j] = {k: v[lane] for k, v in got.items()}
+                        lane_job[lane] = -1
+                        for z, lo, hi in (self.feed(j, self.out[j]["best_z"]) if self.feed is not None else []):
+                            self.starts.append((np.asarray(z, dtype=float), np.asarray(lo, dtype=float),
+                                                np.asarray(hi, dtype=float)))
+                            self.queue.append(len(self.starts) - 1)
+                            if self.bar is not None:
+                                self.bar.total += 1
+                    if self.bar is not None:
+                        self.bar.update(int(ready.size))
+                    if not np.any(lane_job >= 0):
+                        self.holding -= 1
+                    self.cond.notify_all()
+                continue
+            t0 = time.perf_counter()
+            states, steps = _pool_chunk(est, fn_l, states, lo_l, hi_l, self.chunk_size, self.fn_axes)
+            steps = int(steps)  # waits for the chunk
+            with self.cond:
+                self.times.append((steps, time.perf_counter() - t0))
 
 
 def fit(estimator: AbstractEstimator | SPSA, fn: Callable, z0: ArrayLike, lower: ArrayLike = 0.0,
