@@ -53,6 +53,7 @@ import abc
 import dataclasses
 import functools
 import math
+import threading
 import time
 from typing import Callable, ClassVar
 
@@ -1147,8 +1148,6 @@ class _Pool:
     KEYS = ("best_z", "best_cost", "iteration", "n_cost", "n_grad", "n_jac", "stop", "done")
 
     def __init__(self, estimator, starts, lane_fn, fn_axes, lanes, chunk_size, feed):
-        import threading
-
         self.estimator, self.starts, self.lane_fn, self.fn_axes = estimator, starts, lane_fn, fn_axes
         self.lanes, self.chunk_size, self.feed = lanes, chunk_size, feed
         self.queue = list(range(len(starts)))
@@ -1162,8 +1161,6 @@ class _Pool:
         self.error: BaseException | None = None
 
     def run(self, workers: int) -> None:
-        import threading
-
         others = [threading.Thread(target=self._guarded, args=(w,), name=f"parasim_jax-pool-{w}", daemon=True)
                   for w in range(1, workers)]
         try:
