@@ -20,6 +20,7 @@ import pytest
 import parasim_jax as ps
 from parasim_jax.data import read_flight_data, read_truth
 from parasim_jax.diagnose import _search
+from parasim_jax.diagnose._models import CandidateModels
 from parasim_jax.model._library import effect_library
 
 DATA = Path(__file__).resolve().parents[1] / "data" / "hidden_effects"
@@ -36,8 +37,14 @@ def short():
     return data, {**truth["params"], **truth["y0"]}
 
 
-def _quick(data, theta, **kw):
-    return ps.diagnose(data, effect_library(["wind_bias"]), theta=theta, iterations=3, top=1,
+def _quick(data, theta, one_thread=False, **kw):
+    # one_thread: a search whose work pool has one thread (the suite's two test processes
+    # already fill the cores, and a thread per device would compile the fits' programs once
+    # per device; a pooled fit's result does not depend on the number of threads:
+    # tests/test_diagnose.py)
+    candidates = effect_library(["wind_bias"])
+    search = CandidateModels(data, candidates, iterations=3, workers=1) if one_thread else None
+    return ps.diagnose(data, candidates, search=search, theta=theta, iterations=3, top=1,
                        refit_all_significant=False, max_effects=0, hint=False, progress=False, warm_up=False, **kw)
 
 
@@ -92,7 +99,7 @@ def test_profiles_run_after_the_search_are_timed_attached_and_told(short, monkey
     monkeypatch.setattr(_nonparametric, "air_profile", fake("air"))
     monkeypatch.setattr(_nonparametric, "force_profile", fake("force"))
     data, theta = short
-    diag = _quick(data, theta, profiles=("force", "air", "force"))
+    diag = _quick(data, theta, one_thread=True, profiles=("force", "air", "force"))
     assert list(diag.timings) == STAGE_KEYS + ["profiles", "total"]
     assert diag.timings["total"] == pytest.approx(sum(v for k, v in diag.timings.items() if k != "total"))
     assert sorted(seen) == ["air", "force"]

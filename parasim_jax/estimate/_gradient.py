@@ -1249,8 +1249,7 @@ class _Pool:
                     self.keys = self.keys + ("best_plain",)
             ready = np.flatnonzero((lane_job >= 0) & np.asarray(states.done))
             if ready.size:
-                got = {k: np.asarray(getattr(states, k)) for k in self.KEYS + (("best_plain",) if states.best_plain
-                                                                                 is not None else ())}
+                got = {k: np.asarray(getattr(states, k)) for k in self.keys}
                 with self.cond:
                     for lane in ready:
                         j = int(lane_job[lane])
