@@ -72,3 +72,38 @@ def test_a_rejected_step_does_not_count_towards_patience_when_asked():
     assert (int(b.stop), int(b.n_iterations)) == (STOP_MAX_ITERATIONS, 12)
     for r in (a, b):  # never left the start
         np.testing.assert_array_equal(np.asarray(r.z), np.asarray(z0))
+
+
+def test_the_first_step_only_computes_the_jacobian_at_the_start():
+    # the compiled init holds no forward-mode solve (a compile saved on every cold fit): it
+    # evaluates the residuals; the first step computes the Jacobian there without moving and
+    # counts as no iteration; the second is the first Levenberg-Marquardt step
+    est = LeastSquaresFit(max_iterations=3, normal_equations=True)
+    z0, lo, hi = jnp.asarray(Z0S[1]), jnp.zeros(4), jnp.ones(4)
+    s0 = est.init(residuals, z0, lo, hi)
+    assert (int(s0.n_cost), int(s0.n_jac), int(s0.iteration), bool(s0.inner.fresh)) == (1, 0, 0, True)
+    assert float(s0.best_cost) == pytest.approx(float(jnp.sum(residuals(z0) ** 2)), rel=1e-14)
+    s1 = est.step(residuals, s0, lo, hi)
+    assert (int(s1.n_jac), int(s1.iteration), bool(s1.inner.fresh), bool(s1.done)) == (1, 0, False, False)
+    np.testing.assert_array_equal(np.asarray(s1.z), np.asarray(s0.z))
+    assert float(s1.best_cost) == float(s0.best_cost)
+    # the Jacobian in u (z = lo + (hi - lo) (1 + sin u) / 2) against central differences
+    u0, h = np.asarray(s0.inner.u), 1e-6
+    fd = np.stack([(np.asarray(residuals(0.5 * (1 + jnp.sin(u0 + h * e)))) -
+                    np.asarray(residuals(0.5 * (1 + jnp.sin(u0 - h * e))))) / (2 * h) for e in np.eye(4)], axis=1)
+    np.testing.assert_allclose(np.asarray(s1.inner.jac), fd, rtol=1e-6, atol=1e-8)
+    s2 = est.step(residuals, s1, lo, hi)
+    assert (int(s2.n_jac), int(s2.iteration)) == (2, 1)
+    assert float(s2.best_cost) < float(s1.best_cost)
+
+
+def test_the_batch_is_split_over_devices_with_the_same_result(monkeypatch):
+    # this iteration (forward mode, jnp.linalg.solve) runs under shard_map; optimistix's does not
+    assert LeastSquaresFit(normal_equations=True).shardable and not LeastSquaresFit().shardable
+    est = LeastSquaresFit(max_iterations=30, normal_equations=True)
+    split = fit_multistart(est, residuals, Z0S, progress=False)
+    monkeypatch.setattr(LeastSquaresFit, "shardable", property(lambda self: False))
+    plain = fit_multistart(est, residuals, Z0S, progress=False)
+    np.testing.assert_allclose(np.asarray(split.z), np.asarray(plain.z), rtol=1e-10, atol=1e-12)
+    np.testing.assert_allclose(np.asarray(split.cost), np.asarray(plain.cost), rtol=1e-10)
+    np.testing.assert_array_equal(np.asarray(split.n_iterations), np.asarray(plain.n_iterations))

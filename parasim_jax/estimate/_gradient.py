@@ -343,11 +343,13 @@ class AbstractEstimator(eqx.Module):
     :class:`LeastSquaresFit`, the residual vector ``r(z)`` with ``H = r . r``."""
 
     max_iterations: eqx.AbstractVar[int]
-    #: Whether the batch may be split over devices with ``shard_map``. Today none may:
-    #: diffrax's checkpointed adjoint (reverse mode) and lineax's QR solve (optimistix
-    #: least squares) both reject shard_map's sharding metadata (equinox PR #1261,
-    #: diffrax #765), so the estimators run their batch with plain ``vmap`` on one device.
-    shardable: eqx.AbstractClassVar[bool]
+    #: Whether the batch may be split over devices with ``shard_map`` (default False; a class attribute,
+    #: or a property of the instance). diffrax's checkpointed adjoint (reverse mode) and
+    #: lineax's QR solve (optimistix least squares) both reject shard_map's sharding
+    #: metadata (equinox PR #1261, diffrax #765), so those estimators run their batch with
+    #: plain ``vmap`` on one device; :class:`LeastSquaresFit`'s own Levenberg-Marquardt
+    #: iteration (forward mode) is split.
+    shardable: ClassVar[bool] = False
     #: ``"cost"`` (fn returns H) or ``"residuals"`` (fn returns r).
     objective: eqx.AbstractClassVar[str]
 
@@ -356,6 +358,11 @@ class AbstractEstimator(eqx.Module):
 
     @abc.abstractmethod
     def step(self, fn: Callable, state: FitState, lower: Array, upper: Array) -> FitState: ...
+
+    def _budget(self) -> int:
+        """Compiled steps that ``max_iterations`` iterations take (more where a first step
+        only sets up, as :class:`LeastSquaresFit`'s own Levenberg-Marquardt iteration's)."""
+        return self.max_iterations
 
     def _finish(self, state: FitState, converged: Array, code: int) -> FitState:
         """Set done/stop after an iteration (never overwriting an earlier stop)."""
@@ -519,13 +526,15 @@ class BoundedLBFGS(AbstractEstimator):
 class _RobustLMState(eqx.Module):
     """The robust Levenberg-Marquardt iteration's state: the accepted point ``u``, its
     residuals and Jacobian ``dr/du``, the damping ``lam`` and its growth factor ``nu``
-    (Nielsen's rule)."""
+    (Nielsen's rule); ``fresh`` until the first step has computed the Jacobian at the start
+    (``jac`` is zero until then)."""
 
     u: Array
     r: Array
     jac: Array
     lam: Array
     nu: Array
+    fresh: Array
 
 
 class LeastSquaresFit(AbstractEstimator):
@@ -579,7 +588,12 @@ class LeastSquaresFit(AbstractEstimator):
             control flight's 4 starts) but, with no trust region of its own, converges less
             reliably: from the same starts on wind_shear two of four ended 37 % and 46 %
             above scipy's optimum, optimistix's within 0.5 %
-            (``benchmarks/results/lm_variants.md``). An option, not the default.
+            (``benchmarks/results/lm_variants.md``). An option, not the default; what
+            :func:`~parasim_jax.estimate.polish_study` uses, from points near an optimum.
+            Unlike optimistix's, its batch of starts is split over the local devices
+            (``shard_map``), and its compiled init evaluates only the residuals: the first
+            step computes the Jacobian at the start without moving (counted in ``n_jac``,
+            not as an iteration).
 
     Raises:
         ValueError: an unknown ``loss`` (the known ones are listed) or an ``f_scale`` that
@@ -594,8 +608,14 @@ class LeastSquaresFit(AbstractEstimator):
     f_scale: float = eqx.field(static=True, default=1.0)
     patience_counts_rejected: bool = eqx.field(static=True, default=True)
     normal_equations: bool = eqx.field(static=True, default=False)
-    shardable: ClassVar[bool] = False  # lineax's QR rejects shard_map's vma metadata
     objective: ClassVar[str] = "residuals"
+
+    @property
+    def shardable(self) -> bool:
+        """The Levenberg-Marquardt iteration written here (a robust loss or
+        ``normal_equations``: forward-mode Jacobians and ``jnp.linalg.solve``) runs under
+        ``shard_map``; optimistix's (lineax's QR rejects shard_map's sharding metadata) does not."""
+        return self._native()
 
     def __check_init__(self):
         check_loss(self.loss, self.f_scale)
@@ -612,6 +632,9 @@ class LeastSquaresFit(AbstractEstimator):
         if arrays is None:
             return fresh
         return eqx.combine(arrays, eqx.filter(fresh, eqx.is_array, inverse=True))
+
+    def _budget(self) -> int:
+        return self.max_iterations + int(self._native())  # the first step: the Jacobian at the start
 
     def _native(self) -> bool:
         """The Levenberg-Marquardt iteration written here (a robust loss, or ``normal_equations``)."""
@@ -677,9 +700,22 @@ class LeastSquaresFit(AbstractEstimator):
         return js.T @ js, js.T @ rs
 
     def _robust_init(self, fn, z0, lower, upper):
+        # Only the residuals here: the Jacobian at the start is the first step's (a step that
+        # does not move, see _robust_step), so the compiled init holds no forward-mode solve
         to_box, from_box = _box_map(lower, upper)
         u0 = from_box(z0)
-        r0, j0, ok = self._residuals_and_jacobian(fn, to_box, u0)
+        r0 = fn(to_box(u0))
+        ok = jnp.all(jnp.isfinite(r0))
+        r0 = jnp.where(ok, r0, jnp.inf)
+        jac0 = jnp.zeros(r0.shape + u0.shape, r0.dtype)
+        inner = _RobustLMState(u=u0, r=r0, jac=jac0, lam=jnp.asarray(1.0, r0.dtype), nu=jnp.asarray(2.0, r0.dtype),
+                               fresh=jnp.asarray(True))
+        state = _common_init(to_box(u0), self._robust_h(r0, ok), inner, n_cost=1)
+        if self.loss == "linear":  # the cost is the plain sum of squares
+            return state
+        return dataclasses.replace(state, best_plain=jnp.where(ok, jnp.sum(r0 * r0), jnp.inf))
+
+    def _robust_lam0(self, r0, j0, ok):
         A, g = self._robust_model(jnp.where(ok, r0, 0.0), j0)
         # Madsen-Nielsen's 1e-3 max diag(A); with a robust loss at least |g|_inf, so that the
         # first step is at most ~1 rad where the rescaled J^T J nearly vanishes (every
@@ -689,16 +725,15 @@ class LeastSquaresFit(AbstractEstimator):
         lam0 = 1e-3 * jnp.max(jnp.diag(A))
         if self.loss != "linear":
             lam0 = jnp.maximum(lam0, jnp.max(jnp.abs(g)))
-        lam0 = jnp.maximum(lam0, jnp.finfo(r0.dtype).tiny)
-        inner = _RobustLMState(u=u0, r=r0, jac=j0, lam=lam0, nu=jnp.asarray(2.0, r0.dtype))
-        state = _common_init(to_box(u0), self._robust_h(r0, ok), inner, n_jac=1)
-        if self.loss == "linear":  # the cost is the plain sum of squares
-            return state
-        return dataclasses.replace(state, best_plain=jnp.where(ok, jnp.sum(r0 * r0), jnp.inf))
+        return jnp.maximum(lam0, jnp.finfo(r0.dtype).tiny)
 
     def _robust_step(self, fn, state, lower, upper):
+        """One step: the Jacobian at the trial point ``u + du`` (``du`` from the damped normal
+        equations at the accepted point), accepted or not by the gain ratio. The first step
+        (``fresh``) has ``jac = 0``, so ``du = 0``: it computes the Jacobian at the start and the
+        first damping, and counts as no iteration."""
         to_box, _ = _box_map(lower, upper)
-        inner = state.inner
+        state_in, inner = state, state.inner
         u, r, jac = inner.u, inner.r, inner.jac
         ok0 = jnp.all(jnp.isfinite(r))
         H = self._robust_h(r, ok0)
@@ -723,7 +758,7 @@ class LeastSquaresFit(AbstractEstimator):
         nu = jnp.where(accept, 2.0, jnp.minimum(2.0 * inner.nu, 1e300))
         u_new = jnp.where(accept, u_t, u)
         new_inner = _RobustLMState(u=u_new, r=jnp.where(accept, r_t, r), jac=jnp.where(accept, j_t, jac),
-                                   lam=lam, nu=nu)
+                                   lam=lam, nu=nu, fresh=jnp.asarray(False))
         H_new = jnp.where(accept, H_t, H)
         plain_new = jnp.where(accept, jnp.sum(r_t * r_t), jnp.sum(r * r))
         z_new = to_box(u_new)
@@ -740,8 +775,19 @@ class LeastSquaresFit(AbstractEstimator):
             n_jac=state.n_jac + 1, scale=state.scale, inner=new_inner,
             best_plain=None if state.best_plain is None else jnp.where(better, plain_new, state.best_plain),
         )
-        state = self._finish(state, converged, STOP_SOLVER)
-        return self._stop_if_stalled(state)
+        state = self._stop_if_stalled(self._finish(state, converged, STOP_SOLVER))
+        # the first step: the Jacobian at the start (u_t == u); a non-finite one fails the start
+        setup_inner = _RobustLMState(u=u, r=jnp.where(ok, r_t, jnp.inf), jac=jnp.where(ok, j_t, 0.0),
+                                     lam=self._robust_lam0(r_t, j_t, ok), nu=jnp.asarray(2.0, r.dtype),
+                                     fresh=jnp.asarray(False))
+        setup = FitState(
+            z=state_in.z, best_z=state_in.best_z, best_cost=state_in.best_cost, stall=state_in.stall,
+            iteration=state_in.iteration, done=state_in.done | ~ok,
+            stop=jnp.where(ok, state_in.stop, STOP_FAILED).astype(jnp.int32), n_cost=state_in.n_cost,
+            n_grad=state_in.n_grad, n_jac=state_in.n_jac + 1, scale=state_in.scale, inner=setup_inner,
+            best_plain=state_in.best_plain,
+        )
+        return jax.tree.map(lambda a, b: jnp.where(inner.fresh, a, b), setup, state)
 
 
 # -- drivers ---------------------------------------------------------------------------------
@@ -768,18 +814,20 @@ def _chunk_impl(est, fn, state, lower, upper, n):
     return jax.lax.scan(body, state, None, length=n)
 
 
-def _vmapper(est):
-    return batch_vmap if est.shardable else jax.vmap
+def _vmapper(est, shard=True):
+    """``vmap`` over the starts, split across the local devices where ``est`` allows it (not
+    in the work pool, whose threads each hold one device)."""
+    return batch_vmap if (shard and est.shardable) else jax.vmap
 
 
 @eqx.filter_jit
-def _init_batch(est, fn, z0s, lower, upper, fn_axes=None):
+def _init_batch(est, fn, z0s, lower, upper, fn_axes=None, shard=True):
     def one(f, z0, lo, hi):
         s = _strong(est.init(f, z0, lo, hi))
         return s, _row(s)
 
     if fn_axes is None:
-        return _vmapper(est)(lambda z0, lo, hi: one(fn, z0, lo, hi))(z0s, lower, upper)
+        return _vmapper(est, shard)(lambda z0, lo, hi: one(fn, z0, lo, hi))(z0s, lower, upper)
     return eqx.filter_vmap(one, in_axes=(fn_axes, 0, 0, 0))(fn, z0s, lower, upper)
 
 
@@ -938,7 +986,7 @@ def fit_multistart(
     def chunk(states, n):  # _chunk_batch looked up at each call (a test replaces it)
         return _chunk_batch(estimator, fn, states, lower, upper, n, fn_axes)
 
-    run = drive(chunk, init=init, budget=estimator.max_iterations, chunk_size=chunk_size, axis=1,
+    run = drive(chunk, init=init, budget=estimator._budget(), chunk_size=chunk_size, axis=1,
                 done=lambda s: s.done, progress=progress, desc=f"{name} x{z0s.shape[0]}", postfix=_fit_postfix)
     states, history, interrupted = run.state, run.history, run.interrupted
     stop = jnp.where(states.stop == STOP_RUNNING, STOP_INTERRUPTED if interrupted else STOP_MAX_ITERATIONS,
@@ -951,7 +999,7 @@ def fit_multistart(
         active_mask=jnp.asarray(active_mask(states.best_z, lower, upper, bound_tol)), loss=loss_name, f_scale=scale,
     )
     if interrupted:
-        raise Interrupted(result, run.completed, estimator.max_iterations)
+        raise Interrupted(result, run.completed, estimator._budget())
     return result
 
 
@@ -1118,7 +1166,7 @@ def _pool_chunk(est, fn, states, lower, upper, n, fn_axes=None):
     stopped lane stays exactly where it is, as in :func:`_chunk_batch`, whose iterates these
     are; no history rows)."""
     if fn_axes is None:
-        step = _vmapper(est)(lambda s, lo, hi: _chunk_impl(est, fn, s, lo, hi, 1)[0])
+        step = jax.vmap(lambda s, lo, hi: _chunk_impl(est, fn, s, lo, hi, 1)[0])  # one device per pool thread
         args = ()
     else:
         step = eqx.filter_vmap(lambda f, s, lo, hi: _chunk_impl(est, f, s, lo, hi, 1)[0], in_axes=(fn_axes, 0, 0, 0))
@@ -1243,7 +1291,7 @@ class _Pool:
                     picked = [self.starts[j] for j in rows]
                 fn_l = jax.tree.map(lambda x: put(x) if eqx.is_array(x) else x, self.lane_fn(rows.copy()))
                 z_l, lo_l, hi_l = (put(np.stack([p[i] for p in picked])) for i in range(3))
-                fresh, _ = _init_batch(est, fn_l, z_l, lo_l, hi_l, self.fn_axes)
+                fresh, _ = _init_batch(est, fn_l, z_l, lo_l, hi_l, self.fn_axes, shard=False)
                 states = fresh if states is None or take.all() else _merge_lanes(jnp.asarray(take), fresh, states)
                 if states.best_plain is not None and "best_plain" not in self.keys:
                     self.keys = self.keys + ("best_plain",)

@@ -525,9 +525,14 @@ def polish_study(result: StudyResult, max_iterations: int = 100, *, progress: bo
     Hessian at the truth of the bundled flight has eigenvalues from 1e-5 to 230 in normalised
     units), so after a fixed budget some starts still lag the best fit
     (``benchmarks/results/study_quality.md``). A few Levenberg-Marquardt iterations from each
-    end point (:class:`~parasim_jax.LeastSquaresFit`, forward-mode Jacobians through the
-    solver, all starts in one batch) finish the descent. SPSA remains the global search: the
-    polish only goes downhill from where each start ended.
+    end point (``LeastSquaresFit(normal_equations=True)``: forward-mode Jacobians through the
+    solver, all starts in one batch split over the local devices) finish the descent. SPSA
+    remains the global search: the polish only goes downhill from where each start ended.
+    That iteration rather than optimistix's (the default of :class:`~parasim_jax.LeastSquaresFit`):
+    on the bundled flight's default study its 5 iterations took the median start to 0.98 x
+    the realised noise floor against optimistix's 1.02 x, in 16.9 s from an empty compile
+    cache against 29.2 s (its programs compile in about half the time, and its batch runs on
+    every core), on the project's 2-core machine.
 
     Args:
         result: a :class:`StudyResult` (from :func:`run_study`).
@@ -557,7 +562,8 @@ def polish_study(result: StudyResult, max_iterations: int = 100, *, progress: bo
     t0 = time.perf_counter()
     stop = None
     try:
-        fit = fit_multistart(LeastSquaresFit(max_iterations=int(max_iterations)), cost.normalised_residuals, z0,
+        fit = fit_multistart(LeastSquaresFit(max_iterations=int(max_iterations), normal_equations=True),
+                             cost.normalised_residuals, z0,
                              chunk_size=10, progress=progress, desc="LM polish")
     except Interrupted as e:
         fit, stop = e.result, e
