@@ -97,7 +97,7 @@ def main(argv=None) -> int:
             # the worst inlier, refined by Levenberg-Marquardt from SPSA's end point
             i = int(np.flatnonzero(run.inliers)[np.argmax(run.final_cost[run.inliers])])
             t0 = time.perf_counter()
-            z = np.clip(np.asarray(run.spsa.theta[i]), 1e-3, 1 - 1e-3)
+            z = np.clip(np.asarray(run.spsa.z[i]), 1e-3, 1 - 1e-3)
             lm = ps.fit(ps.LeastSquaresFit(max_iterations=200), cost.normalised_residuals, z, progress=False)
             v["worst_start"] = {"index": i, "spsa_over_realised_floor": float(run.final_cost[i] / realised),
                                 "lm_over_realised_floor": float(lm.cost) / realised,

@@ -56,7 +56,7 @@ def test_fit_multistart_with_spsa_is_multistart_bit_for_bit():
     direct = multistart(quadratic, Z0S, keys, 0, 1, spsa=SPSA20, progress=False)
     per_start = fit_multistart(SPSA20, quadratic, Z0S, key=keys, progress=False)
     one_key = fit_multistart(SPSA20, quadratic, Z0S, key=jr.key(3), progress=False)  # split per start
-    assert isinstance(per_start, SPSAResult) and per_start.theta.shape == Z0S.shape
+    assert isinstance(per_start, SPSAResult) and per_start.z.shape == Z0S.shape
     _same(per_start, direct)
     _same(one_key, direct)
     # legacy uint32 keys: one (split per start), or one per start (as they are)

@@ -121,5 +121,5 @@ def test_spsa_with_the_pool_follows_the_vmapped_cost(setup):
     plain = ps.multistart(lambda z: cost.normalised(z), z0, keys, **kw)  # no evaluate_batch: vmap
     assert int(np.sum(np.asarray(pooled.n_blocked))) > 0
     np.testing.assert_array_equal(np.asarray(pooled.history.blocked), np.asarray(plain.history.blocked))
-    np.testing.assert_allclose(np.asarray(pooled.history.theta), np.asarray(plain.history.theta), rtol=0, atol=1e-9)
+    np.testing.assert_allclose(np.asarray(pooled.history.z), np.asarray(plain.history.z), rtol=0, atol=1e-9)
     np.testing.assert_allclose(np.asarray(pooled.history.cost), np.asarray(plain.history.cost), rtol=1e-9)

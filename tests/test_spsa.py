@@ -109,7 +109,7 @@ def test_gradient_averaging_steps_along_the_mean_of_q_estimates(q):
     c1, a1 = gains.perturbation_size(1), gains.step_size(1)
     ghat = [(skewed_quartic_np(theta0 + c1 * d) - skewed_quartic_np(theta0 - c1 * d)) / (2 * c1) / np.asarray(d)
             for d in deltas]
-    np.testing.assert_allclose(new.theta, np.asarray(theta0) - a1 * np.mean(ghat, axis=0), rtol=0, atol=1e-12)
+    np.testing.assert_allclose(new.z, np.asarray(theta0) - a1 * np.mean(ghat, axis=0), rtol=0, atol=1e-12)
     assert int(new.n_evaluations) == 1 + 2 * q
     # the history's y+ / y- are those of the first Delta
     np.testing.assert_allclose(row.cost_plus, skewed_quartic_np(theta0 + c1 * deltas[0]), rtol=1e-13)
@@ -127,7 +127,7 @@ def test_gradient_averaging_divides_the_estimate_variance_by_q():
     n = 8000
     for q in (1, 4):
         spsa = SPSA(gains=gains, blocking=False, gradient_averages=q)
-        step = jax.jit(jax.vmap(lambda k: spsa.step(h, spsa.init(h, theta0, k))[0].theta))
+        step = jax.jit(jax.vmap(lambda k: spsa.step(h, spsa.init(h, theta0, k))[0].z))
         g = (np.asarray(theta0) - np.asarray(step(jr.split(jr.key(40 + q), n)))) / a1
         np.testing.assert_array_less(np.abs(g.mean(axis=0) - true), 4.5 * np.sqrt(var1 / q / n))
         # sample variance of n draws: relative standard error about sqrt(2 / n) = 1.6 % (kurtosis aside)
@@ -140,18 +140,18 @@ def test_iterates_stay_in_box_and_reach_projected_optimum(blocking):
     theta0s = jnp.array([[0.0, 0.0, 0.0, 0.0], [-1.0, 1.0, -0.9, 0.9], [0.9, -0.9, 1.0, -1.0]])
     res = multistart(box_quadratic, theta0s, jr.split(jr.key(3), 3), BOX_LO, BOX_HI, spsa=spsa,
                      chunk_size=100, progress=False)
-    th = np.asarray(res.history.theta)
+    th = np.asarray(res.history.z)
     assert th.min() >= BOX_LO and th.max() <= BOX_HI
     assert np.all(np.asarray(res.n_nonfinite) == 0)  # perturbed points were projected too
-    projected = np.broadcast_to(np.clip(np.asarray(Q_OPT), BOX_LO, BOX_HI), res.theta.shape)
+    projected = np.broadcast_to(np.clip(np.asarray(Q_OPT), BOX_LO, BOX_HI), res.z.shape)
     if blocking:
-        np.testing.assert_allclose(res.theta, projected, atol=2e-2)
+        np.testing.assert_allclose(res.z, projected, atol=2e-2)
     else:
         # At a constrained optimum the gradient of the active components (here -1 and 2) does
         # not vanish, so their SP cross terms g_j Delta_j / Delta_i keep adding O(a_k) noise to
         # the free components: the plain projected iteration gets there, but slowly.
-        np.testing.assert_allclose(res.theta[:, :2], projected[:, :2], atol=2e-2)
-        np.testing.assert_allclose(res.theta, projected, atol=0.35)
+        np.testing.assert_allclose(res.z[:, :2], projected[:, :2], atol=2e-2)
+        np.testing.assert_allclose(res.z, projected, atol=0.35)
 
 
 def test_block_tolerance_bounds_each_accepted_increase():
@@ -185,13 +185,13 @@ def test_blocking_never_increases_cost():
     res = multistart(skewed_quartic, jnp.ones((8, P)), jr.split(jr.key(4), 8), spsa=spsa, progress=False)
     c = np.asarray(res.history.cost)
     assert np.all(np.diff(c, axis=1) <= 0.0)
-    np.testing.assert_allclose(c, jax.vmap(jax.vmap(skewed_quartic))(res.history.theta), rtol=1e-13, atol=0)
+    np.testing.assert_allclose(c, jax.vmap(jax.vmap(skewed_quartic))(res.history.z), rtol=1e-13, atol=0)
     assert np.all(np.asarray(res.history.blocked).sum(axis=1) == np.asarray(res.n_blocked))
     assert int(np.sum(res.n_blocked)) > 100
     # A blocked row keeps the previous iterate.
     blocked = np.asarray(res.history.blocked)
-    np.testing.assert_array_equal(th := np.asarray(res.history.theta)[:, 1:][blocked[:, 1:]],
-                                  np.asarray(res.history.theta)[:, :-1][blocked[:, 1:]])
+    np.testing.assert_array_equal(th := np.asarray(res.history.z)[:, 1:][blocked[:, 1:]],
+                                  np.asarray(res.history.z)[:, :-1][blocked[:, 1:]])
     assert th.size > 0
 
 
@@ -203,15 +203,15 @@ def test_nonfinite_cost_never_reaches_theta(bad, blocking):
 
     spsa = SPSA(gains=GainSchedule(a=0.2, c=0.1, A=5.0), num_iterations=60, blocking=blocking)
     res = multistart(cost, jnp.full((4, 3), 0.25), jr.split(jr.key(5), 4), -2.0, 2.0, spsa=spsa, progress=False)
-    assert np.all(np.isfinite(res.history.theta))
-    assert np.all(np.isfinite(res.theta))
+    assert np.all(np.isfinite(res.history.z))
+    assert np.all(np.isfinite(res.z))
     assert np.all(np.asarray(res.n_nonfinite) > 0)
     np.testing.assert_array_equal(np.asarray(res.history.nonfinite).sum(axis=1), res.n_nonfinite)
     nf = np.asarray(res.history.nonfinite)[:, 1:]
-    th = np.asarray(res.history.theta)
+    th = np.asarray(res.history.z)
     np.testing.assert_array_equal(th[:, 1:][nf], th[:, :-1][nf])  # zero step
     if blocking:
-        assert np.all(np.asarray(res.history.theta)[..., 0] <= 0.3)
+        assert np.all(np.asarray(res.history.z)[..., 0] <= 0.3)
         assert np.all(np.isfinite(res.history.cost))
 
 
@@ -278,11 +278,11 @@ def test_chunks_equal_one_run():
     r = [minimize(skewed_quartic, jnp.ones(P), jr.key(8), -0.5, 1.5, spsa=spsa, chunk_size=n, progress=False)
          for n in (100, 25, 7)]
     for other in r[1:]:
-        np.testing.assert_allclose(other.history.theta, r[0].history.theta, rtol=0, atol=1e-13)
-        np.testing.assert_allclose(other.theta_average, r[0].theta_average, rtol=0, atol=1e-13)
-    np.testing.assert_allclose(r[0].history.theta[1:], h_one.theta, rtol=0, atol=1e-13)
+        np.testing.assert_allclose(other.history.z, r[0].history.z, rtol=0, atol=1e-13)
+        np.testing.assert_allclose(other.z_average, r[0].z_average, rtol=0, atol=1e-13)
+    np.testing.assert_allclose(r[0].history.z[1:], h_one.z, rtol=0, atol=1e-13)
     # tail average = mean of the last n_average iterates
-    np.testing.assert_allclose(r[0].theta_average, r[0].history.theta[-10:].mean(axis=0), rtol=0, atol=1e-13)
+    np.testing.assert_allclose(r[0].z_average, r[0].history.z[-10:].mean(axis=0), rtol=0, atol=1e-13)
 
 
 def test_no_recompilation_between_chunks_and_calls():
@@ -368,7 +368,7 @@ def test_alone_equals_batch(kwargs):
     # order 1); the blocking decisions and the evaluation counts stay exactly the same.
     tol = 1e-9 if "rescale_every" in kwargs else 1e-12
     batch = multistart(skewed_quartic, theta0s, keys, -0.5, 1.5, spsa=spsa, chunk_size=20, progress=False)
-    assert batch.history.theta.shape == (5, 61, P)
+    assert batch.history.z.shape == (5, 61, P)
     for i in range(5):
         alone = minimize(skewed_quartic, theta0s[i], keys[i], -0.5, 1.5, spsa=spsa, chunk_size=20, progress=False)
         for a, b in zip(jax.tree.leaves(eqx.filter(alone, eqx.is_inexact_array)),
@@ -455,12 +455,12 @@ def test_interrupt_keeps_the_finished_chunks(monkeypatch, batched):
     assert isinstance(stop.value, KeyboardInterrupt)  # a script that does not catch it still stops
     assert (stop.value.completed, stop.value.requested) == (30, 50)
     got = stop.value.result
-    assert got.history.theta.shape[-2] == 31  # the initial row + 30 iterations, none of the dropped chunk
-    for name in ("theta", "cost", "best_theta", "best_cost", "history", "n_evaluations", "n_blocked"):
+    assert got.history.z.shape[-2] == 31  # the initial row + 30 iterations, none of the dropped chunk
+    for name in ("z", "cost", "best_z", "best_cost", "history", "n_evaluations", "n_blocked"):
         for a, b in zip(jax.tree.leaves(getattr(got, name)), jax.tree.leaves(getattr(expected, name))):
             np.testing.assert_allclose(a, b, rtol=0, atol=1e-13, equal_nan=True, err_msg=name)
     # stopped before the averaging window (iterations 41..50): the average falls back to the iterate
-    np.testing.assert_array_equal(got.theta_average, got.theta)
+    np.testing.assert_array_equal(got.z_average, got.z)
 
 
 class _BatchedQuartic(eqx.Module):
@@ -583,3 +583,16 @@ def test_rescaling_frees_a_start_that_one_stiff_coordinate_blocks():
     assert s[0] < 1 and np.all(s[1:] > 1)
     np.testing.assert_allclose(np.sum(s**2 * w), budget, rtol=1e-6)
     np.testing.assert_allclose(s, _capped_levels_by_bisection(w, budget, 10.0), rtol=1e-6)
+
+
+def test_the_old_theta_names_still_read_with_a_deprecation_warning():
+    # the normalised iterate is z everywhere (theta means physical values); the old names remain
+    g = GainSchedule(a=0.1, c=0.1, A=5.0)
+    res = minimize(skewed_quartic, jnp.ones(P), jr.key(0), spsa=SPSA(gains=g, num_iterations=3), progress=False)
+    for obj, old, new in ((res, "theta", "z"), (res, "best_theta", "best_z"), (res.history, "theta", "z"),
+                          (res.state, "theta", "z")):
+        with pytest.warns(DeprecationWarning, match=rf"{type(obj).__name__}\.{old} is deprecated"):
+            value = getattr(obj, old)
+        np.testing.assert_array_equal(np.asarray(value), np.asarray(getattr(obj, new)))
+    with pytest.warns(DeprecationWarning, match="theta_average"):
+        assert res.theta_average is None and res.z_average is None  # no averaging

@@ -85,7 +85,7 @@ def test_the_option_objects_run_as_the_old_keywords():
     assert int(a.n_evaluations[0]) > 1 + 6 + 5 * 11  # calibration, 2 q + 1 per iteration, scaling
     c = minimize(cost, theta0s[0], keys[0], -1.0, 1.0, spsa=SPSA(gains=G, num_iterations=11, **new), chunk_size=5,
                  progress=False)
-    np.testing.assert_array_equal(np.asarray(c.theta), np.asarray(a.theta[0]))
+    np.testing.assert_array_equal(np.asarray(c.z), np.asarray(a.z[0]))
 
 
 def test_the_tolerances_are_array_leaves():

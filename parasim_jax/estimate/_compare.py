@@ -236,14 +236,14 @@ def _run_spsa(method, config, cost, z0, keys, progress) -> MethodRun:
     t_start = time.perf_counter()
     t0 = time.perf_counter()
     states, row0 = _init_batch(spsa, objective, jnp.asarray(z0), keys, lower, upper)
-    jax.block_until_ready(states.theta)
+    jax.block_until_ready(states.z)
     chunk_times = [(0, time.perf_counter() - t0)]
     states, hist, completed = _drive(spsa, objective, states, row0, _chunk_batch, config.chunk_size, progress,
                                      METHOD_LABELS[method], axis=1, chunk_times=chunk_times)
     if completed < spsa.num_iterations:  # a comparison of methods has no use for a partial run
         raise KeyboardInterrupt
     res = _finalise_batch(spsa, objective, states, hist)
-    jax.block_until_ready(res.theta)
+    jax.block_until_ready(res.z)
     wall = time.perf_counter() - t_start
     K = spsa.num_iterations
     cost_hist = np.minimum.accumulate(np.where(np.isfinite(np.asarray(res.history.cost)),
@@ -255,7 +255,7 @@ def _run_spsa(method, config, cost, z0, keys, progress) -> MethodRun:
     final = np.asarray(res.cost, dtype=float)
     return MethodRun(
         method=method, label=METHOD_LABELS[method], cost=cost_hist, evaluations=evals, time_s=t,
-        compile_s=compile_s, wall_s=wall, z_final=np.asarray(res.theta), final_cost=final,
+        compile_s=compile_s, wall_s=wall, z_final=np.asarray(res.z), final_cost=final,
         stop=[f"{K} iterations"] * z0.shape[0],
         counts={"n_evaluations": np.asarray(res.n_evaluations).tolist()},
     )

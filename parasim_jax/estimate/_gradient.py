@@ -895,16 +895,14 @@ def fit_multistart(
     (scalars or ``(p,)``), and ``fn_axes``, a robust ``loss``, ``f_scale`` and ``bound_tol``
     do not apply (``TypeError``/``ValueError``). How the two results' fields correspond:
 
-    * ``FitResult.z``, ``.cost`` (the best point and its cost) are ``SPSAResult.best_theta``,
-      ``.best_cost`` (the best evaluated iterate); ``SPSAResult.theta``, ``.cost`` are the
+    * ``FitResult.z``, ``.cost`` (the best point and its cost) are ``SPSAResult.best_z``,
+      ``.best_cost`` (the best evaluated iterate); ``SPSAResult.z``, ``.cost`` are the
       final iterate (the same point with the default ``Blocking(0)``, unless a later step
       tied the cost);
     * ``FitResult.history`` is a :class:`FitHistory`, ``SPSAResult.history`` an
       :class:`~parasim_jax.estimate.SPSAHistory`;
     * ``FitResult.n_cost`` and ``SPSAResult.n_evaluations`` both count cost evaluations; SPSA has no
       ``n_iterations`` (it runs ``spsa.num_iterations``), ``stop`` or ``active_mask``.
-
-    (``theta`` in SPSAResult is a normalised point, SPSA's historic name for what is ``z`` here.)
 
     Args:
         estimator: :class:`ProjectedAdam`, :class:`BoundedLBFGS`, :class:`LeastSquaresFit`,

@@ -5,10 +5,11 @@ The optimiser knows nothing about parachutes: the cost is any pure JAX function
 estimation layer maps physical parameters to a box of order-one numbers; the gain defaults
 below, taken from the paper, assume that scaling).
 
-Names: inside this module ``theta`` is the *normalised* iterate, as in the SPSA literature
-(``SPSAState.theta``, ``SPSAResult.theta``, ``SPSAHistory.theta``; kept for compatibility).
-Everywhere else in parasim_jax ``theta`` means physical values and ``z`` the normalised box
-coordinates, so the starts of :func:`minimize` and :func:`multistart` are ``z0`` / ``z0s``
+Names: ``theta`` means physical values everywhere in parasim_jax and ``z`` the normalised box
+coordinates, SPSA's iterates included (``SPSAState.z``, ``SPSAHistory.z``, ``SPSAResult.z``,
+``best_z``, ``z_average``; their old names ``theta``, ``best_theta``, ``theta_average`` still
+read, with a ``DeprecationWarning``; inside this module's arithmetic ``theta`` is still
+Spall's name for the normalised iterate). So the starts of :func:`minimize` and :func:`multistart` are ``z0`` / ``z0s``
 (the old keywords ``theta0=`` / ``theta0s=`` still work, with a ``DeprecationWarning``). The
 one entry point for every optimiser, SPSA included, is :func:`~parasim_jax.estimate.fit` /
 :func:`~parasim_jax.estimate.fit_multistart`; these two are SPSA's own functions.
@@ -150,13 +151,25 @@ class Rademacher(AbstractPerturbation):
         return jr.rademacher(key, shape, dtype=dtype)
 
 
+def _renamed(cls_name: str, old: str, new: str):
+    """A read-only property ``old`` returning the field ``new``, with a ``DeprecationWarning``."""
+
+    def get(self):
+        warnings.warn(f"{cls_name}.{old} is deprecated: the normalised iterate is {cls_name}.{new} (theta means "
+                      "physical values elsewhere in parasim_jax)", DeprecationWarning, stacklevel=2)
+        return getattr(self, new)
+
+    return property(get, doc=f"Deprecated alias of ``{new}``.")
+
+
 class SPSAState(eqx.Module):
     """Carry of the SPSA loop; every leaf is an array, so a batch of states vmaps.
 
     Attributes:
         k: index of the NEXT iteration (1 after :meth:`SPSA.init`).
-        theta: current iterate ``theta_k``, inside ``[lower, upper]`` [normalised units].
-        cost: ``H(theta)`` when known (always with blocking); NaN without blocking once an
+        z: current iterate (Spall's ``theta_k``), inside ``[lower, upper]`` [normalised
+            units]; ``theta`` is a deprecated alias.
+        cost: ``H(z)`` when known (always with blocking); NaN without blocking once an
             iteration has run (the plain algorithm never evaluates the iterate).
         key: PRNG key for the next perturbation.
         n_evaluations: cost evaluations so far (the initial one and calibration included).
@@ -172,7 +185,7 @@ class SPSAState(eqx.Module):
     """
 
     k: Int[Array, ""]
-    theta: Float[Array, " p"]
+    z: Float[Array, " p"]
     cost: Float[Array, ""]
     key: PRNGKeyArray
     n_evaluations: Int[Array, ""]
@@ -185,6 +198,8 @@ class SPSAState(eqx.Module):
     lower: Float[Array, " p"]
     upper: Float[Array, " p"]
 
+    theta = _renamed("SPSAState", "theta", "z")
+
 
 class SPSAHistory(eqx.Module):
     """Per-iteration record (leading axis: iteration; a start axis before it in a multistart).
@@ -194,8 +209,9 @@ class SPSAHistory(eqx.Module):
     the quantities that belong to an iteration: ``a_k, c_k, cost_plus, cost_minus``).
 
     Attributes:
-        theta: iterate after the iteration, ``(n, p)`` [normalised units].
-        cost: ``H(theta)`` of that row, NaN where it was not evaluated (no blocking).
+        z: iterate after the iteration, ``(n, p)`` [normalised units]; ``theta`` is a
+            deprecated alias.
+        cost: ``H(z)`` of that row, NaN where it was not evaluated (no blocking).
         blocked: the step was rejected by blocking.
         nonfinite: ``y+``/``y-`` or the step was non-finite, so the step was zero.
         a_k, c_k: the gains used in the iteration.
@@ -203,7 +219,7 @@ class SPSAHistory(eqx.Module):
             (of the first ``Delta`` when ``gradient_averages > 1``).
     """
 
-    theta: Float[Array, "n p"]
+    z: Float[Array, "n p"]
     cost: Float[Array, " n"]
     blocked: Bool[Array, " n"]
     nonfinite: Bool[Array, " n"]
@@ -212,17 +228,19 @@ class SPSAHistory(eqx.Module):
     cost_plus: Float[Array, " n"]
     cost_minus: Float[Array, " n"]
 
+    theta = _renamed("SPSAHistory", "theta", "z")
+
 
 class SPSAResult(eqx.Module):
     """Outcome of :func:`minimize` (or :func:`multistart`, with a leading start axis on every leaf).
 
     Attributes:
-        theta: final iterate ``theta_{K+1}`` [normalised units].
-        cost: ``H(theta)`` (evaluated once at the end when blocking is off).
-        best_theta, best_cost: the lowest evaluated cost of an iterate in the history (the
-            perturbed points ``theta +- c_k Delta`` are not candidates). With blocking and
+        z: final iterate (Spall's ``theta_{K+1}``) [normalised units].
+        cost: ``H(z)`` (evaluated once at the end when blocking is off).
+        best_z, best_cost: the lowest evaluated cost of an iterate in the history (the
+            perturbed points ``z +- c_k Delta`` are not candidates). With blocking and
             ``Blocking(tolerance=0)`` this is the final iterate.
-        theta_average, cost_average: the tail-averaged iterate and its cost (one extra
+        z_average, cost_average: the tail-averaged iterate and its cost (one extra
             evaluation); ``None`` when ``averaging is None``.
         history: :class:`SPSAHistory` with ``K + 1`` rows, the initial point first.
         n_evaluations: total cost evaluations, final/average evaluations included.
@@ -230,13 +248,16 @@ class SPSAResult(eqx.Module):
         n_nonfinite: number of zero steps caused by non-finite costs.
         gains: the gain schedule used (``a`` after calibration).
         state: the final :class:`SPSAState`, to continue with :meth:`SPSA.run_chunk`.
+
+    ``theta``, ``best_theta`` and ``theta_average`` are deprecated aliases of ``z``,
+    ``best_z`` and ``z_average`` (``theta`` means physical values elsewhere in parasim_jax).
     """
 
-    theta: Float[Array, " p"]
+    z: Float[Array, " p"]
     cost: Float[Array, ""]
-    best_theta: Float[Array, " p"]
+    best_z: Float[Array, " p"]
     best_cost: Float[Array, ""]
-    theta_average: Float[Array, " p"] | None
+    z_average: Float[Array, " p"] | None
     cost_average: Float[Array, ""] | None
     history: SPSAHistory
     n_evaluations: Int[Array, ""]
@@ -244,6 +265,10 @@ class SPSAResult(eqx.Module):
     n_nonfinite: Int[Array, ""]
     gains: GainSchedule
     state: SPSAState
+
+    theta = _renamed("SPSAResult", "theta", "z")
+    best_theta = _renamed("SPSAResult", "best_theta", "best_z")
+    theta_average = _renamed("SPSAResult", "theta_average", "z_average")
 
 
 def _is_int(v) -> bool:
@@ -614,7 +639,7 @@ class SPSA(eqx.Module):
         zero = jnp.zeros((n,), dtype=jnp.result_type(int))
         return SPSAState(
             k=zero + 1,
-            theta=theta0s,
+            z=theta0s,
             cost=y_all[:, -1],
             key=keys,
             n_evaluations=zero + n_eval,
@@ -664,13 +689,13 @@ class SPSA(eqx.Module):
             states = jax.lax.cond((states.k[0] - 1) % self.scaling.every == 0, lambda s: self.rescale_batch(cost, s),
                                   lambda s: s, states)
         key, sub = jax.vmap(jr.split, out_axes=1)(states.key)
-        kf = states.k.astype(states.theta.dtype)
+        kf = states.k.astype(states.z.dtype)
         a_k = jax.vmap(lambda g, k: g.step_size(k))(states.gains, kf)
         c_k = jax.vmap(lambda g, k: g.perturbation_size(k))(states.gains, kf)
-        delta = jax.vmap(self._iteration_perturbations)(sub, states.theta)  # (n, q, p)
+        delta = jax.vmap(self._iteration_perturbations)(sub, states.z)  # (n, q, p)
         scaled = delta if self.scaling is None else delta * states.scale[:, None]
         # (n, q, 2, p): every start's theta, c_k and box broadcast over its q perturbations
-        points = _perturbed_points(states.theta[:, None], scaled, c_k[:, None, None], states.lower[:, None, None],
+        points = _perturbed_points(states.z[:, None], scaled, c_k[:, None, None], states.lower[:, None, None],
                                    states.upper[:, None, None])
         n, q, _, p = points.shape
         y = _evaluate(cost, points.reshape(n, 2 * q, p)).reshape(n, q, 2)
@@ -687,7 +712,7 @@ class SPSA(eqx.Module):
         The ``2 p n`` points ``theta_k +- step e_i`` (projected into the box) are one
         batch of evaluations, added to ``n_evaluations``. See :class:`SPSA` for the rule.
         """
-        theta = states.theta
+        theta = states.z
         n, p = theta.shape
         h = self.scaling.step * jnp.eye(p, dtype=theta.dtype)
         points = jnp.clip(jnp.concatenate([theta[:, None] + h, theta[:, None] - h], axis=1),
@@ -715,14 +740,14 @@ class SPSA(eqx.Module):
         g = jnp.mean(jax.vmap(_gradient, in_axes=(0, None, 0))(y, c_k, delta), axis=0)
         if self.scaling is not None:
             g = state.scale * g  # the step -a_k s g_k of the scaled coordinates, in theta
-        candidate = jnp.clip(state.theta - a_k * g, state.lower, state.upper)
+        candidate = jnp.clip(state.z - a_k * g, state.lower, state.upper)
         # A non-finite difference (or an overflowing step with infinite bounds) gives a zero step.
         finite = jnp.all(jnp.isfinite(y)) & jnp.all(jnp.isfinite(g)) & jnp.all(jnp.isfinite(candidate))
-        return jnp.where(finite, candidate, state.theta), finite
+        return jnp.where(finite, candidate, state.z), finite
 
     def _advance(self, state, key, a_k, c_k, y, candidate, finite, y_new):
         """The state after the iteration: blocking (given ``y_new = H(candidate)``), averaging."""
-        theta = state.theta
+        theta = state.z
         if self.blocking is not None:
             # Written as "not worse" so that a NaN H(theta_k) accepts any finite new cost.
             accept = finite & jnp.isfinite(y_new) & ~(y_new > state.cost + self.blocking.tolerance)
@@ -743,7 +768,7 @@ class SPSA(eqx.Module):
             average_sum, average_count = state.average_sum, state.average_count
         new_state = SPSAState(
             k=state.k + 1,
-            theta=theta_next,
+            z=theta_next,
             cost=cost_next,
             key=key,
             n_evaluations=state.n_evaluations + n_eval,
@@ -757,7 +782,7 @@ class SPSA(eqx.Module):
             upper=state.upper,
         )
         row = SPSAHistory(
-            theta=theta_next, cost=cost_next, blocked=blocked, nonfinite=~finite,
+            z=theta_next, cost=cost_next, blocked=blocked, nonfinite=~finite,
             a_k=a_k, c_k=c_k, cost_plus=y[0, 0], cost_minus=y[0, 1],
         )
         return new_state, row
@@ -819,10 +844,10 @@ class SPSA(eqx.Module):
         without blocking, then the tail-averaged iterate with averaging."""
         points = []
         if self.blocking is None:
-            points.append(state.theta)
+            points.append(state.z)
         if self.averaging is not None:
-            count = state.average_count.astype(state.theta.dtype)
-            points.append(jnp.where(count > 0, state.average_sum / jnp.maximum(count, 1.0), state.theta))
+            count = state.average_count.astype(state.z.dtype)
+            points.append(jnp.where(count > 0, state.average_sum / jnp.maximum(count, 1.0), state.z))
         return jnp.stack(points) if points else None
 
     def _result(self, state, history, points, y):
@@ -838,11 +863,11 @@ class SPSA(eqx.Module):
         masked = jnp.where(jnp.isnan(history.cost), jnp.inf, history.cost)
         i_best = jnp.argmin(masked)
         return SPSAResult(
-            theta=state.theta,
+            z=state.z,
             cost=final_cost,
-            best_theta=history.theta[i_best],
+            best_z=history.z[i_best],
             best_cost=history.cost[i_best],
-            theta_average=theta_average,
+            z_average=theta_average,
             cost_average=cost_average,
             history=history,
             n_evaluations=n_evaluations,
@@ -944,7 +969,7 @@ def _bounds(lower, upper, shape, dtype):
 def _initial_row(state: SPSAState) -> SPSAHistory:
     nan = jnp.full_like(state.cost, jnp.nan)
     return SPSAHistory(
-        theta=state.theta[None], cost=state.cost[None], blocked=jnp.zeros((1,), bool),
+        z=state.z[None], cost=state.cost[None], blocked=jnp.zeros((1,), bool),
         nonfinite=jnp.zeros((1,), bool), a_k=nan[None], c_k=nan[None],
         cost_plus=nan[None], cost_minus=nan[None],
     )

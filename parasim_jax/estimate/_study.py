@@ -377,7 +377,7 @@ def run_study(
 
     t0 = time.perf_counter()
     states, row0 = _init_batch(spsa, objective, jnp.asarray(z0), keys, lower, upper)
-    jax.block_until_ready(states.theta)
+    jax.block_until_ready(states.z)
     t_init = time.perf_counter() - t0
     chunk_times: list = []
     on_chunk, done = None, 0
@@ -405,7 +405,7 @@ def run_study(
     run_s = sum(dt for _, dt in chunk_times) - (chunk_times[0][1] - steady_it * chunk_times[0][0] if chunk_times else 0.0)
 
     # with iterate averaging the estimate is the averaged iterate (Polyak-Ruppert), else the last
-    z_final = result.theta if result.theta_average is None else result.theta_average
+    z_final = result.z if result.z_average is None else result.z_average
     final_cost = np.asarray(result.cost if result.cost_average is None else result.cost_average)
     mask, rule = find_outliers(final_cost, config.outlier_factor)
     theta = np.asarray(space.from_normalised(z_final))

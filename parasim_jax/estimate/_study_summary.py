@@ -121,7 +121,7 @@ def cost_history(result: StudyResult) -> tuple[np.ndarray, np.ndarray]:
     if not np.any(np.isnan(cost[:, 1:])):
         return k, cost
     idx = np.unique(np.linspace(0, cost.shape[1] - 1, min(cost.shape[1], 11)).round().astype(int))
-    z = np.asarray(result.spsa.history.theta)[:, idx]  # (n_starts, m, p), normalised
+    z = np.asarray(result.spsa.history.z)[:, idx]  # (n_starts, m, p), normalised
     flat = z.reshape(-1, z.shape[-1])
     vals = np.asarray(jax.jit(jax.vmap(result.cost.normalised))(flat)).reshape(z.shape[:2])
     return k[idx], vals
