@@ -596,3 +596,12 @@ def test_the_old_theta_names_still_read_with_a_deprecation_warning():
         np.testing.assert_array_equal(np.asarray(value), np.asarray(getattr(obj, new)))
     with pytest.warns(DeprecationWarning, match="theta_average"):
         assert res.theta_average is None and res.z_average is None  # no averaging
+    spsa = SPSA(gains=g, num_iterations=3)
+    with pytest.warns(DeprecationWarning, match=r"SPSA.init\(theta0=...\) is deprecated"):
+        old = spsa.init(skewed_quartic, theta0=jnp.ones(P), key=jr.key(1))
+    new = spsa.init(skewed_quartic, jnp.ones(P), jr.key(1))
+    np.testing.assert_array_equal(np.asarray(old.z), np.asarray(new.z))
+    with pytest.raises(TypeError, match="got the start twice"):
+        spsa.init(skewed_quartic, jnp.ones(P), jr.key(1), theta0=jnp.ones(P))
+    with pytest.raises(TypeError, match="'key'"):
+        spsa.init(skewed_quartic, jnp.ones(P))

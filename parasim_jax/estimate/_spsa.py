@@ -9,8 +9,9 @@ Names: ``theta`` means physical values everywhere in parasim_jax and ``z`` the n
 coordinates, SPSA's iterates included (``SPSAState.z``, ``SPSAHistory.z``, ``SPSAResult.z``,
 ``best_z``, ``z_average``; their old names ``theta``, ``best_theta``, ``theta_average`` still
 read, with a ``DeprecationWarning``; inside this module's arithmetic ``theta`` is still
-Spall's name for the normalised iterate). So the starts of :func:`minimize` and :func:`multistart` are ``z0`` / ``z0s``
-(the old keywords ``theta0=`` / ``theta0s=`` still work, with a ``DeprecationWarning``). The
+Spall's name for the normalised iterate). So the starts of :func:`minimize`,
+:func:`multistart`, :meth:`SPSA.init` and :meth:`SPSA.init_batch` are ``z0`` / ``z0s`` (the
+old keywords ``theta0=`` / ``theta0s=`` still work, with a ``DeprecationWarning``). The
 one entry point for every optimiser, SPSA included, is :func:`~parasim_jax.estimate.fit` /
 :func:`~parasim_jax.estimate.fit_multistart`; these two are SPSA's own functions.
 
@@ -579,46 +580,58 @@ class SPSA(eqx.Module):
     def init(
         self,
         cost: Cost,
-        theta0: ArrayLike,
-        key: PRNGKeyArray,
+        z0: ArrayLike | None = None,
+        key: PRNGKeyArray | None = None,
         lower: ArrayLike | None = None,
         upper: ArrayLike | None = None,
+        *,
+        theta0: ArrayLike | None = None,
     ) -> SPSAState:
-        """Initial state: ``theta0`` projected into the box, ``H(theta0)``, calibrated gains.
+        """Initial state: ``z0`` projected into the box, ``H(z0)``, calibrated gains.
 
         Args:
             cost: pure JAX function ``(p,) -> ()``.
-            theta0: start ``(p,)`` [normalised units].
-            key: PRNG key (``jax.random.key`` or legacy ``PRNGKey``).
+            z0: start ``(p,)`` [normalised units] (``theta0=``: its deprecated name).
+            key: PRNG key (``jax.random.key`` or legacy ``PRNGKey``); required.
             lower, upper: box bounds ``(p,)`` or scalars; ``None`` means unbounded.
 
         Returns:
             :class:`SPSAState` with ``k = 1``; ``n_evaluations = 1`` (+ ``2 n`` with :class:`GainCalibration`).
 
         Raises:
-            ValueError: ``theta0`` is not a vector, or the bounds do not broadcast to it.
+            ValueError: ``z0`` is not a vector, or the bounds do not broadcast to it.
+            TypeError: no start, or both ``z0`` and ``theta0``; no ``key``.
         """
-        theta0 = _as_float(theta0)
-        if theta0.ndim != 1:
-            raise ValueError(f"theta0 must have shape (p,), got {theta0.shape}")
-        return _unbatch(self.init_batch(cost, theta0[None], _batch_of_one(key), lower, upper))
+        z0 = _deprecated_start("SPSA.init", "z0", "theta0", z0, theta0)
+        if key is None:
+            raise TypeError("SPSA.init() missing required argument: 'key'")
+        z0 = _as_float(z0)
+        if z0.ndim != 1:
+            raise ValueError(f"z0 must have shape (p,), got {z0.shape}")
+        return _unbatch(self.init_batch(cost, z0[None], _batch_of_one(key), lower, upper))
 
     def init_batch(
         self,
         cost: Cost,
-        theta0s: ArrayLike,
-        keys: PRNGKeyArray,
+        z0s: ArrayLike | None = None,
+        keys: PRNGKeyArray | None = None,
         lower: ArrayLike | None = None,
         upper: ArrayLike | None = None,
+        *,
+        theta0s: ArrayLike | None = None,
     ) -> SPSAState:
-        """:meth:`init` for a batch of starts ``(n, p)`` with one key each, sharing the box.
+        """:meth:`init` for a batch of starts ``z0s`` ``(n, p)`` with one key each, sharing the
+        box (``theta0s=``: the starts' deprecated name).
 
-        Member ``i`` equals ``init(cost, theta0s[i], keys[i], ...)``; the cost evaluations of
-        all members (the calibration points and ``H(theta0)``) are one ``jax.vmap(cost)`` call.
+        Member ``i`` equals ``init(cost, z0s[i], keys[i], ...)``; the cost evaluations of
+        all members (the calibration points and ``H(z0)``) are one ``jax.vmap(cost)`` call.
         """
+        theta0s = _deprecated_start("SPSA.init_batch", "z0s", "theta0s", z0s, theta0s)
+        if keys is None:
+            raise TypeError("SPSA.init_batch() missing required argument: 'keys'")
         theta0s = _as_float(theta0s)
         if theta0s.ndim != 2:
-            raise ValueError(f"theta0s must have shape (n_starts, p), got {theta0s.shape}")
+            raise ValueError(f"z0s must have shape (n_starts, p), got {theta0s.shape}")
         n, p = theta0s.shape
         lower, upper = _bounds(lower, upper, (p,), theta0s.dtype)
         theta0s = jnp.clip(theta0s, lower, upper)
