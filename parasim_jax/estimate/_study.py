@@ -393,7 +393,7 @@ def run_study(
                                         completed=done, on_chunk=on_chunk)
     t0 = time.perf_counter()
     result = _finalise_batch(spsa, objective, states, history)
-    jax.block_until_ready(result.theta)
+    jax.block_until_ready(result.z)
     t_final = time.perf_counter() - t0
     wall = time.perf_counter() - t_start
 
