@@ -242,6 +242,39 @@ def test_work_pool_threads_fit_each_start_as_it_would_alone():
         assert pool_shape(4) == (1, min(4, jax.local_device_count()))
 
 
+def test_the_work_pool_traces_its_programs_once_whatever_its_threads():
+    # tracing holds the GIL: with two threads each program is traced once (the first thread's
+    # trace is shared, each thread lowers and compiles for its own device), not once per thread
+    from parasim_jax.estimate._gradient import fit_pooled
+
+    if jax.local_device_count() < 2:
+        pytest.skip("needs two host devices (PARASIM_JAX_CPU_DEVICES)")
+
+    def counted():  # a new class each time: nothing traced before
+        calls = []
+
+        class Quad(eqx.Module):
+            centre: jnp.ndarray
+
+            def __call__(self, z):
+                calls.append(1)
+                return jnp.concatenate([z - self.centre, 0.3 * jnp.sin(7 * z) * z])
+
+        return Quad, calls
+
+    rng = np.random.default_rng(4)
+    centre, z0 = rng.random((6, 3)), rng.random((6, 3))
+    lo, hi = np.zeros((6, 3)), np.ones((6, 3))
+    est = ps.LeastSquaresFit(max_iterations=10)
+    traces, costs = {}, {}
+    for workers in (1, 2):
+        Quad, calls = counted()
+        res = fit_pooled(est, Quad(centre), z0, lo, hi, fn_axes=Quad(0), lanes=1, workers=workers, chunk_size=3)
+        traces[workers], costs[workers] = len(calls), np.asarray(res.cost)
+    assert traces[2] == traces[1] > 0
+    np.testing.assert_array_equal(costs[2], costs[1])
+
+
 def test_spectral_peak_null_is_cached_per_sample_times():
     # the white-noise peaks are simulated once per (times, frequencies, n_sim, seed): a second
     # series on the same times reuses them, other times get their own, and the p-values are

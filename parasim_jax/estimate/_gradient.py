@@ -1205,8 +1205,14 @@ class _Pool:
         self.holding = 0  # threads whose lanes hold a start (they may still feed)
         self.abort = False
         self.error: BaseException | None = None
+        self.workers = 1
+        # set once the first thread has traced the pool's two programs (or has stopped): the
+        # other threads wait for it, so that each program is traced once, not once per thread
+        # (tracing holds the GIL; the threads then lower and compile for their own devices)
+        self.traced = threading.Event()
 
     def run(self, workers: int) -> None:
+        self.workers = workers
         others = [threading.Thread(target=self._guarded, args=(w,), name=f"parasim_jax-pool-{w}", daemon=True)
                   for w in range(1, workers)]
         try:
@@ -1217,6 +1223,7 @@ class _Pool:
             with self.cond:
                 self.abort = True
                 self.cond.notify_all()
+            self.traced.set()
             for t in others:
                 t.join()
             raise
@@ -1258,9 +1265,26 @@ class _Pool:
                 self.cond.wait()
 
     def _work(self, w):
+        # No jax.default_device around the compiled calls: it is part of jit's cache key, so
+        # each thread would trace every program again. Their inputs are committed to the
+        # thread's device, which is where they run; only lane_fn runs under the device.
         device = jax.local_devices()[w]
-        with jax.default_device(device):
+        if w > 0:
+            self.traced.wait()
+        try:
             self._serve(w, device)
+        finally:
+            if w == 0:
+                self.traced.set()
+
+    def _trace_once(self, est, fn_l, z_l, lo_l, hi_l, put):
+        """Trace (and lower) the pool's init and chunk programs for the first lanes, then let
+        the other threads start: they find the traces cached."""
+        _init_batch.lower(est, fn_l, z_l, lo_l, hi_l, self.fn_axes, shard=False)
+        shapes, _ = eqx.filter_eval_shape(_init_batch, est, fn_l, z_l, lo_l, hi_l, self.fn_axes, shard=False)
+        dummy = jax.tree.map(lambda a: put(jnp.zeros(a.shape, a.dtype)) if isinstance(a, jax.ShapeDtypeStruct) else a,
+                             shapes)
+        _pool_chunk.lower(est, fn_l, dummy, lo_l, hi_l, self.chunk_size, self.fn_axes)
 
     def _serve(self, w, device):
         est, lanes = self.estimator, self.lanes
@@ -1287,10 +1311,14 @@ class _Pool:
                         if z.shape != self.starts[0][0].shape or not np.all(hi >= lo):
                             raise ValueError("every start must have the first one's shape, and upper >= lower")
                     picked = [self.starts[j] for j in rows]
-                fn_l = jax.tree.map(lambda x: put(x) if eqx.is_array(x) else x, self.lane_fn(rows.copy()))
+                with jax.default_device(device):
+                    fn_l = jax.tree.map(lambda x: put(x) if eqx.is_array(x) else x, self.lane_fn(rows.copy()))
                 z_l, lo_l, hi_l = (put(np.stack([p[i] for p in picked])) for i in range(3))
+                if w == 0 and self.workers > 1 and not self.traced.is_set():
+                    self._trace_once(est, fn_l, z_l, lo_l, hi_l, put)
+                    self.traced.set()
                 fresh, _ = _init_batch(est, fn_l, z_l, lo_l, hi_l, self.fn_axes, shard=False)
-                states = fresh if states is None or take.all() else _merge_lanes(jnp.asarray(take), fresh, states)
+                states = fresh if states is None or take.all() else _merge_lanes(put(take), fresh, states)
                 if states.best_plain is not None and "best_plain" not in self.keys:
                     self.keys = self.keys + ("best_plain",)
             ready = np.flatnonzero((lane_job >= 0) & np.asarray(states.done))
@@ -1301,7 +1329,9 @@ class _Pool:
                         j = int(lane_job[lane])
                         self.out[j] = {k: v[lane] for k, v in got.items()}
                         lane_job[lane] = -1
-                        for z, lo, hi in (self.feed(j, self.out[j]["best_z"]) if self.feed is not None else []):
+                        with jax.default_device(device):  # feed's own array work, on this thread's device
+                            more = self.feed(j, self.out[j]["best_z"]) if self.feed is not None else []
+                        for z, lo, hi in more:
                             self.starts.append((np.asarray(z, dtype=float), np.asarray(lo, dtype=float),
                                                 np.asarray(hi, dtype=float)))
                             self.queue.append(len(self.starts) - 1)
