@@ -21,10 +21,9 @@ jax.config.update("jax_enable_x64", True)
 
 RHO = 1.225
 
-#: The longest files (measured on a fresh clone), handed to the two xdist workers first: with
-#: ``--dist loadfile`` a long file scheduled last leaves the other worker idle at the end.
-#: (pyproject's ``--no-loadscope-reorder`` keeps this order: by default xdist sorts the files
-#: by their number of tests.)
+#: The longest files (measured on a fresh clone), first in the collection. xdist's loadfile
+#: schedule sorts the files by their number of tests (its default reorder, which measured
+#: faster than this order alone: see pyproject.toml), so this order only breaks its ties.
 LONGEST_FIRST = ("test_notebooks_and_cli.py", "test_real_log_notebook.py", "test_robust_loss.py",
                  "test_study_cli.py", "test_cli_safety.py", "test_simulate_api.py", "test_pool.py")
 
