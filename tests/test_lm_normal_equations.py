@@ -107,3 +107,19 @@ def test_the_batch_is_split_over_devices_with_the_same_result(monkeypatch):
     np.testing.assert_allclose(np.asarray(split.z), np.asarray(plain.z), rtol=1e-10, atol=1e-12)
     np.testing.assert_allclose(np.asarray(split.cost), np.asarray(plain.cost), rtol=1e-10)
     np.testing.assert_array_equal(np.asarray(split.n_iterations), np.asarray(plain.n_iterations))
+
+
+def test_an_interrupt_counts_the_iterations_not_the_setup_step(monkeypatch):
+    # 3 chunks of 2 compiled steps ran before the interrupt: the first step only set up, so 5
+    # iterations of the 20 asked for are done (Interrupted counts iterations, as without it)
+    import parasim_jax.estimate._gradient as G
+    from parasim_jax import Interrupted
+
+    from ._interrupt import interrupt_on_calls
+
+    interrupt_on_calls(monkeypatch, G, "_chunk_batch", {4})
+    est = LeastSquaresFit(max_iterations=20, ftol=1e-14, patience=20, normal_equations=True)
+    with pytest.raises(Interrupted) as stop:
+        fit_multistart(est, residuals, Z0S, chunk_size=2, progress=False)
+    assert (stop.value.completed, stop.value.requested) == (5, 20)
+    np.testing.assert_array_equal(np.asarray(stop.value.result.n_iterations), 5)

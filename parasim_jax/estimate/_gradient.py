@@ -997,7 +997,8 @@ def fit_multistart(
         active_mask=jnp.asarray(active_mask(states.best_z, lower, upper, bound_tol)), loss=loss_name, f_scale=scale,
     )
     if interrupted:
-        raise Interrupted(result, run.completed, estimator._budget())
+        setup = estimator._budget() - estimator.max_iterations  # steps that are no iteration
+        raise Interrupted(result, max(0, run.completed - setup), estimator.max_iterations)
     return result
 
 
