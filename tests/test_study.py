@@ -70,7 +70,7 @@ def test_a_start_gives_the_same_result_alone_or_in_the_batch(short_data):
     i = 1
     alone = ps.minimize(res.cost.normalised, jnp.asarray(res.z0[i]), keys[i], jnp.zeros(19), jnp.ones(19),
                         spsa=cfg.spsa(), chunk_size=2, progress=False)
-    np.testing.assert_allclose(np.asarray(alone.theta), np.asarray(res.spsa.z[i]), rtol=0, atol=1e-9)
+    np.testing.assert_allclose(np.asarray(alone.z), np.asarray(res.spsa.z[i]), rtol=0, atol=1e-9)
     assert float(alone.cost) == pytest.approx(float(res.final_cost[i]), rel=1e-9)
     # bookkeeping of the study result
     assert res.theta.shape == (3, 19) and res.final_cost.shape == (3,)
