@@ -602,12 +602,7 @@ class SPSA(eqx.Module):
             ValueError: ``z0`` is not a vector, or the bounds do not broadcast to it.
             TypeError: no start, or both ``z0`` and ``theta0``; no ``key``.
         """
-        z0 = _deprecated_start("SPSA.init", "z0", "theta0", z0, theta0)
-        if key is None:
-            raise TypeError("SPSA.init() missing required argument: 'key'")
-        z0 = _as_float(z0)
-        if z0.ndim != 1:
-            raise ValueError(f"z0 must have shape (p,), got {z0.shape}")
+        z0 = _start_with_key("SPSA.init", "z0", "theta0", z0, theta0, "key", key, 1, "(p,)")
         return _unbatch(self.init_batch(cost, z0[None], _batch_of_one(key), lower, upper))
 
     def init_batch(
@@ -626,12 +621,7 @@ class SPSA(eqx.Module):
         Member ``i`` equals ``init(cost, z0s[i], keys[i], ...)``; the cost evaluations of
         all members (the calibration points and ``H(z0)``) are one ``jax.vmap(cost)`` call.
         """
-        theta0s = _deprecated_start("SPSA.init_batch", "z0s", "theta0s", z0s, theta0s)
-        if keys is None:
-            raise TypeError("SPSA.init_batch() missing required argument: 'keys'")
-        theta0s = _as_float(theta0s)
-        if theta0s.ndim != 2:
-            raise ValueError(f"z0s must have shape (n_starts, p), got {theta0s.shape}")
+        theta0s = _start_with_key("SPSA.init_batch", "z0s", "theta0s", z0s, theta0s, "keys", keys, 2, "(n_starts, p)")
         n, p = theta0s.shape
         lower, upper = _bounds(lower, upper, (p,), theta0s.dtype)
         theta0s = jnp.clip(theta0s, lower, upper)
@@ -1080,7 +1070,19 @@ def _interrupted_if_short(result, completed: int, requested: int):
     return result
 
 
-def _deprecated_start(func: str, new: str, old: str, value, old_value):
+def _start_with_key(func: str, new: str, old: str, value, old_value, key_name: str, key, ndim: int, shape: str):
+    """:func:`_deprecated_start`, then the key's presence and the start's rank checked: the
+    start as a float array."""
+    value = _deprecated_start(func, new, old, value, old_value, stacklevel=4)
+    if key is None:
+        raise TypeError(f"{func}() missing required argument: '{key_name}'")
+    value = _as_float(value)
+    if value.ndim != ndim:
+        raise ValueError(f"{new} must have shape {shape}, got {value.shape}")
+    return value
+
+
+def _deprecated_start(func: str, new: str, old: str, value, old_value, stacklevel: int = 3):
     """The start given as ``new`` (``z0``/``z0s``) or, deprecated, as the keyword ``old``
     (``theta0``/``theta0s``, with a ``DeprecationWarning``); ``TypeError`` if neither or both."""
     if old_value is not None:
@@ -1088,7 +1090,7 @@ def _deprecated_start(func: str, new: str, old: str, value, old_value):
             raise TypeError(f"{func}() got the start twice: give {new}= (not also {old}=)")
         warnings.warn(f"{func}({old}=...) is deprecated: the normalised start is called {new} "
                       f"(theta means physical values elsewhere in parasim_jax); use {func}(cost, {new}, ...)",
-                      DeprecationWarning, stacklevel=3)
+                      DeprecationWarning, stacklevel=stacklevel)
         return old_value
     if value is None:
         raise TypeError(f"{func}() missing required argument: '{new}'")
