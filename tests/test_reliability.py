@@ -188,6 +188,7 @@ def test_a_signal_swallowed_in_a_gc_callback_is_raised_again():
             os.kill(os.getpid(), signal.SIGINT)
             sum(i for i in range(1000))
 
+    before = signal.getsignal(signal.SIGINT)  # default_int_handler; SIG_IGN in a shell's background job
     gc.callbacks.append(callback)
     try:
         with StopSignals() as sig, pytest.raises(KeyboardInterrupt, match="SIGINT"):
@@ -198,4 +199,4 @@ def test_a_signal_swallowed_in_a_gc_callback_is_raised_again():
     finally:
         gc.callbacks.remove(callback)
     assert fired and sig.received == ["SIGINT"]
-    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+    assert signal.getsignal(signal.SIGINT) is before  # the handler the run found is put back
