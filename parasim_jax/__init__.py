@@ -198,6 +198,10 @@ from .estimate import (
     active_mask as active_mask,
     robust_cost as robust_cost,
     CompareConfig as CompareConfig,
+    Campaign as Campaign,
+    CampaignResult as CampaignResult,
+    fit_campaign as fit_campaign,
+    make_campaign as make_campaign,
     compare_methods as compare_methods,
 )
 

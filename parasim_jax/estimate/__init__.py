@@ -52,6 +52,12 @@ from ._gradient import (
     fit_multistart as fit_multistart,
     robust_cost as robust_cost,
 )
+from ._campaign import (
+    Campaign as Campaign,
+    CampaignResult as CampaignResult,
+    fit_campaign as fit_campaign,
+    make_campaign as make_campaign,
+)
 from ._compare import (
     METHODS as METHODS,
     CompareConfig as CompareConfig,
