@@ -62,6 +62,7 @@ nav:
       - Diagnose a flight: howto/diagnose-a-flight.md
       - Write an effect: howto/write-an-effect.md
       - Use a real log: howto/use-a-real-log.md
+      - Fit a campaign of drops: howto/fit-a-campaign.md
   - The SPSA study in depth: study.md
   - Command-line tools and run folders: cli.md
   - API reference:

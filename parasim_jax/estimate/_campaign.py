@@ -290,18 +290,29 @@ def _damped(M, lam, floor):
 
 def _step(A, B, C, g_s, g_l, real, lam, z_s, z_l):
     """The damped joint step (Schur complement over the flights' local blocks), projected on
-    the box ``[0, 1]``. Padding flights (``real == 0``) have zero pieces and an identity block."""
+    the box ``[0, 1]``. Padding flights (``real == 0``) have zero pieces and an identity block.
+
+    A parameter on a bound whose gradient points out of the box is held there (active set):
+    its rows and columns leave the system and its step is 0, so the clipped step of the others
+    is the step of the problem with it fixed, not of one where it would have moved."""
     p_l = C.shape[-1]
     eye_l = jnp.eye(p_l)
+    gs_tot = jnp.sum(g_s, axis=0)
+    free_s = 1.0 - (((z_s <= 0.0) & (gs_tot > 0)) | ((z_s >= 1.0) & (gs_tot < 0))).astype(A.dtype)
+    free_l = 1.0 - (((z_l <= 0.0) & (g_l > 0)) | ((z_l >= 1.0) & (g_l < 0))).astype(C.dtype)
+    As = jnp.sum(A, axis=0) * free_s[:, None] * free_s[None, :] + jnp.diag(1.0 - free_s)
+    B = B * free_s[None, :, None] * free_l[:, None, :]
+    C = C * free_l[:, :, None] * free_l[:, None, :] + jax.vmap(jnp.diag)(1.0 - free_l)
+    gs_tot = gs_tot * free_s
+    g_l = g_l * free_l
     floor = 1e-12 * jnp.maximum(jnp.max(jnp.diagonal(C, axis1=-2, axis2=-1)), 1.0)
     Ct = _damped(C, lam, floor) + (1.0 - real)[:, None, None] * eye_l
     CiBt = jnp.linalg.solve(Ct, jnp.swapaxes(B, -1, -2))            # (F, p_l, p_s)
     Cig = jnp.linalg.solve(Ct, g_l[..., None])[..., 0]              # (F, p_l)
-    As = jnp.sum(A, axis=0)
     S = _damped(As, lam, 1e-12 * jnp.maximum(jnp.max(jnp.diagonal(As)), 1.0)) - jnp.einsum("fsl,flt->st", B, CiBt)
-    rhs = -(jnp.sum(g_s, axis=0) - jnp.einsum("fsl,fl->s", B, Cig))
-    ds = jnp.linalg.solve(S, rhs)
-    dl = -(Cig + jnp.einsum("fls,s->fl", CiBt, ds))
+    rhs = -(gs_tot - jnp.einsum("fsl,fl->s", B, Cig))
+    ds = jnp.linalg.solve(S, rhs) * free_s
+    dl = -(Cig + jnp.einsum("fls,s->fl", CiBt, ds)) * free_l
     return jnp.clip(z_s + ds, 0.0, 1.0), jnp.clip(z_l + dl * real[:, None], 0.0, 1.0)
 
 
