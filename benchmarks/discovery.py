@@ -9,8 +9,11 @@ best model's cost over the noise floor, whether its residuals pass, and the wall
 
 ``right`` applies the scenario's expected answer mechanically:
 
-* ``effect``: the first claimed effect is the library effect that stands for the hidden
-  physics (``LIBRARY_ANSWER``), or -- for physics the library lacks (``gust``) -- nothing
+* ``effect``: the first claimed effect is a library effect that stands for the hidden
+  physics (``LIBRARY_ANSWER``; for ``spin_glide`` either ``glide``, turned by the fitted
+  initial yaw rate, or ``coning`` with its period within 6 s of the spin's, as
+  ``tests/test_discovery.py::test_spin_with_glide`` accepts: a gliding canopy that spins
+  steadily flies a circle, a horizontal force rotating at the spin period), or -- for physics the library lacks (``gust``) -- nothing
   is claimed as a full explanation (the best model still fails) and a significant
   localisation overlaps the expected time window;
 * ``confounded``: nothing claimed, and the effect that stands for it is listed as mimicked;
@@ -34,7 +37,7 @@ from parasim_jax.report._diagnose_report import truth_check
 DATA = Path(__file__).resolve().parents[1] / "data" / "discovery"
 SCENARIOS = ("layer", "gust", "spin_glide", "coning", "density", "control")
 #: the library effect standing for each scenario's hidden physics (None: not in the library)
-LIBRARY_ANSWER = {"layer": "updraft_layer", "gust": None, "spin_glide": "glide", "coning": "coning",
+LIBRARY_ANSWER = {"layer": "updraft_layer", "gust": None, "spin_glide": "glide or coning", "coning": "coning",
                   "density": "density", "control": None}
 
 
@@ -45,6 +48,10 @@ def _right(name, diag, truth) -> bool:
         return not diag.found
     if kind == "confounded":
         return not diag.found and lab in diag.verdict and "mimicked by" in diag.verdict
+    if name == "spin_glide":
+        if not diag.found or diag.found[0] not in ("glide", "coning"):
+            return False
+        return diag.found[0] == "glide" or abs(diag.tuned_periods["coning"] - truth["expected"]["where"]["period_s"]) < 6.0
     if lab is not None:
         return bool(diag.found) and diag.found[0] == lab
     t0, t1 = truth["expected"]["where"]["time_s"]
@@ -52,6 +59,15 @@ def _right(name, diag, truth) -> bool:
     seg = [s for s in (loc.significant() if loc is not None else []) if s.coordinate == "time"
            and s.lo < t1 and s.hi > t0]
     return bool(seg) and (not diag.found or not diag.best_fit.residuals.passes)
+
+
+def _period(row) -> str:
+    """The tuned coning period where coning was claimed (with the truth's period, if it has one)."""
+    if "coning" not in row["found"]:
+        return "—"
+    want = row["expected"].get("where", {}).get("period_s")
+    got = row["tuned_periods_s"].get("coning")
+    return f"{got:.1f}" + (f" (truth {want:g})" if want is not None else "")
 
 
 def main() -> None:
@@ -83,12 +99,12 @@ def main() -> None:
     lines = ["# Discovery on independently written hidden physics", "",
              f"Machine: {info.get('platform', '')}, {info.get('cpu_count')} cores (load {info.get('load_average_1_5_15')}); commit {info.get('git_commit', '')[:10]} (dirty: {info.get('git_dirty')}); {info.get('date', '')}.",
              "Command: `.venv/bin/python benchmarks/discovery.py`.", "",
-             "| scenario | expected | library answer | claimed | right | χ²/N nominal → best | best passes | "
-             "best cost / floor | wall s |", "|---|---|---|---|---|---|---|---|---|"]
+             "| scenario | expected | library answer | claimed | right | coning period [s] | χ²/N nominal → best | "
+             "best passes | best cost / floor | wall s |", "|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         lines.append(f"| {r['scenario']} | {r['expected']['kind']} | {r['library_answer'] or '—'} | "
                      f"{', '.join(r['found']) or 'nothing'} | {'yes' if r['right'] else '**no**'} | "
-                     f"{r['nominal_chi2_per_sample']:.2f} → {r['best_chi2_per_sample']:.2f} | "
+                     f"{_period(r)} | {r['nominal_chi2_per_sample']:.2f} → {r['best_chi2_per_sample']:.2f} | "
                      f"{'yes' if r['best_passes'] else 'no'} | {r['best_cost_over_floor']:.2f} | {r['wall_s']:.0f} |")
     lines += ["", "## Verdicts", ""]
     for r in rows:
