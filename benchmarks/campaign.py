@@ -41,16 +41,10 @@ from parasim_jax.estimate._campaign import (  # noqa: E402
 
 
 def drops(n: int, duration: float, seed: int = 11):
-    """``n`` synthetic drops with their truths: seeds 0..n-1 (wind, noise), release attitude
-    ``phi0, theta0`` uniform in +-0.2 rad and body rates ``p0, q0`` in +-0.15 rad/s."""
-    rng = np.random.default_rng(seed)
-    out = []
-    for s in range(n):
-        _, truth = ps.make_synthetic_flight(seed=s, duration=duration)
-        y0 = np.asarray(ps.true_y0(truth), dtype=float)
-        y0[[3, 4, 6, 7]] = [*rng.uniform(-0.15, 0.15, 2), *rng.uniform(-0.2, 0.2, 2)]
-        out.append(ps.make_synthetic_flight(seed=s, duration=duration, y0=y0, name=f"drop {s}"))
-    return out
+    """``n`` synthetic drops with their truths (:func:`parasim_jax.make_synthetic_campaign`):
+    seeds 0..n-1 (wind, noise), release attitude ``phi0, theta0`` uniform in +-0.2 rad and
+    body rates ``p0, q0`` in +-0.15 rad/s."""
+    return ps.make_synthetic_campaign(n, duration, seed=seed)
 
 
 def truth_start(camp, truths):

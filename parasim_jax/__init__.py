@@ -157,6 +157,7 @@ from .data import (
     mask_spikes as mask_spikes,
     load_wind_csv as load_wind_csv,
     make_synthetic_flight as make_synthetic_flight,
+    make_synthetic_campaign as make_synthetic_campaign,
     noise_floor as noise_floor,
     read_flight_data as read_flight_data,
     read_truth as read_truth,

@@ -32,17 +32,10 @@ WORKER = Path(__file__).with_name("_campaign_worker.py")
 
 def _flights(n, duration=10.0, varied=False):
     """Synthetic drops: different seeds, so different winds and noise; with ``varied`` each is
-    released at its own attitude and body rates (inside the paper's initial-state boxes)."""
-    out = []
-    rng = np.random.default_rng(7)
-    for s in range(n):
-        data, truth = ps.make_synthetic_flight(seed=s, duration=duration, name=f"drop {s}")
-        if varied:
-            y0 = np.asarray(ps.true_y0(truth), dtype=float)
-            y0[[3, 4, 6, 7]] = [*rng.uniform(-0.15, 0.15, 2), *rng.uniform(-0.2, 0.2, 2)]
-            data, truth = ps.make_synthetic_flight(seed=s, duration=duration, y0=y0, name=f"drop {s}")
-        out.append((data, truth))
-    return [d for d, _ in out] if not varied else out
+    released at its own attitude and body rates (``make_synthetic_campaign``), with its truth."""
+    if varied:
+        return ps.make_synthetic_campaign(n, duration, seed=7)
+    return [ps.make_synthetic_flight(seed=s, duration=duration, name=f"drop {s}")[0] for s in range(n)]
 
 
 @pytest.fixture(scope="module")

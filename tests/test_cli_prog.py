@@ -24,6 +24,7 @@ CLIS = {
     "parasim-ingest": ("ingest", "parasim_jax.ingest"),
     "parasim-descent": ("descent", "parasim_jax.descent"),
     "parasim-diagnose": ("diagnose", "parasim_jax.diagnose"),
+    "parasim-campaign": ("campaign", "parasim_jax.campaign"),
 }
 
 

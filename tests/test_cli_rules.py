@@ -10,7 +10,7 @@ import pytest
 
 from parasim_jax.cli._common import Excludes, Requires, Setting, check_rules, given, option_action, rule_options
 
-CLIS = ("run", "compare", "descent", "ingest", "simulate", "diagnose")
+CLIS = ("run", "compare", "descent", "ingest", "simulate", "diagnose", "campaign")
 
 
 def _toy():

@@ -38,7 +38,7 @@ LAYERS: list[tuple[str, ...]] = [
 
 #: The modules that only hand over to a CLI: ``python -m parasim_jax.<name>`` and old import paths.
 ENTRY_SHIMS = {"parasim_jax.run", "parasim_jax.compare", "parasim_jax.simulate_cli", "parasim_jax.descent",
-               "parasim_jax.ingest", "parasim_jax.diagnose.__main__"}
+               "parasim_jax.ingest", "parasim_jax.campaign", "parasim_jax.diagnose.__main__"}
 
 #: The documented exceptions: (importing module, imported module) -> why. Each is a lazy import
 #: inside a function, so importing the lower layer never imports the upper one.

@@ -24,6 +24,7 @@ from ._synthetic import (
     GPSNoise as GPSNoise,
     gauss_markov as gauss_markov,
     make_synthetic_flight as make_synthetic_flight,
+    make_synthetic_campaign as make_synthetic_campaign,
     noise_floor as noise_floor,
     read_truth as read_truth,
     release_state as release_state,

@@ -458,6 +458,39 @@ def make_synthetic_flight(
     return data, truth
 
 
+def make_synthetic_campaign(n: int = 8, duration: float = 60.0, *, seed: int = 11,
+                            true_params: ModelParams = TRUE_PARAMS, **kwargs) -> list[tuple[FlightData, dict]]:
+    """``n`` synthetic drops of one canopy for a campaign fit (:func:`parasim_jax.make_campaign`).
+
+    Drop ``s`` is :func:`make_synthetic_flight` with ``seed=s`` (its own wind and noise),
+    released from the default state but at its own attitude and body rates: ``phi0, theta0``
+    uniform in +-0.2 rad and ``p0, q0`` in +-0.15 rad/s (inside :func:`parasim_jax.paper_parameters`'
+    default boxes), drawn from ``seed``. Every drop shares ``true_params``.
+
+    Args:
+        n: number of drops (>= 1); duration: each record's length [s] (1 Hz by default).
+        seed: seeds the release attitudes and rates.
+        true_params, **kwargs: passed to :func:`make_synthetic_flight` (not ``seed``, ``y0``, ``name``).
+
+    Returns:
+        ``[(FlightData, truth), ...]``, the drops named ``drop 0``, ``drop 1``, ...
+    """
+    if int(n) != n or n < 1:
+        raise ValueError(f"make_synthetic_campaign: n must be a positive integer, got {n}")
+    bad = {"seed", "y0", "name"} & set(kwargs)
+    if bad:
+        raise TypeError(f"make_synthetic_campaign: {sorted(bad)} are set per drop")
+    rng = np.random.default_rng(seed)
+    out = []
+    for s in range(int(n)):
+        _, truth = make_synthetic_flight(seed=s, duration=duration, true_params=true_params, **kwargs)
+        y0 = true_y0(truth)
+        y0[[3, 4, 6, 7]] = [*rng.uniform(-0.15, 0.15, 2), *rng.uniform(-0.2, 0.2, 2)]
+        out.append(make_synthetic_flight(seed=s, duration=duration, true_params=true_params, y0=y0,
+                                         name=f"drop {s}", **kwargs))
+    return out
+
+
 def _effect_entry(effect) -> dict:
     fields = {}
     for k, v in vars(effect).items():
