@@ -519,9 +519,9 @@ wrong reason.
 
 The cost is tens of times the noise floor: the model does not explain the data to the noise. The
 residuals are not noise either: the GPS positions and velocities swing with periods of 12-26 s and
-amplitudes of metres per second. The fitted model has no periodic motion, and none of the library's
-effects is a circling or swinging canopy; the fit says so plainly instead of naming an unrelated
-effect. Because the residuals are coloured, the white-noise standard errors are several times too
+amplitudes of metres per second. The descent fit's model has no periodic motion, and the fit says so
+plainly instead of naming an unrelated effect; the diagnosis below tries the library's circling canopy
+(`Coning`). Because the residuals are coloured, the white-noise standard errors are several times too
 small; the inflated ones are what to quote.
 """),
     code(r"""
@@ -539,10 +539,12 @@ assert fit.check["plausible"]                        # the system can be this fl
     md(r"""
 **The diagnosis.** `ps.diagnose` starts from the paper's model in still air (the log has no wind
 record), tests every effect of the library against the residuals, refits the promising ones and
-says in plain words what is missing, then looks at what the best model still leaves. Expect two
-findings: a wind (the still-air model lacks it; `wind_bias` is a constant wind) and, after it, the
-periodic motion that no effect in the library has. A few minutes: the nominal fit of all 19
-parameters from several starts, then the refits of the two best-scored candidates.
+says in plain words what is missing, then looks at what the best model still leaves. Here it refits
+only the two best-scored candidates (a minute or two): expect a wind first (the still-air model lacks
+it; `wind_bias` is a constant wind), then the periodic motion that remains, with its periods. The
+CLI's default refits every significant candidate (about two minutes more): on this log it then
+adds `Coning` at the 25.5 s period (a circling canopy, chi2 down by a third) and an updraft layer
+near the ground, and what is left are loops of 12-13 s that nothing in the library has.
 """),
     code(r"""
 # = python -m parasim_jax.diagnose --data ... --system ... --top 2 --only-top (refit the two best-scored candidates)

@@ -381,11 +381,17 @@ class Coning(AbstractEffect):
     period: Float[Array, ""] = _scalar(12.0)
     #: channels whose residual spectrum sets the period in :func:`parasim_jax.diagnose`
     period_channels: ClassVar[tuple] = ("X", "Y", "Xdot", "Ydot")
+    #: The box, +-2 for each coefficient, is wide on purpose: the force is relative to
+    #: ``qbar S_ref``, so the size a motion needs scales with the canopy's ``C_d`` (the velocity
+    #: amplitude is about ``|C| V / C_d``). For the G-12 (``C_d`` about 0.8) a coefficient of 0.1
+    #: already swings the velocity by about 1 m/s; the bundled real log (a rocket under its main,
+    #: ``C_d,eff`` about 2.7) swings by 4 m/s at 25 s, which needs about 1.3. The earlier box of
+    #: +-0.2 could not hold it: the diagnosis's coning refit of that log ended on the bound.
     parameters: ClassVar[dict] = {
-        "north_cos": ("-", -0.2, 0.2, "northward force coefficient, cosine part"),
-        "north_sin": ("-", -0.2, 0.2, "northward force coefficient, sine part"),
-        "east_cos": ("-", -0.2, 0.2, "eastward force coefficient, cosine part"),
-        "east_sin": ("-", -0.2, 0.2, "eastward force coefficient, sine part"),
+        "north_cos": ("-", -2.0, 2.0, "northward force coefficient, cosine part"),
+        "north_sin": ("-", -2.0, 2.0, "northward force coefficient, sine part"),
+        "east_cos": ("-", -2.0, 2.0, "eastward force coefficient, cosine part"),
+        "east_sin": ("-", -2.0, 2.0, "eastward force coefficient, sine part"),
     }
 
     def __check_init__(self):
