@@ -187,6 +187,7 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
+@pytest.mark.slow  # two fresh processes that each import and compile: 43-60 s in the loaded suite
 def test_two_processes_under_jax_distributed_give_the_one_process_fit(tmp_path, three):
     flights, camp = three
     port = _free_port()

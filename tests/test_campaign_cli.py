@@ -71,3 +71,18 @@ def test_a_missing_drop_file_is_named(drops, tmp_path, capsys):
         main([str(drops[0]), str(missing), "--output", str(tmp_path / "o"), "--quiet"])
     assert e.value.code == 2
     assert str(missing) in capsys.readouterr().err
+
+
+def test_a_figure_that_fails_keeps_the_numbers(drops, tmp_path, monkeypatch):
+    from parasim_jax.report import _campaign_report
+
+    def broken(*args, **kwargs):
+        raise RuntimeError("no canvas")
+
+    monkeypatch.setattr(_campaign_report, "campaign_figure", broken)
+    out = tmp_path / "run"
+    assert main([str(drops[0]), str(drops[1]), "--output", str(out), "--iterations", "1", "--quiet"]) == 0
+    s = json.loads((out / "campaign.json").read_text())
+    assert s["figures_failed"] == {"campaign": "RuntimeError: no canvas"} and s["shared"]
+    assert "no canvas" in (out / "report.md").read_text()
+    assert not (out / "figures" / "campaign.png").exists()

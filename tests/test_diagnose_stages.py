@@ -85,6 +85,7 @@ class _FakeProfile:
         return {"kind": self.kind}
 
 
+@pytest.mark.slow  # 43-61 s of a whole short diagnosis; out of make test's 10 minutes
 def test_profiles_run_after_the_search_are_timed_attached_and_told(short, monkeypatch):
     from parasim_jax.diagnose import _nonparametric
 

@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 from matplotlib.figure import Figure
 
-from .._io import atomic_write_text, clear_run_folder, run_header
+from .._io import atomic_write_text, clear_run_folder, figures_failed_markdown, run_header, save_figures
 
 FILES = ("campaign.json", "report.md", "figures/campaign.png")
 
@@ -45,8 +45,8 @@ def campaign_figure(result, lower, upper) -> Figure:
 def write_campaign_run(result, campaign, out_dir, *, command: str = "", extra: dict | None = None,
                        tool: str = "parasim_jax.report.write_campaign_run", status: str = "complete") -> dict:
     """Write ``campaign.json`` (every number), ``report.md`` and ``figures/campaign.png``:
-    numbers first, each file atomically; a figure that fails is reported and never loses the
-    numbers. ``campaign.json`` starts with the run folders' header, then ``format``
+    numbers first, each file atomically; a figure that fails is listed under ``figures_failed``
+    and never loses the numbers. ``campaign.json`` starts with the run folders' header, then ``format``
     (``parasim_jax.campaign``), ``version`` and ``status`` (``complete`` or ``interrupted``:
     the numbers at the last accepted step). Returns its contents."""
     out = Path(out_dir)
@@ -59,15 +59,10 @@ def write_campaign_run(result, campaign, out_dir, *, command: str = "", extra: d
                **result.to_dict(), **(extra or {})}
     text = json.dumps(summary, indent=2, allow_nan=False, default=float) + "\n"
     atomic_write_text(out / "campaign.json", text)
-    figure_error = None
-    try:
-        fig = campaign_figure(result, shared.lower, shared.upper)
-        tmp = out / "figures" / ".campaign.tmp.png"
-        fig.savefig(tmp, dpi=100)
-        tmp.replace(out / "figures" / "campaign.png")
-    except Exception as e:  # noqa: BLE001 - a figure never loses the numbers
-        figure_error = f"{type(e).__name__}: {e}"
-        summary["figure_error"] = figure_error
+    _, failed = save_figures(out / "figures", {"campaign": lambda: campaign_figure(result, shared.lower, shared.upper)},
+                             dpi=100)
+    if failed:  # the run-folder convention: {figure: "ErrorType: message"}, the numbers kept
+        summary["figures_failed"] = failed
         atomic_write_text(out / "campaign.json", json.dumps(summary, indent=2, allow_nan=False, default=float) + "\n")
     lines = [f"# Campaign fit: {len(result.flight_names)} drops", ""]
     if status != "complete":
@@ -83,6 +78,6 @@ def write_campaign_run(result, campaign, out_dir, *, command: str = "", extra: d
               "The fit is local: compare the cost with fits from other starts.", "",
               "| drop | cost (chi-squared) |", "|---|---|"]
     lines += [f"| {n} | {c:.1f} |" for n, c in zip(result.flight_names, result.flight_costs)]
-    lines += ["", "![campaign](figures/campaign.png)" if figure_error is None else f"The figure failed: {figure_error}"]
+    lines += ["", "![campaign](figures/campaign.png)" if not failed else figures_failed_markdown(failed)]
     atomic_write_text(out / "report.md", "\n".join(lines) + "\n")
     return summary
