@@ -40,13 +40,6 @@ from parasim_jax.estimate._campaign import (  # noqa: E402
 )
 
 
-def drops(n: int, duration: float, seed: int = 11):
-    """``n`` synthetic drops with their truths (:func:`parasim_jax.make_synthetic_campaign`):
-    seeds 0..n-1 (wind, noise), release attitude ``phi0, theta0`` uniform in +-0.2 rad and
-    body rates ``p0, q0`` in +-0.15 rad/s."""
-    return ps.make_synthetic_campaign(n, duration, seed=seed)
-
-
 def truth_start(camp, truths):
     th = np.array([float(truths[0]["params"][n]) for n in camp.shared.names])
     nf = camp.n_flights
@@ -56,7 +49,7 @@ def truth_start(camp, truths):
 
 
 def identifiability(n: int, duration: float, iterations: int) -> dict:
-    pairs = drops(n, duration)
+    pairs = ps.make_synthetic_campaign(n, duration, seed=11)
     flights, truths = [d for d, _ in pairs], [t for _, t in pairs]
     camp = ps.make_campaign(flights)
     th, z_s, z_l = truth_start(camp, truths)
@@ -99,7 +92,7 @@ def scaling(sizes, duration: float) -> list[dict]:
     mesh = _mesh(None)
     holder = _MeshHolder(mesh)
     for n in sizes:
-        pairs = drops(n, duration)
+        pairs = ps.make_synthetic_campaign(n, duration, seed=11)
         camp = ps.make_campaign([d for d, _ in pairs])
         _, z_s, z_l = truth_start(camp, [t for _, t in pairs])
         z_l = np.concatenate([z_l, np.repeat(z_l[-1:], camp.real.shape[0] - n, axis=0)])

@@ -536,8 +536,8 @@ def fit_campaign(
             iterations += 1
             if math.isfinite(Ht) and Ht < H:
                 rel = (H - Ht) / max(H, 1e-300)
-                zs, zl, H = zs_t, zl_t, Ht
-                H_new, Hf, A, B, C, gs, gl = pieces(zs, zl)
+                zs, zl = zs_t, zl_t
+                H_new, Hf, A, B, C, gs, gl = pieces(zs, zl)  # the Jacobian pieces at the accepted point
                 H = float(_host(H_new))
                 lam = max(lam / 3.0, 1e-12)
                 history.append(H)
