@@ -123,7 +123,7 @@ def test_robust_rescale_gives_scipys_gradient_and_gauss_newton_hessian():
             np.testing.assert_allclose(2 * np.asarray(js.T @ js), np.asarray(hess), rtol=1e-10)
 
 
-# -- the default "linear" loss is the previous code's fit, bit for bit ------------------------
+# -- the default "linear" loss is the previous code's fit (bit for bit; the pool to a few ulps) ----
 
 #: The last commit of ``_gradient.py`` before the loss option (its LM path is the linear one).
 _BEFORE = "a1bf853e238669dc6194b15bd5ffd59ce0c7b5af"
@@ -169,9 +169,18 @@ def test_linear_loss_reproduces_the_fit_before_the_option_exactly():
                         lanes=2, chunk_size=3)
     pn = fit_pooled(LeastSquaresFit(max_iterations=40), _Shifted(centre), z0s, lo, hi, fn_axes=_Shifted(0), lanes=2,
                     chunk_size=3, loss="linear")
-    np.testing.assert_array_equal(pn.z, pb.z)
-    np.testing.assert_array_equal(pn.cost, pb.cost)
+    pd = fit_pooled(LeastSquaresFit(max_iterations=40), _Shifted(centre), z0s, lo, hi, fn_axes=_Shifted(0), lanes=2,
+                    chunk_size=3)
+    # the option itself changes nothing, bit for bit
+    for field in ("z", "cost", "n_iterations"):
+        np.testing.assert_array_equal(getattr(pn, field), getattr(pd, field))
+    # Against the code before the option: the same steps and stops; the iterates agree to a few
+    # ulps, not bit for bit, since optimistix is given the Jacobian materialised in one forward
+    # pass (_jacobian_in_one_pass, jac="bwd") instead of linearising the residuals (measured:
+    # 2.2e-16 absolute on these z in [0, 1]).
     np.testing.assert_array_equal(pn.n_iterations, pb.n_iterations)
+    np.testing.assert_allclose(pn.z, pb.z, rtol=0, atol=1e-14)
+    np.testing.assert_allclose(pn.cost, pb.cost, rtol=1e-12, atol=1e-300)
 
 
 def test_pooled_robust_fit_equals_the_batched_one():

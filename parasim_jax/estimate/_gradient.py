@@ -523,6 +523,41 @@ class BoundedLBFGS(AbstractEstimator):
         return self._stop_if_stalled(state)
 
 
+#: The options :class:`LeastSquaresFit` gives its optimistix solver: ``jac="bwd"``, so that a
+#: Gauss-Newton-type solver materialises the Jacobian (``jax.jacrev``) once per point, which
+#: :func:`_jacobian_in_one_pass` makes one forward-mode pass.
+_SOLVER_OPTIONS = {"jac": "bwd"}
+
+
+def _jacobian_in_one_pass(f: Callable) -> Callable:
+    """``f`` (residuals of a 1-d array) with a custom VJP whose forward pass computes the whole
+    forward-mode Jacobian, one tangent per parameter, alongside the residuals (``jax.jacfwd``,
+    as the ODE's ``diffrax.ForwardMode`` wants), and whose backward pass multiplies by it.
+
+    Under optimistix's ``jac="bwd"`` (:data:`_SOLVER_OPTIONS`) the solver's ``jax.jacrev`` is
+    then one simulation with all tangents and a matrix product. With the default
+    ``jac="fwd"`` optimistix linearises ``f`` instead; through diffrax's ``while_loop`` the
+    linear function re-runs the simulation each time it is applied, and the damped solve and
+    the trust region apply it (materialise it) more than once per step: measured on the
+    23-parameter diagnosis fit of wind_shear (121 samples, 6 channels), 41.8 ms per step
+    against 28.7 ms this way (best of 12), with a program of 3 while loops instead of 12.
+    The iterates agree to about 1e-10 (the same Jacobian, summed in another order)."""
+
+    @jax.custom_vjp
+    def g(u):
+        return f(u)
+
+    def fwd(u):
+        jac, r = jax.jacfwd(lambda v: (lambda q: (q, q))(f(v)), has_aux=True)(u)
+        return r, jac
+
+    def bwd(jac, ct):
+        return (jac.T @ ct,)
+
+    g.defvjp(fwd, bwd)
+    return g
+
+
 class _RobustLMState(eqx.Module):
     """The robust Levenberg-Marquardt iteration's state: the accepted point ``u``, its
     residuals and Jacobian ``dr/du``, the damping ``lam`` and its growth factor ``nu``
@@ -544,6 +579,10 @@ class LeastSquaresFit(AbstractEstimator):
         solver: e.g. ``optimistix.LevenbergMarquardt(rtol, atol)`` (default
             ``rtol = 1e-6, atol = 1e-9``: optimistix's Cauchy termination on the step in ``u``
             and on the change of the residual), ``optimistix.GaussNewton`` or ``Dogleg``.
+            The solver is given ``jac="bwd"`` and residuals whose reverse-mode Jacobian is
+            one forward-mode pass (:func:`_jacobian_in_one_pass`): one simulation with a
+            tangent per parameter per step, where optimistix's default linearisation re-ran
+            it for each use of the Jacobian.
         max_iterations: solver steps (accepted or rejected), each one Jacobian.
         ftol, patience: also stop when the cost improved by less than ``ftol`` (relative)
             over ``patience`` steps (the flat directions of an unidentifiable parameter
@@ -622,13 +661,14 @@ class LeastSquaresFit(AbstractEstimator):
 
     def _fn(self, fn, lower, upper):
         to_box, _ = _box_map(lower, upper)
-        return lambda u, args: (fn(to_box(u)), None)
+        g = _jacobian_in_one_pass(lambda u: fn(to_box(u)))
+        return lambda u, args: (g(u), None)
 
     def _solver_state(self, f, u, r_struct, arrays=None):
         """optimistix's state, rebuilt inside each trace: its Jacobian operator holds a jaxpr
         (compared by identity), so only the state's arrays are carried between compiled
         chunks and the static part comes from a fresh ``init`` of the current trace."""
-        fresh = self.solver.init(f, u, None, {}, r_struct, None, frozenset())
+        fresh = self.solver.init(f, u, None, _SOLVER_OPTIONS, r_struct, None, frozenset())
         if arrays is None:
             return fresh
         return eqx.combine(arrays, eqx.filter(fresh, eqx.is_array, inverse=True))
@@ -660,8 +700,8 @@ class LeastSquaresFit(AbstractEstimator):
         res = arrays.f_info.residual  # carried, so the solve is not traced again for its shape
         r_struct = jax.ShapeDtypeStruct(res.shape, res.dtype)
         sstate = self._solver_state(f, u, r_struct, arrays)
-        u_new, sstate, _ = self.solver.step(f, u, None, {}, sstate, frozenset())
-        converged, _ = self.solver.terminate(f, u_new, None, {}, sstate, frozenset())
+        u_new, sstate, _ = self.solver.step(f, u, None, _SOLVER_OPTIONS, sstate, frozenset())
+        converged, _ = self.solver.terminate(f, u_new, None, _SOLVER_OPTIONS, sstate, frozenset())
         r = sstate.f_info.residual  # at the last accepted point (the start, after step 1)
         H = jnp.where(jnp.all(jnp.isfinite(r)), jnp.sum(r * r), jnp.inf)
         z_new = to_box(u_new)
