@@ -150,11 +150,12 @@ class ModelFit:
 #: refits running to their 40-step cap while they crept along a flat direction
 #: (``benchmarks/results/diagnose.md``).
 #: The fits use optimistix's Levenberg-Marquardt, not the normal-equations iteration
-#: (``LeastSquaresFit(normal_equations=True)``): that one compiles faster (the control flight's
-#: 4-start nominal fit 12.9 s against 19.9 s cold) but converges less reliably: on wind_shear
-#: two of four starts ended 37 % and 46 % above scipy's optimum (optimistix within 0.5 %), and
-#: the coning scenario's coning refit at 2.4 x the noise floor against 1.05 x
-#: (``benchmarks/results/lm_variants.md``).
+#: (``LeastSquaresFit(normal_equations=True)``): that one compiles no faster since optimistix
+#: gets the one-pass Jacobian (the control flight's 4-start nominal fit 13.7 s against 13.0 s
+#: cold) and converges less reliably: on wind_shear two of four starts ended 37 % and 39 %
+#: above scipy's optimum (optimistix within 0.5 %) (``benchmarks/results/lm_variants.md``;
+#: on 2026-12-22 its coning refit of the coning scenario also ended at 2.3 x the noise floor,
+#: against 1.05 x, before Coning's box was widened).
 FIT_FTOL = 1e-4
 #: see :data:`FIT_FTOL`
 FIT_PATIENCE = 3

@@ -622,10 +622,11 @@ class LeastSquaresFit(AbstractEstimator):
             same stopping rules (``rtol``, ``atol`` of ``solver``; ``ftol``/``patience``).
             Each step is capped at a Euclidean length of :data:`MAX_ROBUST_STEP` in ``u``
             (optimistix's first trust radius) and the damping starts at Madsen and Nielsen's
-            ``1e-3 max diag(J^T J)``. On the 19-parameter PEM fit it compiles faster than
-            optimistix's QR-based ``LevenbergMarquardt`` (12.9 s against 19.9 s for the
-            control flight's 4 starts) but, with no trust region of its own, converges less
-            reliably: from the same starts on wind_shear two of four ended 37 % and 46 %
+            ``1e-3 max diag(J^T J)``. On the 19-parameter PEM fit it compiles about as fast
+            as optimistix's QR-based ``LevenbergMarquardt`` (13.7 s against 13.0 s for the
+            control flight's 4 starts, since optimistix gets the one-pass Jacobian; 12.9
+            against 19.9 s before) but, with no trust region of its own, converges less
+            reliably: from the same starts on wind_shear two of four ended 37 % and 39 %
             above scipy's optimum, optimistix's within 0.5 %
             (``benchmarks/results/lm_variants.md``). An option, not the default; what
             :func:`~parasim_jax.estimate.polish_study` uses, from points near an optimum.
