@@ -100,6 +100,31 @@ def test_forward_mode_residual_jacobian_matches_central_differences(fixed_step_c
     np.testing.assert_allclose(2 * J.T @ r, np.asarray(g), rtol=1e-8, atol=1e-10 * np.max(np.abs(g)))
 
 
+def test_the_one_pass_jacobian_of_the_lm_solver_is_the_forward_mode_jacobian(fixed_step_cost):
+    """What optimistix differentiates (jac="bwd") is the ODE's own forward-mode Jacobian, in
+    one pass: its values, its reverse-mode Jacobian and a vector-Jacobian product are those of
+    :meth:`~parasim_jax.PEMCost.residual_jacobian` (which the test above checks against
+    central differences)."""
+    cost = fixed_step_cost
+    g = G._jacobian_in_one_pass(lambda th: cost.weighted_residuals(th, diffrax.ForwardMode())[0])
+    th = jnp.asarray(_points(cost.space)["interior"])
+    r_plain, J_plain = (np.asarray(a) for a in _jac(cost, th))
+    ct = jnp.linspace(-1.0, 1.0, r_plain.shape[0])
+
+    @jax.jit
+    def through(t):
+        r, pull = jax.vjp(g, t)
+        return r, jax.jacrev(g)(t), pull(ct)[0]
+
+    r, J, vjp = (np.asarray(a) for a in through(th))
+    # two compiled programs (XLA fuses each its own way): equal to round-off (measured 2.3e-14 relative)
+    np.testing.assert_allclose(r, r_plain, rtol=1e-12, atol=1e-14)
+    scale = float(np.max(np.abs(J_plain)))
+    np.testing.assert_allclose(J, J_plain, rtol=1e-12, atol=1e-12 * scale)
+    np.testing.assert_allclose(vjp, J_plain.T @ np.asarray(ct), rtol=1e-10, atol=1e-12 * scale * r.shape[0])
+    assert np.any(J != 0.0)
+
+
 def test_failed_simulation_gives_inf_cost_and_finite_derivatives(fixed_step_cost):
     cost = fixed_step_cost
     th = _points(cost.space)["interior"].copy()
