@@ -177,7 +177,10 @@ class CandidateModels:
             ``batch``); on an accelerator as one program of ``batch`` vmapped lanes
             (:func:`~parasim_jax.estimate._gradient.pool_shape`).
         workers: the pool's threads instead (each with ``batch // workers`` lanes); None
-            (default) as above.
+            (default) as above. On a CPU keep one lane per thread when there are several
+            threads: ``batch=4, workers=2`` (two 2-lane programs at once) hung in XLA's CPU
+            runtime on wind_shear's diagnosis (2 cores, 2026-12-24; both threads idle in the
+            compiled call), while one lane per thread, the default, does not.
         iterations: Levenberg-Marquardt steps per fit (at most).
         ftol, patience: a fit also stops when its cost improved by less than ``ftol``
             (relative) over ``patience`` steps; default :data:`FIT_FTOL` over

@@ -1115,7 +1115,10 @@ def fit_pooled(
             starts so far, in order; ``lane_fn(rows)`` must know them) that join the queue, e.g.
             fits that depend on one that just ended. Called under the pool's lock, one call
             at a time.
-        workers: host threads serving the queue, each with ``lanes`` lanes (default 1).
+        workers: host threads serving the queue, each with ``lanes`` lanes (default 1). On a
+            CPU, several threads of several lanes each can deadlock XLA's CPU runtime with
+            large programs (seen with 2 x 2 lanes of the diagnosis's fit; a small residual
+            function ran fine): there, use one lane per thread (:func:`pool_shape`).
         progress, desc: a tqdm bar of the finished starts.
         loss, f_scale, bound_tol: as :func:`fit_multistart`.
 
