@@ -529,6 +529,17 @@ class BoundedLBFGS(AbstractEstimator):
 _SOLVER_OPTIONS = {"jac": "bwd"}
 
 
+def _forward_jacobian(f: Callable, u: Array) -> tuple[Array, Array]:
+    """``(f(u), df/du)`` in one forward-mode pass: one tangent per entry of ``u``, the
+    residuals computed once beside them."""
+    def g(v):
+        r = f(v)
+        return r, r
+
+    jac, r = jax.jacfwd(g, has_aux=True)(u)
+    return r, jac
+
+
 def _jacobian_in_one_pass(f: Callable) -> Callable:
     """``f`` (residuals of a 1-d array) with a custom VJP whose forward pass computes the whole
     forward-mode Jacobian, one tangent per parameter, alongside the residuals (``jax.jacfwd``,
@@ -548,8 +559,7 @@ def _jacobian_in_one_pass(f: Callable) -> Callable:
         return f(u)
 
     def fwd(u):
-        jac, r = jax.jacfwd(lambda v: (lambda q: (q, q))(f(v)), has_aux=True)(u)
-        return r, jac
+        return _forward_jacobian(f, u)
 
     def bwd(jac, ct):
         return (jac.T @ ct,)
@@ -722,11 +732,7 @@ class LeastSquaresFit(AbstractEstimator):
     def _residuals_and_jacobian(self, fn, to_box, u):
         """``r(u)`` and ``dr/du`` (forward mode, one tangent per parameter); a non-finite
         residual or Jacobian entry makes the residuals ``+inf`` (a failed point)."""
-        def g(v):
-            r = fn(to_box(v))
-            return r, r
-
-        jac, r = jax.jacfwd(g, has_aux=True)(u)
+        r, jac = _forward_jacobian(lambda v: fn(to_box(v)), u)
         ok = jnp.all(jnp.isfinite(r)) & jnp.all(jnp.isfinite(jac))
         return jnp.where(ok, r, jnp.inf), jnp.where(ok, jac, 0.0), ok
 
