@@ -13,7 +13,7 @@ import numpy as np
 from ._checks import check_increasing, is_concrete, library_checks_as_nan
 from ._types import Array, ArrayLike, Float, Int
 from .model._atmosphere import AbstractAtmosphere, ISA
-from .model._dynamics import STATE_NAMES, body_to_ned, mass_matrix_margin, vector_field
+from .model._dynamics import STATE_NAMES, body_to_ned, mass_matrix_margin, vector_field_jit
 from .model._effects import AbstractEffect
 from .model._system import ModelParams, ParachuteSystem
 from .model._wind import AbstractWind, ConstantWind
@@ -108,7 +108,7 @@ class _Dynamics(eqx.Module):
     active: Array  # 0.0 freezes the state (used when the mass matrix or an input is invalid)
 
     def __call__(self, t, y, args):
-        dy = vector_field(t, y, self.system, self.params, self.wind, self.atmosphere, self.effects)
+        dy = vector_field_jit(t, y, self.system, self.params, self.wind, self.atmosphere, self.effects)
         return jnp.where(self.active > 0, dy, jnp.zeros_like(dy))  # exactly dy when active
 
 

@@ -38,7 +38,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .._simulate import output_channels, step_size_controller
-from ..model._dynamics import mass_matrix_margin, vector_field
+from ..model._dynamics import mass_matrix_margin, vector_field_jit
 from ..model._effects import AbstractEffect
 
 try:  # diffrax's own wrapper (private): with it the pool's steps are diffeqsolve's exactly
@@ -128,7 +128,7 @@ def pooled_costs(cost, theta, threshold=None, *, slots: int | None = None, retur
     for _ in range(100):  # diffrax's end clipping: within ~100 ULP of t1 a step ends at t1
         t1_clip_floor = jnp.nextafter(t1_clip_floor, -jnp.inf)
     solver, controller = cost.solver, _controller(cost)
-    term = diffrax.ODETerm(lambda t, y, args: vector_field(t, y, system, args[0], wind, atm, args[1]))
+    term = diffrax.ODETerm(lambda t, y, args: vector_field_jit(t, y, system, args[0], wind, atm, args[1]))
     # diffeqsolve wraps every term for the direction of time (here +1); so does the pool, so
     # that both take the same steps (the wrapper changes e.g. the automatic first step)
     term = _WrapTerm(term, jnp.asarray(1)) if _WrapTerm is not None else term
