@@ -94,7 +94,7 @@ def test_descent_cli_refuses_bad_input_before_fitting(tmp_path, capsys):
         assert e.value.code == 2 and msg in capsys.readouterr().err
 
 
-def test_simulate_cli_takes_a_system_and_the_days_atmosphere(tmp_path):
+def test_simulate_cli_takes_a_system_and_the_days_atmosphere(tmp_path, capsys):
     import os
     import subprocess
     import sys
@@ -115,6 +115,9 @@ def test_simulate_cli_takes_a_system_and_the_days_atmosphere(tmp_path):
     rho = float(site.density(1401.0 + 300.0))
     v = math.sqrt(2 * 16.911 * 9.80665 / (rho * float(system.S_ref) * 2.2))
     assert abs(s["descent_rate_m_s"]["mean"] - v) < 0.02 * v
-    bad = subprocess.run([sys.executable, "-m", "parasim_jax.simulate_cli", "--system", str(tmp_path / "no.json"),
-                          "--output", str(tmp_path / "x")], capture_output=True, text=True, timeout=600)
-    assert bad.returncode == 2 and "--system" in bad.stderr
+    # a missing system file: exit 2 naming the option (in this process: the run above was the CLI's own)
+    from parasim_jax.cli.simulate import main
+
+    with pytest.raises(SystemExit) as e:
+        main(["--system", str(tmp_path / "no.json"), "--output", str(tmp_path / "x")])
+    assert e.value.code == 2 and "--system" in capsys.readouterr().err

@@ -332,6 +332,9 @@ def _progress(buf: bytearray, pattern: bytes, proc, timeout: float) -> None:
         time.sleep(0.05)
 
 
+@pytest.mark.slow  # a study in a fresh process (about 15 s cold); in the default suite the signal handling is
+# tested in-process (test_stop_signals_... above) and so is the run folder an interrupt writes
+# (test_study_cli.py::test_ctrl_c_writes_the_run_folder_of_the_iterations_done)
 def test_sigterm_then_a_second_ctrl_c_mid_study_keep_the_finished_chunks(short_data, tmp_path):
     """What a batch scheduler or ``docker stop`` does, and an impatient second Ctrl-C: the
     subprocess writes its run folder from the iterations done and exits 130."""

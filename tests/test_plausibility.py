@@ -143,10 +143,14 @@ def test_false_alarms_and_power_by_simulation(clean_flights):
     assert SPIKE_THRESHOLD == 8.0  # the threshold these rates are stated for (docs, benchmark)
 
 
-@pytest.mark.parametrize("action", ["mask", pytest.param("keep", marks=pytest.mark.slow)])
+# a whole study in a fresh process for each action (about 23 s cold): `slow`. In the default suite the
+# checks themselves are tested in-process above, and test_cli_model.py has a CLI refuse bad input
+# before fitting
+@pytest.mark.slow
+@pytest.mark.parametrize("action", ["mask", "keep"])
 def test_the_clis_check_the_data_before_fitting(base, tmp_path, action):
     """A spike in a file given to the study CLI is named (file, column, row) before the work,
-    masked, and recorded in summary.json; --spikes keep keeps it (a second study: `slow`)."""
+    masked, and recorded in summary.json; --spikes keep keeps it."""
     import json
     import os
     import subprocess

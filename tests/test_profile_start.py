@@ -80,6 +80,7 @@ def test_a_mapping_and_a_vector_give_the_same_start(short):
     assert _check_theta(None, space) is None
 
 
+@pytest.mark.slow  # two profile fits (about 21 s cold); the start's checks and its two forms run by default above
 def test_a_previous_estimate_as_start_is_no_worse_and_shorter(short, from_nominal):
     data, _ = short
     a = from_nominal

@@ -68,6 +68,8 @@ def test_forward_mode_jacobian_matches_reverse_mode(g12):
     np.testing.assert_allclose(J_fwd, J_rev, rtol=1e-9, atol=1e-9)
 
 
+@pytest.mark.slow  # the adaptive solver's reverse-mode gradient is checked against central differences on
+# the PEM cost in test_gradient.py (default suite); this compares it with the fixed-step one (20 s cold)
 def test_adaptive_solver_gradient_is_finite_and_close_to_fixed_step(g12):
     y0, wind = GRAD_CASES["swinging in wind"]
 
