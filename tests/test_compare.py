@@ -52,12 +52,18 @@ def tiny_run(tmp_path_factory):
     return out, stdout
 
 
-def test_help_lists_every_option():
-    proc = subprocess.run(_cmd("--help"), capture_output=True, text=True, cwd=REPO, env=_env(), timeout=120)
-    assert proc.returncode == 0, proc.stderr
+# The help and the refusals run in this process (a fresh one costs about 3 s of imports each; the
+# CLI's own process, exit status included, is tiny_run's)
+def test_help_lists_every_option(capsys):
+    from parasim_jax.cli.compare import main
+
+    with pytest.raises(SystemExit) as e:
+        main(["--help"])
+    assert e.value.code == 0
+    out = capsys.readouterr().out
     for opt in OPTIONS:
-        assert opt in proc.stdout, opt
-    text = re.sub(r"-\s+", "-", proc.stdout)  # argparse may wrap a line after a hyphen
+        assert opt in out, opt
+    text = re.sub(r"-\s+", "-", out)  # argparse may wrap a line after a hyphen
     for m in METHODS:
         assert m in text, m
 
@@ -67,11 +73,14 @@ def test_help_lists_every_option():
     (("--data", "/no/such.csv"), ["--data", "does not exist"]),
     (("--starts", "0"), ["--starts", ">= 1"]),
 ], ids=["unknown-method", "missing-data", "zero-starts"])
-def test_bad_options_exit_2(args, fragments, tmp_path):
-    proc = subprocess.run(_cmd(*args, "--output", tmp_path / "o"), capture_output=True, text=True, cwd=REPO,
-                          env=_env(), timeout=120)
-    assert proc.returncode == 2, proc.stderr
-    msg = proc.stderr.strip().splitlines()[-1]
+def test_bad_options_exit_2(args, fragments, tmp_path, capsys):
+    from parasim_jax.cli.compare import main
+
+    with pytest.raises(SystemExit) as e:
+        main([*args, "--output", str(tmp_path / "o")])
+    err = capsys.readouterr().err
+    assert e.value.code == 2, err
+    msg = err.strip().splitlines()[-1]
     for f in fragments:
         assert f in msg, (f, msg)
     assert not (tmp_path / "o").exists()

@@ -132,13 +132,49 @@ def test_the_installed_package_is_imported(installed):
     assert int(out[3]) == len(DATA_FILES)
 
 
+# Every console command's --help, in one process of the install: each entry point is loaded and
+# called as pip's script wrapper calls it (sys.argv[0] the command's name), which saves a fresh
+# process (about 3 s of imports) per command; test_a_console_script_runs runs one script itself.
+_HELP_ALL = """
+import contextlib, io, json, sys
+from importlib.metadata import entry_points
+out = {}
+for ep in entry_points(group="console_scripts"):
+    if ep.name in NAMES:
+        buf = io.StringIO()
+        sys.argv = [ep.name, "--help"]
+        with contextlib.redirect_stdout(buf):
+            try:
+                ep.load()()
+            except SystemExit as e:
+                assert e.code in (0, None), (ep.name, e.code)
+        out[ep.name] = {"value": ep.value, "help": buf.getvalue()}
+print(json.dumps(out))
+"""
+
+
+@pytest.fixture(scope="module")
+def helps(installed):
+    _, _, _, env, work = installed
+    return json.loads(_run([sys.executable, "-c", _HELP_ALL.replace("NAMES", repr(sorted(SCRIPTS)))], env, work).stdout)
+
+
 @pytest.mark.parametrize("command", sorted(SCRIPTS))
-def test_console_command_help(installed, command):
+def test_console_command_help(installed, helps, command):
     _, site, bin_dir, env, work = installed
-    out = _run([bin_dir / command, "--help"], env, work).stdout
+    assert (bin_dir / command).is_file(), f"pip installed no {command} script"
+    assert helps[command]["value"] == SCRIPTS[command]  # the entry point the script calls
+    out = helps[command]["help"]
     assert out.startswith(f"usage: {command} "), out[:200]  # the usage line names the command run
     if command in ("parasim-run", "parasim-compare", "parasim-descent", "parasim-diagnose", "parasim-simulate"):
         assert str(site / "parasim_jax" / "_data") in out.replace("\n", "").replace(" ", ""), out  # default inputs
+
+
+def test_a_console_script_runs(installed):
+    """pip's script wrapper itself, for one command."""
+    _, site, bin_dir, env, work = installed
+    out = _run([bin_dir / "parasim-run", "--help"], env, work).stdout
+    assert out.startswith("usage: parasim-run "), out[:200]
 
 
 def test_python_m_runs_installed(installed):

@@ -122,12 +122,17 @@ def cli_run(tmp_path_factory):
     return out, proc
 
 
-def test_cli_help_documents_every_option():
-    proc = _run_cli("--help")
-    assert proc.returncode == 0
+def test_cli_help_documents_every_option(capsys):
+    """(In this process: a fresh one is about 3 s of imports; cli_run is the CLI's own process.)"""
+    from parasim_jax.cli.simulate import main
+
+    with pytest.raises(SystemExit) as e:
+        main(["--help"])
+    assert e.value.code == 0
+    out = capsys.readouterr().out
     for opt in ("--wind", "--output", "--duration", "--rate", "--altitude"):
-        assert opt in proc.stdout
-    assert "default_wind.csv" in proc.stdout
+        assert opt in out
+    assert "default_wind.csv" in out
 
 
 def test_cli_prints_where_it_wrote(cli_run):

@@ -177,12 +177,17 @@ def test_write_study_run_numbers(small, tmp_path):
 # --- the CLI ------------------------------------------------------------------------------------
 
 
-def test_cli_help_lists_every_option():
-    proc = _run_cli("--help")
-    assert proc.returncode == 0, proc.stderr
+def test_cli_help_lists_every_option(capsys):
+    """(In this process: a fresh one is about 3 s of imports; cli_run is the CLI's own process.)"""
+    from parasim_jax.cli.run import main
+
+    with pytest.raises(SystemExit) as e:
+        main(["--help"])
+    assert e.value.code == 0
+    out = capsys.readouterr().out
     for opt in OPTIONS:
-        assert opt in proc.stdout, opt
-    assert "synthetic_g12.csv" in proc.stdout
+        assert opt in out, opt
+    assert "synthetic_g12.csv" in out
 
 
 @pytest.mark.parametrize("args, fragments", [
