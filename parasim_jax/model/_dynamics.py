@@ -182,6 +182,7 @@ def vector_field(
     pos_dot = _matvec(fc.dcm, jnp.stack([u, v, w]))
     return jnp.stack([udot, vdot, wdot, pdot, qdot, rdot, phidot, thetadot, psidot, pos_dot[0], pos_dot[1], pos_dot[2]])
 
+
 #: :func:`vector_field` under its own ``jit``, for the solvers' inner loops (``simulate``'s
 #: diffeqsolve and the work pool's Tsit5 steps). Inside another jit it is a call that XLA
 #: inlines, so the compiled program computes the same thing; what it saves is tracing. The
