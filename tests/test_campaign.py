@@ -121,6 +121,8 @@ def test_the_schur_step_is_the_dense_joint_step():
     np.testing.assert_array_equal(new_l[n_real:], z_l[n_real:])  # padding does not move
 
 
+@pytest.mark.slow  # a campaign fit and parameter_uncertainty, each compiled (about 20 s cold); by default the
+# pieces (central differences), the Schur step (dense solve) and the CLI's two-drop fit with its standard errors run
 def test_a_one_flight_campaign_has_the_standard_errors_of_parameter_uncertainty():
     (flight,) = _flights(1)
     camp = make_campaign([flight], devices=jax.devices()[:1])
