@@ -122,7 +122,7 @@ def test_the_schur_step_is_the_dense_joint_step():
 
 
 @pytest.mark.slow  # a campaign fit and parameter_uncertainty, each compiled (about 20 s cold); by default the
-# pieces (central differences), the Schur step (dense solve) and the CLI's two-drop fit with its standard errors run
+# pieces (central differences), the Schur step (dense solve) and the CLI's two-drop fit (test_campaign_cli.py) run
 def test_a_one_flight_campaign_has_the_standard_errors_of_parameter_uncertainty():
     (flight,) = _flights(1)
     camp = make_campaign([flight], devices=jax.devices()[:1])
