@@ -244,7 +244,10 @@ def test_work_pool_threads_fit_each_start_as_it_would_alone():
 
 def test_the_work_pool_traces_its_programs_once_whatever_its_threads():
     # tracing holds the GIL: with two threads each program is traced once (the first thread's
-    # trace is shared, each thread lowers and compiles for its own device), not once per thread
+    # trace is shared), not once per thread; on a CPU both threads run on the first device, so
+    # XLA compiles each program once too (on an accelerator each thread compiles for its own)
+    import time
+
     from parasim_jax.estimate._gradient import fit_pooled
 
     if jax.local_device_count() < 2:
@@ -252,27 +255,43 @@ def test_the_work_pool_traces_its_programs_once_whatever_its_threads():
 
     def counted():  # a new class each time: nothing traced before
         calls = []
+        salt = float(time.perf_counter_ns() % 1_000_003)  # a constant of its own: not in the disk cache
 
         class Quad(eqx.Module):
             centre: jnp.ndarray
 
             def __call__(self, z):
                 calls.append(1)
-                return jnp.concatenate([z - self.centre, 0.3 * jnp.sin(7 * z) * z])
+                return jnp.concatenate([z - self.centre, 0.3 * jnp.sin(7 * z) * z + 0.0 * salt])
 
         return Quad, calls
 
+    compiles = []
+
+    def on_event(event, duration, **kw):
+        if event == "/jax/core/compile/backend_compile_duration":
+            compiles.append(kw.get("fun_name"))
+
+    jax.monitoring.register_event_duration_secs_listener(on_event)
     rng = np.random.default_rng(4)
     centre, z0 = rng.random((6, 3)), rng.random((6, 3))
     lo, hi = np.zeros((6, 3)), np.ones((6, 3))
     est = ps.LeastSquaresFit(max_iterations=10)
-    traces, costs = {}, {}
-    for workers in (1, 2):
-        Quad, calls = counted()
-        res = fit_pooled(est, Quad(centre), z0, lo, hi, fn_axes=Quad(0), lanes=1, workers=workers, chunk_size=3)
-        traces[workers], costs[workers] = len(calls), np.asarray(res.cost)
+    traces, costs, pool_compiles = {}, {}, {}
+    try:
+        for workers in (1, 2):
+            Quad, calls = counted()
+            compiles.clear()
+            res = fit_pooled(est, Quad(centre), z0, lo, hi, fn_axes=Quad(0), lanes=1, workers=workers, chunk_size=3)
+            traces[workers], costs[workers] = len(calls), np.asarray(res.cost)
+            pool_compiles[workers] = sorted(c for c in compiles if c in ("jit(_init_batch)", "jit(_pool_chunk)"))
+    finally:
+        jax.monitoring.unregister_event_duration_listener(on_event)
     assert traces[2] == traces[1] > 0
     np.testing.assert_array_equal(costs[2], costs[1])
+    assert pool_compiles[1] == ["jit(_init_batch)", "jit(_pool_chunk)"]
+    if jax.default_backend() == "cpu":
+        assert pool_compiles[2] == pool_compiles[1]
 
 
 def test_spectral_peak_null_is_cached_per_sample_times():

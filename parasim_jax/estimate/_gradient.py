@@ -1095,9 +1095,10 @@ def fit_pooled(
     batches each as long as its slowest start, and one compiled program of ``lanes`` lanes
     serves any number of starts.
 
-    With ``workers > 1`` that many host threads, each computing on its own local device (at
-    most one thread per device), hold their own ``lanes`` lanes and take starts from one
-    queue. A vmapped batch runs in lockstep (each iteration costs its slowest
+    With ``workers > 1`` that many host threads (at most one per local device) hold their
+    own ``lanes`` lanes and take starts from one queue; on a CPU they all compute on the
+    first device and share its compiled programs, on an accelerator each on its own device
+    (:func:`_pool_device`). A vmapped batch runs in lockstep (each iteration costs its slowest
     lane's solver steps, and on a CPU the lanes of one program share one core), so on a CPU
     ``lanes=1`` with one worker per core does the same fits in less time: on the project's
     2-core machine a 4-lane forward-mode Jacobian of the diagnosis took 116 ms against 62 ms
@@ -1143,8 +1144,8 @@ def fit_pooled(
     if lanes < 1 or chunk_size < 1 or workers < 1:
         raise ValueError(f"lanes, chunk_size and workers must be >= 1, got {lanes}, {chunk_size}, {workers}")
     if workers > jax.local_device_count():
-        raise ValueError(f"workers={workers} needs as many local devices, there are {jax.local_device_count()}: each "
-                         "worker thread computes on its own device (on a CPU, parasim_jax makes one per core; "
+        raise ValueError(f"workers={workers} needs as many local devices, there are {jax.local_device_count()}: at "
+                         "most one worker thread per device (on a CPU, parasim_jax makes one per core; "
                          "PARASIM_JAX_CPU_DEVICES sets the count)")
     estimator = _with_loss(estimator, loss, f_scale)
     bound_tol = _check_bound_tol(bound_tol)
@@ -1233,14 +1234,31 @@ def _pool_chunk(est, fn, states, lower, upper, n, fn_axes=None):
     return states, steps
 
 
+def _pool_device(w: int):
+    """The device of :func:`fit_pooled`'s worker thread ``w``: on a CPU the first local device
+    for every thread, elsewhere the ``w``-th.
+
+    A compiled XLA program is bound to its device, so threads on different devices each
+    compile their own copy. On a CPU the host devices parasim_jax makes (one per core) share
+    one runtime and its thread pool, and one-lane programs of the diagnosis's fit run from
+    two threads on one device as fast as on two (2-core machine, 2026-12-25: eight fits
+    7.9-9.1 s on one device, 8.2-9.7 s on two), with identical results, while the first fit
+    compiled 10-14 s of XLA instead of 27-30 s. Several lanes per thread are another matter:
+    two-lane programs from two threads hung in XLA's CPU runtime on one device and on two
+    (see :func:`pool_shape`)."""
+    devices = jax.local_devices()
+    return devices[0] if devices[0].platform == "cpu" else devices[w]
+
+
 class _Pool:
     """The work pool of :func:`fit_pooled`: a queue of starts served by ``workers`` host
     threads, each holding its own ``lanes`` lanes (one compiled program of that width). A thread collects its lanes whose start stopped, hands each result to
     ``feed`` (under the pool's lock, so ``feed`` runs one at a time) and refills them from the
     queue; a thread whose lanes are empty waits while another may still feed, and every
     thread ends when the queue is empty and no lane holds a start. The calling thread is
-    worker 0. Each thread computes on its own device, so each compiles the programs for it
-    (in parallel, on a multi-core CPU)."""
+    worker 0. Each thread computes on the device :func:`_pool_device` gives it: on a CPU
+    every thread on the first device, so the threads share one compiled program; on an
+    accelerator a device per thread, each compiling the programs for its own."""
 
     KEYS = ("best_z", "best_cost", "iteration", "n_cost", "n_grad", "n_jac", "stop", "done")
 
@@ -1259,7 +1277,8 @@ class _Pool:
         self.workers = 1
         # set once the first thread has traced the pool's two programs (or has stopped): the
         # other threads wait for it, so that each program is traced once, not once per thread
-        # (tracing holds the GIL; the threads then lower and compile for their own devices)
+        # (tracing holds the GIL; on a CPU the others then find the compiled programs too,
+        # elsewhere they lower and compile them for their own devices)
         self.traced = threading.Event()
 
     def run(self, workers: int) -> None:
@@ -1319,7 +1338,7 @@ class _Pool:
         # No jax.default_device around the compiled calls: it is part of jit's cache key, so
         # each thread would trace every program again. Their inputs are committed to the
         # thread's device, which is where they run; only lane_fn runs under the device.
-        device = jax.local_devices()[w]
+        device = _pool_device(w)
         if w > 0:
             self.traced.wait()
         try:
@@ -1339,9 +1358,9 @@ class _Pool:
 
     def _serve(self, w, device):
         est, lanes = self.estimator, self.lanes
-        # Each thread computes on its own device (its inputs committed there): two programs
-        # executing at once on one XLA CPU device can deadlock its thread pool (seen with
-        # two-lane programs on the 2-core machine).
+        # Each thread computes on the device _pool_device gives it (its inputs committed
+        # there): on a CPU the first device for every thread (one compiled program), else a
+        # device per thread.
         put = functools.partial(jax.device_put, device=device)
         lane_job = np.full(lanes, -1)
         rows = np.zeros(lanes, dtype=int)  # the start whose data each lane holds
