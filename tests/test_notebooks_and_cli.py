@@ -49,13 +49,14 @@ def venv_kernel(tmp_path_factory):
     mp.setenv("JUPYTER_PATH", os.pathsep.join([str(root), os.environ.get("JUPYTER_PATH", "")]).rstrip(os.pathsep))
     mp.delenv("MPLBACKEND", raising=False)  # the kernel's own inline backend, as a user's Jupyter has
     mp.setenv("PYDEVD_DISABLE_FILE_VALIDATION", "1")
-    # One host device per kernel: the suite already runs two test processes on the machine's
-    # cores, and a kernel with a device per core would compile the diagnosis's programs once
-    # per device (its work pool runs a thread per device) on cores the other process uses.
-    # The notebooks' numbers do not depend on it (a pooled fit does not depend on the number
-    # of threads; batch_vmap equals vmap). On this machine the wind-shear notebook took 88 s
-    # with one device and 98 s with two, from an empty compilation cache.
-    mp.setenv("PARASIM_JAX_CPU_DEVICES", "1")
+    # The kernel keeps parasim_jax's default of one host device per core, as a user's has:
+    # the diagnosis's work pool then runs a thread per core, and its threads share one
+    # compiled program (on a CPU they all run on the first device). Until 2026-12-25 each
+    # thread compiled its own copy, and the kernels ran with one device (the wind-shear
+    # notebook took 88 s with one device and 98 s with two, from an empty compilation cache);
+    # since then the two diagnosis notebooks take 113 s with two devices against 121 s with
+    # one (run alone, one process, empty cache). Their numbers do not depend on it (a pooled
+    # fit does not depend on the number of threads; batch_vmap equals vmap).
     yield "python3"
     mp.undo()
 
