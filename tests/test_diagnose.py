@@ -255,14 +255,15 @@ def test_the_work_pool_traces_its_programs_once_whatever_its_threads():
 
     def counted():  # a new class each time: nothing traced before
         calls = []
-        salt = float(time.perf_counter_ns() % 1_000_003)  # a constant of its own: not in the disk cache
+        salt = 2.0 + time.perf_counter_ns() % 1_000_003  # a constant of its own: not in the disk cache
 
         class Quad(eqx.Module):
             centre: jnp.ndarray
 
             def __call__(self, z):
                 calls.append(1)
-                return jnp.concatenate([z - self.centre, 0.3 * jnp.sin(7 * z) * z + 0.0 * salt])
+                # z stays in the box [0, 1], so the salted term is 0 (but it is in the program)
+                return jnp.concatenate([z - self.centre, 0.3 * jnp.sin(7 * z) * z + jnp.where(z > salt, 1.0, 0.0)])
 
         return Quad, calls
 
@@ -289,7 +290,7 @@ def test_the_work_pool_traces_its_programs_once_whatever_its_threads():
         jax.monitoring.unregister_event_duration_listener(on_event)
     assert traces[2] == traces[1] > 0
     np.testing.assert_array_equal(costs[2], costs[1])
-    assert pool_compiles[1] == ["jit(_init_batch)", "jit(_pool_chunk)"]
+    assert pool_compiles[1] == ["jit(_init_batch)", "jit(_pool_chunk)"], pool_compiles
     if jax.default_backend() == "cpu":
         assert pool_compiles[2] == pool_compiles[1]
 

@@ -1243,9 +1243,9 @@ def _pool_device(w: int):
     one runtime and its thread pool, and one-lane programs of the diagnosis's fit run from
     two threads on one device as fast as on two (2-core machine, 2026-12-25: eight fits
     7.9-9.1 s on one device, 8.2-9.7 s on two), with identical results, while the first fit
-    compiled 10-14 s of XLA instead of 27-30 s. Several lanes per thread are another matter:
+    compiled 10-14 s of XLA instead of 26-30 s. Several lanes per thread are another matter:
     two-lane programs from two threads hung in XLA's CPU runtime on one device and on two
-    (see :func:`pool_shape`)."""
+    (see :func:`fit_pooled`'s ``workers``)."""
     devices = jax.local_devices()
     return devices[0] if devices[0].platform == "cpu" else devices[w]
 
