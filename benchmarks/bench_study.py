@@ -24,6 +24,7 @@ import json
 import os
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -45,6 +46,11 @@ from parasim_jax.estimate._study import study_setup  # noqa: E402
 
 DATA = Path(__file__).resolve().parents[1] / "data" / "synthetic_g12.csv"
 TARGET_S = 30.0
+#: issue 20's targets for the paper's study (paper gains): cold (fresh process, compiles
+#: counted) and warm (a second study in the same process)
+TARGET_COLD_S, TARGET_WARM_S = 15.0, 8.0
+#: the runs timed a second time in the same process (warm: every program compiled)
+WARM_RUNS = ("paper_gains", "calibrated_gains")
 
 
 def time_study(data, cfg) -> dict:
@@ -104,21 +110,30 @@ ENV = {"calibrated_gains_new_emitters": {"PARASIM_JAX_CPU_FAST_COMPILE": "0"}}
 def child(name: str, n_starts: int, n_it: int) -> int:
     """Run one study in this (fresh) process and print its numbers as JSON on the last line."""
     data = ps.read_flight_data(DATA)
-    out, r = time_study(data, ps.StudyConfig(n_starts=n_starts, n_iterations=n_it, **CONFIGS[name]))
+    cfg = ps.StudyConfig(n_starts=n_starts, n_iterations=n_it, **CONFIGS[name])
+    out, r = time_study(data, cfg)
+    if name in WARM_RUNS:
+        warm, _ = time_study(data, cfg)
+        out["warm"] = {k: warm[k] for k in ("wall_s", "compile_s", "run_s", "median_final_cost_over_noise_floor")}
     print(json.dumps(out))
     return 0
 
 
 def run_fresh(name: str, n_starts: int, n_it: int) -> dict:
-    """One study in a fresh Python process, so that every compile (the nominal prediction's
-    included) counts, as it does for a user's ``python -m parasim_jax.run``."""
+    """One study in a fresh Python process with an empty compilation cache, so that every
+    compile (the nominal prediction's included) counts, as it does for a user's first
+    ``python -m parasim_jax.run``."""
     t0 = time.perf_counter()
     env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
     if _CALLER_XLA_FLAGS is not None:
         env["XLA_FLAGS"] = _CALLER_XLA_FLAGS
     env.update(ENV.get(name, {}))
-    proc = subprocess.run([sys.executable, __file__, "--child", name, "--starts", str(n_starts), "--iterations", str(n_it)],
-                          capture_output=True, text=True, env=env)
+    with tempfile.TemporaryDirectory(prefix="bench_study_cache_") as cache:
+        # an empty compilation cache of its own: parasim_jax's persistent cache (on by default)
+        # would otherwise hand this process the programs an earlier run compiled
+        env["PARASIM_JAX_CACHE"] = cache
+        proc = subprocess.run([sys.executable, __file__, "--child", name, "--starts", str(n_starts), "--iterations",
+                               str(n_it)], capture_output=True, text=True, env=env)
     if proc.returncode != 0:
         raise RuntimeError(f"study {name} failed:\n{proc.stderr[-3000:]}")
     out = json.loads(proc.stdout.strip().splitlines()[-1])
@@ -140,7 +155,9 @@ def main(argv=None) -> int:
     data = ps.read_flight_data(DATA)
     n_starts, n_it = (8, 10) if args.quick else (40, 100)
     res = {"machine": machine_info(), "data": DATA.name, "quick": args.quick, "devices": len(jax.local_devices()),
-           "protocol": "each study in a fresh process (all compiles count); scipy timed afterwards in this process"}
+           "protocol": "each study in a fresh process with an empty compilation cache (all compiles count), the "
+                        "paper and calibrated studies then a second time in that process (warm); scipy timed "
+                        "afterwards in this process"}
     for name in CONFIGS:
         res[name] = run_fresh(name, n_starts, n_it)
     space, cost, _, _ = study_setup(data, ps.PAPER_CHANNELS, 1, 0)
@@ -170,6 +187,13 @@ def main(argv=None) -> int:
               f"Target: the full study in <= {TARGET_S:g} s wall including compile: paper gains "
               f"{'MET' if res['paper_gains']['target_wall_le_30s_met'] else 'NOT MET'} ({res['paper_gains']['wall_s']:.1f} s), "
               f"calibrated {'MET' if res['calibrated_gains']['target_wall_le_30s_met'] else 'NOT MET'} ({res['calibrated_gains']['wall_s']:.1f} s).", "",
+              f"Issue 20's targets for the paper's study (paper gains): <= {TARGET_COLD_S:g} s cold (above, fresh "
+              f"process) and <= {TARGET_WARM_S:g} s warm (a second study in the same process): cold "
+              f"{res['paper_gains']['wall_s']:.1f} s ({'MET' if res['paper_gains']['wall_s'] <= TARGET_COLD_S else 'NOT MET'}), "
+              f"warm {res['paper_gains']['warm']['wall_s']:.1f} s "
+              f"({'MET' if res['paper_gains']['warm']['wall_s'] <= TARGET_WARM_S else 'NOT MET'}; compile "
+              f"{res['paper_gains']['warm']['compile_s']:.1f} s, iterations {res['paper_gains']['warm']['run_s']:.1f} s); "
+              f"calibrated gains warm {res['calibrated_gains']['warm']['wall_s']:.1f} s.", "",
               "The work pool (lanes that take a new simulation as soon as theirs ends, and stop a rejected "
               "candidate once its partial cost passes the current one) against plain vmap, same study: paper gains "
               f"{res['paper_gains']['wall_s']:.1f} s vs {res['paper_gains_vmap']['wall_s']:.1f} s "
