@@ -1234,6 +1234,15 @@ def _pool_chunk(est, fn, states, lower, upper, n, fn_axes=None):
     return states, steps
 
 
+def _zeros_on_host(a: jax.ShapeDtypeStruct):
+    """Zeros of ``a``'s shape and dtype made by NumPy where the dtype is NumPy's (``jnp.zeros``
+    would compile an XLA program per shape: ten of them, about 1 s, for the pool's state)."""
+    try:
+        return np.zeros(a.shape, np.dtype(a.dtype))
+    except TypeError:  # a JAX-only dtype (a PRNG key's)
+        return jnp.zeros(a.shape, a.dtype)
+
+
 def _pool_device(w: int):
     """The device of :func:`fit_pooled`'s worker thread ``w``: on a CPU the first local device
     for every thread, elsewhere the ``w``-th.
@@ -1352,8 +1361,7 @@ class _Pool:
         the other threads start: they find the traces cached."""
         _init_batch.lower(est, fn_l, z_l, lo_l, hi_l, self.fn_axes, shard=False)
         shapes, _ = eqx.filter_eval_shape(_init_batch, est, fn_l, z_l, lo_l, hi_l, self.fn_axes, shard=False)
-        dummy = jax.tree.map(lambda a: put(jnp.zeros(a.shape, a.dtype)) if isinstance(a, jax.ShapeDtypeStruct) else a,
-                             shapes)
+        dummy = jax.tree.map(lambda a: put(_zeros_on_host(a)) if isinstance(a, jax.ShapeDtypeStruct) else a, shapes)
         _pool_chunk.lower(est, fn_l, dummy, lo_l, hi_l, self.chunk_size, self.fn_axes)
 
     def _serve(self, w, device):
