@@ -138,6 +138,8 @@ def run_fresh(name: str, n_starts: int, n_it: int) -> dict:
         raise RuntimeError(f"study {name} failed:\n{proc.stderr[-3000:]}")
     out = json.loads(proc.stdout.strip().splitlines()[-1])
     out["process_wall_s"] = time.perf_counter() - t0  # imports and interpreter start included
+    if "warm" in out:  # the first study's process time: the warm study ran after it in the same process
+        out["process_wall_s"] -= out["warm"]["wall_s"]
     return out
 
 
@@ -156,8 +158,8 @@ def main(argv=None) -> int:
     n_starts, n_it = (8, 10) if args.quick else (40, 100)
     res = {"machine": machine_info(), "data": DATA.name, "quick": args.quick, "devices": len(jax.local_devices()),
            "protocol": "each study in a fresh process with an empty compilation cache (all compiles count), the "
-                        "paper and calibrated studies then a second time in that process (warm); scipy timed "
-                        "afterwards in this process"}
+                        "paper and calibrated studies then a second time in that process (warm; their process "
+                        "wall is the process's time less the warm study's); scipy timed afterwards in this process"}
     for name in CONFIGS:
         res[name] = run_fresh(name, n_starts, n_it)
     space, cost, _, _ = study_setup(data, ps.PAPER_CHANNELS, 1, 0)
@@ -176,7 +178,7 @@ def main(argv=None) -> int:
              f"{n_starts} starts x {n_it} iterations on `{DATA.name}` (121 samples, 1 Hz), {res['devices']} device(s); "
              f"{res['machine']['platform']}, {res['machine']['cpu_count']} CPUs, {res['machine']['date']}"
              f"{' (QUICK)' if args.quick else ''}.", "",
-             "| run | study wall incl. compile [s] | compile [s] | iterations [s] | process wall incl. imports [s] | evaluations | median cost / noise floor | speed-up vs scipy (extrapolated) |",
+             "| run | study wall incl. compile [s] | compile [s] | iterations [s] | process wall incl. imports (first study) [s] | evaluations | median cost / noise floor | speed-up vs scipy (extrapolated) |",
              "|---|---|---|---|---|---|---|---|"]
     for name, v in rows:
         lines.append(f"| {name} | {v['wall_s']:.1f} | {v['compile_s']:.1f} | {v['run_s']:.1f} | {v['process_wall_s']:.1f} | {v['n_evaluations']} | "
