@@ -6,9 +6,10 @@ finite-difference-like optimisers need it); set ``PARASIM_JAX_X64=0`` before imp
 keep JAX's default single precision. On CPU it also asks XLA for one host device per core
 (``PARASIM_JAX_CPU_DEVICES=1`` to opt out) so that :func:`batch_vmap` can use every core, and
 for XLA's classic CPU kernel emitters, which compile this model's programs about a third
-faster at the same run time (``PARASIM_JAX_CPU_FAST_COMPILE=0`` to opt out; see
-:func:`_xla_flags`). Both only take effect if set before JAX's CPU backend starts, and
-neither overrides a flag already in ``XLA_FLAGS``.
+faster at the same run time (``PARASIM_JAX_CPU_FAST_COMPILE=0`` to opt out), and for XLA's
+memory-optimised CPU scheduler, which runs the solvers' many small kernels one after another
+instead of handing them between threads (see :func:`_xla_flags`). They only take effect if
+set before JAX's CPU backend starts, and none overrides a flag already in ``XLA_FLAGS``.
 
 Importing parasim_jax also switches on JAX's persistent compilation cache, in
 ``$XDG_CACHE_HOME/parasim_jax/jax/<machine>`` (``~/.cache/...`` by default), so that a second
@@ -20,9 +21,13 @@ set up for JAX by the user is left alone (see :mod:`parasim_jax._cache`).
 import os as _os
 
 
-# jaxlib releases whose XLA knows --xla_cpu_use_fusion_emitters (an unknown flag aborts the
-# process when the backend starts, so it is only passed to releases it was tested with).
+# jaxlib releases whose XLA knows --xla_cpu_use_fusion_emitters and --xla_cpu_scheduler_type
+# (an unknown flag aborts the process when the backend starts, so they are only passed to
+# releases they were tested with).
 _FAST_COMPILE_JAXLIB = ("0.10.",)
+
+#: XLA's CPU scheduler parasim_jax asks for (see :func:`_xla_flags`)
+_SCHEDULER_FLAG = "--xla_cpu_scheduler_type=CPU_SCHEDULER_TYPE_MEMORY_OPTIMIZED"
 
 
 def _xla_flags(flags: str, environ, cpu_count: int, jaxlib_version: str) -> str:
@@ -36,6 +41,19 @@ def _xla_flags(flags: str, environ, cpu_count: int, jaxlib_version: str) -> str:
       module by the newer emitters; the classic ones compile them in about 0.65x the time
       and run them as fast (``benchmarks/bench_study.py`` runs the study both ways:
       ``benchmarks/results/study.md``). Results agree with the other emitters to ~1e-9 relative.
+    * ``--xla_cpu_scheduler_type=CPU_SCHEDULER_TYPE_MEMORY_OPTIMIZED`` (same releases): the
+      order in which XLA runs a program's kernels. XLA:CPU runs the kernels of a program
+      whose buffers exceed 512 bytes as a dataflow graph over its thread pool, and its
+      default, concurrency-optimised order keeps many independent kernels ready at once, so
+      a solver step's few hundred kernels of a microsecond or less are handed back and forth
+      between the pool's threads. The memory-optimised order reuses buffers, which chains
+      the kernels, so they run one after another on one thread. Measured on the project's
+      2-core machine (2026-12-25, ``benchmarks/results/xla_scheduler.md``): the study's 80
+      perturbed points 0.73-1.01 ms per simulation against 0.91-1.09 ms (2 devices) while
+      busy on 1.03 cores instead of 1.65 (1 device); the wind_shear diagnosis 61.1 s cold
+      (32.5 s compiling) against 67.9 s (41.9 s) and 40.2 s warm against 42.7 s. The
+      results are the same bit for bit (the arithmetic is unchanged, only its order in
+      time). ``XLA_FLAGS=--xla_cpu_scheduler_type=CPU_SCHEDULER_TYPE_DEFAULT`` opts out.
 
     A flag the user already put in ``XLA_FLAGS`` is left as it is.
     """
@@ -47,6 +65,8 @@ def _xla_flags(flags: str, environ, cpu_count: int, jaxlib_version: str) -> str:
     fast = environ.get("PARASIM_JAX_CPU_FAST_COMPILE", "1") != "0"
     if fast and "xla_cpu_use_fusion_emitters" not in flags and jaxlib_version.startswith(_FAST_COMPILE_JAXLIB):
         out.append("--xla_cpu_use_fusion_emitters=false")
+    if "xla_cpu_scheduler_type" not in flags and jaxlib_version.startswith(_FAST_COMPILE_JAXLIB):
+        out.append(_SCHEDULER_FLAG)
     return " ".join(out)
 
 

@@ -1,0 +1,222 @@
+"""XLA:CPU's kernel scheduler: the memory-optimised order parasim_jax asks for at import against
+XLA's default (concurrency-optimised) order, on the same work, alternated in fresh processes.
+
+XLA:CPU runs the kernels of a compiled program as a dataflow graph over its thread pool once
+any buffer of the program exceeds 512 bytes; a solver step is a few hundred kernels of about
+a microsecond each, and the default order keeps many of them ready at once, so they are
+handed back and forth between the pool's threads. The memory-optimised order reuses buffers,
+which chains the kernels: they run one after another. This benchmark measures what that does,
+each case in a fresh Python process with an empty compilation cache (``PARASIM_JAX_CACHE``),
+the two schedulers alternated round by round (the machine is shared, its speed drifts):
+
+* ``points``: the study's 80 perturbed points of its first SPSA iteration (the batch
+  ``benchmarks/numba_reference.py`` times), evaluated as the study does (the work pool), on
+  one XLA device and over two (``batch_shard``): median time per simulation over 30 calls,
+  and the process CPU time over the wall time of those calls (the cores kept busy). Its
+  costs' checksum shows whether the results are the same bit for bit.
+* ``study``: the paper's 40 x 100 SPSA study (``StudyConfig()``, paper gains), cold (first
+  study of the process, compiles counted) then warm (a second study in the same process).
+* ``diagnosis``: ``ps.diagnose`` of ``data/hidden_effects/wind_shear.csv`` (the default
+  diagnosis), cold then warm, with its XLA compile seconds.
+
+Usage: ``python benchmarks/xla_scheduler.py [--rounds 2] [--cases points study diagnosis]``
+-> ``results/xla_scheduler.{json,md}``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import os
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+ROOT = Path(__file__).resolve().parents[1]
+SCHEDULERS = {
+    "default": "--xla_cpu_scheduler_type=CPU_SCHEDULER_TYPE_DEFAULT",
+    "memory_optimised": "--xla_cpu_scheduler_type=CPU_SCHEDULER_TYPE_MEMORY_OPTIMIZED",
+}
+CASES = ("points", "study", "diagnosis")
+
+
+def _compile_seconds():
+    """A counter of XLA backend-compile seconds (jax.monitoring), read as ``box[0]``."""
+    import jax
+
+    box = [0.0]
+
+    def on(event, duration, **kw):
+        if event == "/jax/core/compile/backend_compile_duration":
+            box[0] += duration
+
+    jax.monitoring.register_event_duration_secs_listener(on)
+    return box
+
+
+def child_points() -> dict:
+    import equinox as eqx
+    import jax
+    import numpy as np
+
+    import numba_reference as nr  # the study's first-iteration points (no numba needed for them)
+    from parasim_jax._parallel import batch_shard
+    from parasim_jax.estimate._spsa import _evaluate
+
+    _, _, _, cost, points = nr.study_points()
+    obj = cost.normalised
+    out = {}
+    for label, fn in (("1_device", lambda p: _evaluate(obj, p)),
+                      ("2_devices", lambda p: batch_shard(lambda q: _evaluate(obj, q))(p))):
+        f = eqx.filter_jit(fn)
+        t0 = time.perf_counter()
+        c = np.asarray(f(points))
+        first = time.perf_counter() - t0
+        walls, cpus = [], []
+        for _ in range(30):
+            w0, c0 = time.perf_counter(), time.process_time()
+            jax.block_until_ready(f(points))
+            walls.append(time.perf_counter() - w0)
+            cpus.append(time.process_time() - c0)
+        n = points.shape[0] * points.shape[1]
+        out[label] = {"first_call_s": first, "per_simulation_ms": 1e3 * statistics.median(walls) / n,
+                      "cores_busy": sum(cpus) / sum(walls), "cost_md5": hashlib.md5(c.tobytes()).hexdigest()}
+    return out
+
+
+def child_study() -> dict:
+    import numpy as np
+
+    import parasim_jax as ps
+
+    data = ps.read_flight_data(ROOT / "data" / "synthetic_g12.csv")
+    cfg = ps.StudyConfig()
+    out = {}
+    for label in ("cold", "warm"):
+        t0 = time.perf_counter()
+        r = ps.run_study(data, cfg, progress=False)
+        out[label] = {"wall_s": time.perf_counter() - t0, "compile_s": r.compile_s, "run_s": r.run_s,
+                      "estimates_md5": hashlib.md5(np.asarray(r.theta).tobytes()).hexdigest()}
+    return out
+
+
+def child_diagnosis() -> dict:
+    import parasim_jax as ps
+
+    box = _compile_seconds()
+    data = ps.read_flight_data(ROOT / "data" / "hidden_effects" / "wind_shear.csv")
+    out = {}
+    for label in ("cold", "warm"):
+        c0 = box[0]
+        t0 = time.perf_counter()
+        d = ps.diagnose(data, progress=False)
+        out[label] = {"wall_s": time.perf_counter() - t0, "xla_compile_s": box[0] - c0, "found": [str(f) for f in d.found],
+                      "nominal_chi2": float(d.nominal.chi2), "verdict_md5": hashlib.md5(d.verdict.encode()).hexdigest()}
+    return out
+
+
+def run_child(case: str, scheduler: str) -> dict:
+    env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
+    env["XLA_FLAGS"] = SCHEDULERS[scheduler]
+    with tempfile.TemporaryDirectory(prefix="xla_scheduler_cache_") as cache:
+        env["PARASIM_JAX_CACHE"] = cache
+        t0 = time.perf_counter()
+        proc = subprocess.run([sys.executable, __file__, "--child", case], capture_output=True, text=True, env=env,
+                              cwd=ROOT)
+    if proc.returncode != 0:
+        raise RuntimeError(f"{case} with the {scheduler} scheduler failed:\n{proc.stderr[-3000:]}")
+    out = json.loads(proc.stdout.strip().splitlines()[-1])
+    out["process_wall_s"] = time.perf_counter() - t0
+    out["load_1min_after"] = os.getloadavg()[0]
+    return out
+
+
+def _med(rows, *path):
+    vals = []
+    for r in rows:
+        v = r
+        for p in path:
+            v = v[p]
+        vals.append(v)
+    return statistics.median(vals), vals
+
+
+def to_markdown(res: dict) -> str:
+    m = res["machine"]
+    lines = ["# XLA:CPU's kernel scheduler: memory-optimised (parasim_jax's setting) against XLA's default", "",
+             f"`python benchmarks/xla_scheduler.py --rounds {res['rounds']}`: each case in a fresh process with an "
+             "empty compilation cache, the two schedulers alternated round by round "
+             f"(`{SCHEDULERS['default']}` / `{SCHEDULERS['memory_optimised']}`).", "",
+             f"Machine: {m['platform']}, {m['cpu_count']} CPUs; jax {m['jax']}, jaxlib {m['jaxlib']}; commit "
+             f"{m['git_commit'][:10]} (dirty: {m['git_dirty']}); {m['date']}. The machine is shared: the 1-minute "
+             "load average after each process is in the JSON.", "",
+             "| case | measure | default | memory-optimised | default / memory-optimised | same results |",
+             "|---|---|---|---|---|---|"]
+    runs = res["runs"]
+
+    def row(case, label, path, unit, fmt="{:.3g}", same=None):
+        d, dv = _med(runs[case]["default"], *path)
+        o, ov = _med(runs[case]["memory_optimised"], *path)
+        each = lambda vs: ", ".join(fmt.format(v) for v in vs)  # noqa: E731
+        lines.append(f"| {case} | {label} [{unit}] | {fmt.format(d)} ({each(dv)}) | {fmt.format(o)} ({each(ov)}) | "
+                     f"{d / o:.2f} | {same if same is not None else ''} |")
+
+    if "points" in runs:
+        for dev in ("1_device", "2_devices"):
+            hashes = {r[dev]["cost_md5"] for s in SCHEDULERS for r in runs["points"][s]}
+            same = "yes (costs bit for bit)" if len(hashes) == 1 else f"NO ({len(hashes)} checksums)"
+            row("points", f"per simulation, {dev.replace('_', ' ')}", (dev, "per_simulation_ms"), "ms", same=same)
+            row("points", f"cores busy, {dev.replace('_', ' ')}", (dev, "cores_busy"), "cores", "{:.2f}")
+    if "study" in runs:
+        hashes = {r[k]["estimates_md5"] for s in SCHEDULERS for r in runs["study"][s] for k in ("cold", "warm")}
+        same = "yes (estimates bit for bit)" if len(hashes) == 1 else f"NO ({len(hashes)} checksums)"
+        row("study", "paper's study, cold", ("cold", "wall_s"), "s", "{:.1f}", same=same)
+        row("study", "its compile (study's estimate)", ("cold", "compile_s"), "s", "{:.1f}")
+        row("study", "paper's study, warm", ("warm", "wall_s"), "s", "{:.1f}")
+    if "diagnosis" in runs:
+        hashes = {r[k]["verdict_md5"] for s in SCHEDULERS for r in runs["diagnosis"][s] for k in ("cold", "warm")}
+        found = {tuple(r[k]["found"]) for s in SCHEDULERS for r in runs["diagnosis"][s] for k in ("cold", "warm")}
+        same = (f"yes (verdicts bit for bit; found {', '.join(next(iter(found))) or 'nothing'})" if len(hashes) == 1
+                else f"NO ({len(hashes)} verdicts; found {sorted(found)})")
+        row("diagnosis", "wind_shear, cold", ("cold", "wall_s"), "s", "{:.1f}", same=same)
+        row("diagnosis", "its XLA compiles", ("cold", "xla_compile_s"), "s", "{:.1f}")
+        row("diagnosis", "wind_shear, warm", ("warm", "wall_s"), "s", "{:.1f}")
+    lines += ["", "Each cell: the median over the rounds, then every round's value. Per simulation: the median of 30 "
+              "calls on the 80 points (1 device: the work pool on one XLA device; 2 devices: `batch_shard` over two, "
+              "as the study runs). Cores busy: process CPU time over wall time during those calls (1 device: "
+              "above 1 means XLA spread one program's kernels over several threads)."]
+    return "\n".join(lines) + "\n"
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--rounds", type=int, default=2)
+    ap.add_argument("--cases", nargs="+", choices=CASES, default=list(CASES))
+    ap.add_argument("--child", choices=CASES, help=argparse.SUPPRESS)
+    ap.add_argument("--out", type=Path, default=None, help="results folder (default benchmarks/results)")
+    args = ap.parse_args(argv)
+    if args.child:
+        print(json.dumps({"points": child_points, "study": child_study, "diagnosis": child_diagnosis}[args.child]()))
+        return 0
+    from _common import RESULTS_DIR, machine_info, write_results
+
+    runs = {c: {s: [] for s in SCHEDULERS} for c in args.cases}
+    for r in range(args.rounds):
+        for case in args.cases:
+            order = list(SCHEDULERS) if r % 2 == 0 else list(SCHEDULERS)[::-1]
+            for s in order:
+                print(f"round {r + 1}: {case}, {s} scheduler", flush=True)
+                runs[case][s].append(run_child(case, s))
+    res = {"machine": machine_info(), "rounds": args.rounds, "schedulers": SCHEDULERS, "runs": runs}
+    write_results(args.out or RESULTS_DIR, "xla_scheduler", res, to_markdown(res))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
