@@ -28,7 +28,13 @@ Everything is a function of plain arrays: :func:`pack_model` turns a ``Parachute
 ``TimeTableWind`` and an ``ISA`` into the tuple the compiled functions take, so one
 compilation serves every system, wind and atmosphere (as the JAX program takes them as
 traced arguments). The batch functions come in a serial form (one core) and a ``prange``
-form (numba's threads, as many as ``numba.set_num_threads`` allows).
+form (numba's threads, as many as ``numba.set_num_threads`` allows); the RHS loop and the
+single solve also in a one-iteration ``prange`` form. On the project's machine (AMD Zen 5,
+numba 0.68.1, 2026-12-25) the ``prange`` forms run 2.3-2.9x faster than the plain functions
+on one thread, with the same results bit for bit (one RHS 0.26 us against 0.65 us, one solve
+0.39 ms against 0.86-1.14 ms, the study's points 0.55 ms against 1.30 ms per simulation),
+whatever CPU target numba is given; numba evidently compiles a ``prange`` body differently.
+``numba_reference.py`` times both forms and takes the faster as the reference.
 """
 
 from __future__ import annotations
@@ -353,6 +359,14 @@ def rhs_loop(n, h, y0, th, model):
     return y
 
 
+@njit(parallel=True, **_JIT)
+def rhs_loop_parallel(n, h, y0, th, model, out):
+    """:func:`rhs_loop` as the body of a one-iteration ``prange`` (result into ``out``): the
+    faster form on the project's machine (see the module docstring)."""
+    for _ in prange(1):
+        out[:] = rhs_loop(n, h, y0, th, model)
+
+
 # --- Tsit5 with the PID controller ----------------------------------------------------------
 @njit(**_JIT)
 def _tsit5_step(t0, t1, y0, f0, th, model, K, ystage, y1, yerr, ftmp):
@@ -501,6 +515,14 @@ def solve_batch(ts, y0s, ths, model, rtol, atol, max_steps, t_end_floor, ys, sta
     for b in range(ths.shape[0]):
         s = solve(ts, y0s[b], ths[b], model, rtol, atol, max_steps, t_end_floor, ys[b])
         stats[b, 0], stats[b, 1], stats[b, 2], stats[b, 3] = s
+
+
+@njit(parallel=True, **_JIT)
+def solve_parallel(ts, y0, th, model, rtol, atol, max_steps, t_end_floor, ys, stats):
+    """:func:`solve` as the body of a one-iteration ``prange`` (its four counts into ``stats``)."""
+    for _ in prange(1):
+        s = solve(ts, y0, th, model, rtol, atol, max_steps, t_end_floor, ys)
+        stats[0], stats[1], stats[2], stats[3] = s
 
 
 @njit(parallel=True, **_JIT)

@@ -26,6 +26,10 @@ Rows (each measured alternately, numba then JAX, ``--repeats`` times; medians):
    devices for "2 cores" -- against the numba PEM cost of each point (serial, ``prange``).
    Reported per simulation (batch time / 80).
 
+On one thread the numba side is the faster of two forms of the same code, the plain function
+and the function inside a ``prange``, which numba compiles into 2.3-2.9x faster code on the
+project's machine with the same results bit for bit (see ``_numba_reference``).
+
 Also: the solvers' step counts and the largest differences of the trajectories and costs.
 
 Targets (issue 20, stated here, never adjusted): the random-theta batch of 40 within 2x of the
@@ -100,6 +104,15 @@ def side_by_side(fns: dict, repeats: int, inner: int = 1) -> dict:
                 "cpu_over_wall": sum(cpus[k]) / sum(walls[k])} for k in fns}
 
 
+def best_numba(t: dict) -> dict:
+    """``t`` with ``"numba"`` set to the faster of its numba forms (keys ``numba_*``, e.g. the
+    plain function and its ``prange`` form: see ``_numba_reference``'s docstring), which is
+    the reference; each form's own timing stays under its key."""
+    forms = {k: v for k, v in t.items() if k.startswith("numba_")}
+    best = min(forms, key=lambda k: forms[k]["median_s"])
+    return t | {"numba": forms[best] | {"form": best.removeprefix("numba_")}}
+
+
 def _rel_diff(a: np.ndarray, ref: np.ndarray) -> dict:
     """Max |a - ref| per state over the trajectory, absolute and relative to the state's own
     largest magnitude (floored at 1e-3 for states that stay near 0)."""
@@ -122,12 +135,17 @@ def bench_rhs(system, wind, atm, model, repeats):
 
     params = ps.ModelParams.from_array(jnp.asarray(th))
     y0j = jnp.asarray(Y0)
+    out = np.empty(12)
     fns = {
-        "numba": lambda: nr.rhs_loop(RHS_N, h, Y0, th, model),
+        "numba_plain": lambda: nr.rhs_loop(RHS_N, h, Y0, th, model),
+        "numba_prange": lambda: nr.rhs_loop_parallel(RHS_N, h, Y0, th, model, out),
         "jax": lambda: jax_loop(y0j, h, params, system, wind, atm),
     }
-    a, b = fns["numba"](), np.asarray(fns["jax"]())
-    t = side_by_side(fns, repeats)
+    a, b = fns["numba_plain"](), np.asarray(fns["jax"]())
+    fns["numba_prange"]()
+    assert np.array_equal(out, a), "the numba forms disagree"
+    numba.set_num_threads(1)
+    t = best_numba(side_by_side(fns, repeats))
     return {k: v | {"per_eval_us": 1e6 * v["median_s"] / RHS_N} for k, v in t.items()} | {
         "n": RHS_N, "final_state_max_abs_diff": float(np.abs(a - b).max())}
 
@@ -143,17 +161,21 @@ def bench_single(system, wind, atm, model, ts, repeats):
                                              atmosphere=atm, rtol=RTOL, atol=ATOL))
     thj = jnp.asarray(th)
     params = ps.ModelParams.from_array(thj)
+    ys_p, st_p = np.empty_like(ys), np.empty(4, dtype=np.int64)
     fns = {
-        "numba": lambda: nr.solve(ts_np, Y0, th, model, RTOL, ATOL, MAX_STEPS, floor, ys),
+        "numba_plain": lambda: nr.solve(ts_np, Y0, th, model, RTOL, ATOL, MAX_STEPS, floor, ys),
+        "numba_prange": lambda: nr.solve_parallel(ts_np, Y0, th, model, RTOL, ATOL, MAX_STEPS, floor, ys_p, st_p),
         "jax_jit": lambda: jit_sim(thj),
         "ps_simulate": lambda: ps.simulate(system, y0j, ts, params=params, wind=wind, atmosphere=atm, rtol=RTOL,
                                            atol=ATOL),
     }
+    numba.set_num_threads(1)
     t_compile = {k: _clock(f)[0] for k, f in fns.items()}  # first calls (numba compiled at warm-up)
-    status, n_steps, n_acc, n_rej = fns["numba"]()
+    status, n_steps, n_acc, n_rej = fns["numba_plain"]()
     ys_numba = ys.copy()
+    assert np.array_equal(ys_p, ys_numba) and list(st_p) == [status, n_steps, n_acc, n_rej], "numba forms disagree"
     tr_jit, tr_sim = fns["jax_jit"](), fns["ps_simulate"]()
-    t = side_by_side(fns, repeats, inner=5)
+    t = best_numba(side_by_side(fns, repeats, inner=5))
     agree = {
         "numba_steps": {"num_steps": int(n_steps), "accepted": int(n_acc), "rejected": int(n_rej), "status": int(status)},
         "jax_num_steps": int(tr_sim.num_steps), "jax_status": int(tr_sim.status),
@@ -178,20 +200,25 @@ def bench_batch(system, wind, atm, model, ts, repeats):
     vm = jax.jit(jax.vmap(one))
     bv = jax.jit(ps.batch_vmap(one))
     thj = jnp.asarray(thetas)
-    fns1 = {"numba": lambda: nr.solve_batch(ts_np, y0s, thetas, model, RTOL, ATOL, MAX_STEPS, floor, ys, stats),
+    ys_p, stats_p = np.empty_like(ys), np.empty_like(stats)
+    fns1 = {"numba_plain": lambda: nr.solve_batch(ts_np, y0s, thetas, model, RTOL, ATOL, MAX_STEPS, floor, ys, stats),
+            "numba_prange": lambda: nr.solve_batch_parallel(ts_np, y0s, thetas, model, RTOL, ATOL, MAX_STEPS, floor,
+                                                            ys_p, stats_p),
             "jax": lambda: vm(thj)}
     fns2 = {"numba": lambda: nr.solve_batch_parallel(ts_np, y0s, thetas, model, RTOL, ATOL, MAX_STEPS, floor, ys,
                                                      stats),
             "jax": lambda: bv(thj)}
     compile_s = {"jax_vmap": _clock(fns1["jax"])[0], "jax_batch_vmap": _clock(fns2["jax"])[0]}
     numba.set_num_threads(1)
-    t1 = side_by_side(fns1, repeats)
-    numba.set_num_threads(2)
     numba.set_parallel_chunksize(1)  # dynamic scheduling: a thread takes the next member when it is done
+    t1 = best_numba(side_by_side(fns1, repeats))
+    numba.set_num_threads(2)
     fns2["numba"]()
     t2 = side_by_side(fns2, repeats)
-    fns1["numba"]()
+    fns1["numba_plain"]()
     ys_nb, st_nb = ys.copy(), stats.copy()
+    fns1["numba_prange"]()
+    assert np.array_equal(ys_p, ys_nb) and np.array_equal(stats_p, st_nb), "the numba forms disagree"
     tr = vm(thj)
     n_jax = np.asarray(tr.num_steps)
     diffs = [_rel_diff(ys_nb[i], np.asarray(tr.states[i])) for i in range(BATCH)]
@@ -254,18 +281,23 @@ def bench_study(repeats):
     steps = np.empty(n * m, dtype=np.int64)
     args = (ts, y0s, ths, model, cost.rtol, cost.atol, cost.max_steps, floor, y_meas, mask, weights, channels, costs,
             steps)
-    fns1 = {"numba": lambda: nr.pem_costs(*args), "jax": lambda: study_1(objective, points)}
+    costs_p, steps_p = np.empty_like(costs), np.empty_like(steps)
+    args_p = args[:-2] + (costs_p, steps_p)
+    fns1 = {"numba_plain": lambda: nr.pem_costs(*args), "numba_prange": lambda: nr.pem_costs_parallel(*args_p),
+            "jax": lambda: study_1(objective, points)}
     fns2 = {"numba": lambda: nr.pem_costs_parallel(*args), "jax": lambda: study_2(objective, points)}
     compile_s = {"jax_1": _clock(fns1["jax"])[0], "jax_2": _clock(fns2["jax"])[0]}
     numba.set_num_threads(2)
     numba.set_parallel_chunksize(1)  # dynamic scheduling: a thread takes the next point when it is done
     fns2["numba"]()
     numba.set_num_threads(1)
-    t1 = side_by_side(fns1, repeats)
+    t1 = best_numba(side_by_side(fns1, repeats))
     numba.set_num_threads(2)
     t2 = side_by_side(fns2, repeats)
-    fns1["numba"]()
+    fns1["numba_plain"]()
     c_nb, s_nb = costs.copy(), steps.copy()
+    fns1["numba_prange"]()
+    assert np.array_equal(costs_p, c_nb) and np.array_equal(steps_p, s_nb), "the numba forms disagree"
     c_jax = np.asarray(study_2(objective, points)).ravel()
     c_pool, s_pool = pooled_costs(cost, jax.vmap(space.from_normalised)(flat), return_steps=True)
     c_pool, s_pool = np.asarray(c_pool), np.asarray(s_pool)
@@ -299,17 +331,19 @@ def build_rows(res):
                                                 "study_2cores"))
     rows = [
         _row("one RHS evaluation (compiled loop)", rh["numba"]["median_s"] / RHS_N, rh["jax"]["median_s"] / RHS_N,
-             1e6, "us", "numba loop vs jax.lax.fori_loop in one jit"),
+             1e6, "us", f"numba loop ({rh['numba']['form']}) vs jax.lax.fori_loop in one jit"),
         _row("one trajectory, 120 s, 1201 outputs (jit)", s["numba"]["median_s"], s["jax_jit"]["median_s"], 1e3, "ms",
-             "numba solve vs jax.jit(theta -> ps.simulate)"),
+             f"numba solve ({s['numba']['form']}) vs jax.jit(theta -> ps.simulate)"),
         _row("one trajectory, 120 s, 1201 outputs (ps.simulate)", s["numba"]["median_s"],
-             s["ps_simulate"]["median_s"], 1e3, "ms", "numba solve vs ps.simulate called from Python"),
+             s["ps_simulate"]["median_s"], 1e3, "ms", f"numba solve ({s['numba']['form']}) vs ps.simulate called from "
+             "Python"),
         _row("batch of 40 random theta, 1 core", b1["numba"]["median_s"], b1["jax"]["median_s"], 1e3, "ms",
-             "serial loop vs jax.jit(jax.vmap) on 1 XLA device"),
+             f"numba on 1 thread ({b1['numba']['form']}) vs jax.jit(jax.vmap) on 1 XLA device"),
         _row("batch of 40 random theta, 2 cores", b2["numba"]["median_s"], b2["jax"]["median_s"], 1e3, "ms",
              "prange on 2 threads vs ps.batch_vmap over 2 XLA devices"),
         _row("study perturbed points, per simulation, 1 core", st1["numba"]["median_s"] / 80,
-             st1["jax"]["median_s"] / 80, 1e3, "ms", "serial loop vs the study's _evaluate (work pool) on 1 device"),
+             st1["jax"]["median_s"] / 80, 1e3, "ms", f"numba on 1 thread ({st1['numba']['form']}) vs the study's "
+             "_evaluate (work pool) on 1 device"),
         _row("study perturbed points, per simulation, 2 cores", st2["numba"]["median_s"] / 80,
              st2["jax"]["median_s"] / 80, 1e3, "ms", "prange on 2 threads vs batch_shard(_evaluate) over 2 devices, "
              "as the study runs it"),
@@ -358,7 +392,15 @@ def to_markdown(res) -> str:
     ns = a_s["numba_steps"]
     lines += [
         "", "Times are medians over the repeats (one RHS: the loop's time over its "
-        f"{RHS_N:,} evaluations). CPU/wall is the process CPU time over the wall time: the cores a row kept busy.", "",
+        f"{RHS_N:,} evaluations). CPU/wall is the process CPU time over the wall time: the cores a row kept busy.",
+        "The one-thread numba reference is the faster of two forms of the same compiled code: the plain function "
+        "(`plain`) and the function as the body of a `prange` on one thread (`prange`), which numba compiles into "
+        "faster code on this machine with the same results bit for bit (checked here on every row): "
+        + "; ".join(f"{name} {fm['numba_plain']['median_s'] * sc:.3g} against {fm['numba_prange']['median_s'] * sc:.3g} "
+                    f"{unit}" for name, fm, sc, unit in (
+                        ("one RHS", res["rhs"], 1e6 / RHS_N, "us"), ("one trajectory", res["single"], 1e3, "ms"),
+                        ("batch of 40", res["batch_1core"], 1e3, "ms"),
+                        ("study point", res["study_1core"], 1e3 / 80, "ms"))) + ".", "",
         "## Agreement", "",
         f"- One trajectory (nominal theta): numba {ns['num_steps']} steps ({ns['accepted']} accepted, "
         f"{ns['rejected']} rejected), ps.simulate {a_s['jax_num_steps']} steps (jit: {a_s['jit_num_steps']}). "

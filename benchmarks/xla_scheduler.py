@@ -11,9 +11,11 @@ the two schedulers alternated round by round (the machine is shared, its speed d
 
 * ``points``: the study's 80 perturbed points of its first SPSA iteration (the batch
   ``benchmarks/numba_reference.py`` times), evaluated as the study does (the work pool), on
-  one XLA device and over two (``batch_shard``): median time per simulation over 30 calls,
-  and the process CPU time over the wall time of those calls (the cores kept busy). Its
-  costs' checksum shows whether the results are the same bit for bit.
+  one XLA device and over two (``batch_shard``), both schedulers in one process: the same
+  lowered program compiled with each (XLA ``compiler_options``), 30 calls of each
+  alternated; median time per simulation, the median ratio of the alternated pairs, and the
+  process CPU time over the wall time of those calls (the cores kept busy). Its costs'
+  checksum shows whether the results are the same bit for bit.
 * ``study``: the paper's 40 x 100 SPSA study (``StudyConfig()``, paper gains), cold (first
   study of the process, compiles counted) then warm (a second study in the same process).
 * ``diagnosis``: ``ps.diagnose`` of ``data/hidden_effects/wind_shear.csv`` (the default
@@ -61,6 +63,9 @@ def _compile_seconds():
 
 
 def child_points() -> dict:
+    """Both schedulers in this one process: the same lowered program compiled twice (XLA's
+    ``compiler_options`` per compilation), the calls alternated, so the machine's drift hits
+    both alike."""
     import equinox as eqx
     import jax
     import numpy as np
@@ -71,22 +76,28 @@ def child_points() -> dict:
 
     _, _, _, cost, points = nr.study_points()
     obj = cost.normalised
+    n = points.shape[0] * points.shape[1]
     out = {}
     for label, fn in (("1_device", lambda p: _evaluate(obj, p)),
                       ("2_devices", lambda p: batch_shard(lambda q: _evaluate(obj, q))(p))):
-        f = eqx.filter_jit(fn)
-        t0 = time.perf_counter()
-        c = np.asarray(f(points))
-        first = time.perf_counter() - t0
-        walls, cpus = [], []
+        lowered = eqx.filter_jit(fn).lower(points)
+        compiled, res = {}, {}
+        for s, flag in SCHEDULERS.items():
+            t0 = time.perf_counter()
+            compiled[s] = lowered.compile({"xla_cpu_scheduler_type": flag.split("=")[1]})
+            res[s] = {"compile_s": time.perf_counter() - t0, "walls": [], "cpus": []}
+            res[s]["cost_md5"] = hashlib.md5(np.asarray(compiled[s](points)).tobytes()).hexdigest()
         for _ in range(30):
-            w0, c0 = time.perf_counter(), time.process_time()
-            jax.block_until_ready(f(points))
-            walls.append(time.perf_counter() - w0)
-            cpus.append(time.process_time() - c0)
-        n = points.shape[0] * points.shape[1]
-        out[label] = {"first_call_s": first, "per_simulation_ms": 1e3 * statistics.median(walls) / n,
-                      "cores_busy": sum(cpus) / sum(walls), "cost_md5": hashlib.md5(c.tobytes()).hexdigest()}
+            for s, f in compiled.items():
+                w0, c0 = time.perf_counter(), time.process_time()
+                jax.block_until_ready(f(points))
+                res[s]["walls"].append(time.perf_counter() - w0)
+                res[s]["cpus"].append(time.process_time() - c0)
+        ratio = np.median(np.asarray(res["default"]["walls"]) / np.asarray(res["memory_optimised"]["walls"]))
+        out[label] = {s: {"per_simulation_ms": 1e3 * statistics.median(r["walls"]) / n,
+                          "cores_busy": sum(r["cpus"]) / sum(r["walls"]), "compile_s": r["compile_s"],
+                          "cost_md5": r["cost_md5"]} for s, r in res.items()}
+        out[label]["default_over_memory_optimised_median_of_pairs"] = float(ratio)
     return out
 
 
@@ -168,11 +179,17 @@ def to_markdown(res: dict) -> str:
                      f"{d / o:.2f} | {same if same is not None else ''} |")
 
     if "points" in runs:
+        pts = runs["points"]
+        runs_by = {s: [{dev: r[dev][s] for dev in ("1_device", "2_devices")} for r in pts] for s in SCHEDULERS}
+        runs = dict(runs, points=runs_by)
         for dev in ("1_device", "2_devices"):
-            hashes = {r[dev]["cost_md5"] for s in SCHEDULERS for r in runs["points"][s]}
+            hashes = {r[dev]["cost_md5"] for s in SCHEDULERS for r in runs_by[s]}
             same = "yes (costs bit for bit)" if len(hashes) == 1 else f"NO ({len(hashes)} checksums)"
-            row("points", f"per simulation, {dev.replace('_', ' ')}", (dev, "per_simulation_ms"), "ms", same=same)
+            pairs = ", ".join(f"{r[dev]['default_over_memory_optimised_median_of_pairs']:.3f}" for r in pts)
+            row("points", f"per simulation, {dev.replace('_', ' ')}", (dev, "per_simulation_ms"), "ms",
+                same=f"{same}; in-process ratio of alternated calls: {pairs}")
             row("points", f"cores busy, {dev.replace('_', ' ')}", (dev, "cores_busy"), "cores", "{:.2f}")
+            row("points", f"compile, {dev.replace('_', ' ')}", (dev, "compile_s"), "s", "{:.2f}")
     if "study" in runs:
         hashes = {r[k]["estimates_md5"] for s in SCHEDULERS for r in runs["study"][s] for k in ("cold", "warm")}
         same = "yes (estimates bit for bit)" if len(hashes) == 1 else f"NO ({len(hashes)} checksums)"
@@ -187,10 +204,14 @@ def to_markdown(res: dict) -> str:
         row("diagnosis", "wind_shear, cold", ("cold", "wall_s"), "s", "{:.1f}", same=same)
         row("diagnosis", "its XLA compiles", ("cold", "xla_compile_s"), "s", "{:.1f}")
         row("diagnosis", "wind_shear, warm", ("warm", "wall_s"), "s", "{:.1f}")
-    lines += ["", "Each cell: the median over the rounds, then every round's value. Per simulation: the median of 30 "
-              "calls on the 80 points (1 device: the work pool on one XLA device; 2 devices: `batch_shard` over two, "
-              "as the study runs). Cores busy: process CPU time over wall time during those calls (1 device: "
-              "above 1 means XLA spread one program's kernels over several threads)."]
+    lines += ["", "Each cell: the median over the rounds, then every round's value. Points: both schedulers in one "
+              "process, the same lowered program compiled once with each (`compiler_options`), 30 calls of each "
+              "alternated; per simulation the median call over the 80 points (1 device: the work pool on one XLA "
+              "device; 2 devices: `batch_shard` over two, as the study runs), and the median over the 30 pairs of "
+              "the ratio default / memory-optimised, which the machine's drift affects least. Cores busy: process "
+              "CPU time over wall time during those calls. Study and diagnosis: each scheduler in its own fresh "
+              "process (XLA_FLAGS), alternated; between processes this machine's speed drifts by 10-30 %, so only "
+              "differences larger than that, or repeated across rounds, mean anything."]
     return "\n".join(lines) + "\n"
 
 
@@ -206,9 +227,13 @@ def main(argv=None) -> int:
         return 0
     from _common import RESULTS_DIR, machine_info, write_results
 
-    runs = {c: {s: [] for s in SCHEDULERS} for c in args.cases}
+    runs = {c: ([] if c == "points" else {s: [] for s in SCHEDULERS}) for c in args.cases}
     for r in range(args.rounds):
         for case in args.cases:
+            if case == "points":  # both schedulers inside one process (compile options per program)
+                print(f"round {r + 1}: points, both schedulers in one process", flush=True)
+                runs[case].append(run_child(case, "default"))
+                continue
             order = list(SCHEDULERS) if r % 2 == 0 else list(SCHEDULERS)[::-1]
             for s in order:
                 print(f"round {r + 1}: {case}, {s} scheduler", flush=True)

@@ -7,8 +7,8 @@ keep JAX's default single precision. On CPU it also asks XLA for one host device
 (``PARASIM_JAX_CPU_DEVICES=1`` to opt out) so that :func:`batch_vmap` can use every core, and
 for XLA's classic CPU kernel emitters, which compile this model's programs about a third
 faster at the same run time (``PARASIM_JAX_CPU_FAST_COMPILE=0`` to opt out), and for XLA's
-memory-optimised CPU scheduler, which runs the solvers' many small kernels one after another
-instead of handing them between threads (see :func:`_xla_flags`). They only take effect if
+memory-optimised CPU scheduler, which chains the solvers' many small kernels instead of
+handing them between threads (see :func:`_xla_flags`). They only take effect if
 set before JAX's CPU backend starts, and none overrides a flag already in ``XLA_FLAGS``.
 
 Importing parasim_jax also switches on JAX's persistent compilation cache, in
@@ -45,15 +45,15 @@ def _xla_flags(flags: str, environ, cpu_count: int, jaxlib_version: str) -> str:
       order in which XLA runs a program's kernels. XLA:CPU runs the kernels of a program
       whose buffers exceed 512 bytes as a dataflow graph over its thread pool, and its
       default, concurrency-optimised order keeps many independent kernels ready at once, so
-      a solver step's few hundred kernels of a microsecond or less are handed back and forth
-      between the pool's threads. The memory-optimised order reuses buffers, which chains
-      the kernels, so they run one after another on one thread. Measured on the project's
-      2-core machine (2026-12-25, ``benchmarks/results/xla_scheduler.md``): the study's 80
-      perturbed points 0.73-1.01 ms per simulation against 0.91-1.09 ms (2 devices) while
-      busy on 1.03 cores instead of 1.65 (1 device); the wind_shear diagnosis 61.1 s cold
-      (32.5 s compiling) against 67.9 s (41.9 s) and 40.2 s warm against 42.7 s. The
-      results are the same bit for bit (the arithmetic is unchanged, only its order in
-      time). ``XLA_FLAGS=--xla_cpu_scheduler_type=CPU_SCHEDULER_TYPE_DEFAULT`` opts out.
+      a solver step's few hundred kernels of about a microsecond are handed back and forth
+      between the pool's threads. The memory-optimised order reuses buffers, which chains the
+      kernels. Measured on the project's 2-core machine (2026-12-25,
+      ``benchmarks/results/xla_scheduler.md``): the study's 80 perturbed points ran 1.10x
+      faster on one device and 1.03x on two (both schedulers compiled in one process, calls
+      alternated); the paper's study compiled in 7.3 s against 10.2 s (fresh processes,
+      alternated; the run itself, and the diagnosis, within the machine's drift). The
+      results are the same bit for bit (only the order of the kernels in time changes).
+      ``XLA_FLAGS=--xla_cpu_scheduler_type=CPU_SCHEDULER_TYPE_DEFAULT`` opts out.
 
     A flag the user already put in ``XLA_FLAGS`` is left as it is.
     """
