@@ -1,13 +1,18 @@
-"""XLA:CPU's kernel scheduler: the memory-optimised order parasim_jax asks for at import against
-XLA's default (concurrency-optimised) order, on the same work, alternated in fresh processes.
+"""XLA:CPU's kernel scheduler: XLA's default (concurrency-optimised) order, which parasim_jax
+keeps, against the memory-optimised order, on the same work.
 
 XLA:CPU runs the kernels of a compiled program as a dataflow graph over its thread pool once
 any buffer of the program exceeds 512 bytes; a solver step is a few hundred kernels of about
 a microsecond each, and the default order keeps many of them ready at once, so they are
-handed back and forth between the pool's threads. The memory-optimised order reuses buffers,
-which chains the kernels: they run one after another. This benchmark measures what that does,
-each case in a fresh Python process with an empty compilation cache (``PARASIM_JAX_CACHE``),
-the two schedulers alternated round by round (the machine is shared, its speed drifts):
+handed back and forth between the pool's threads (a profile of the study's points on one
+device: about 40 % of the CPU time in XLA's thread pool and executor, the pool's two threads
+both busy). The memory-optimised order reuses buffers, which chains the kernels. Measured
+here (2026-12-25, three rounds): the study's points 1.08x faster on one device and 1.01-1.03x
+on two, but the paper's study and the wind_shear diagnosis no faster (the diagnosis about 5 %
+slower warm, in every round), so parasim_jax does not set it; this benchmark is the record.
+Each study and diagnosis case runs in a fresh Python process with an empty compilation cache
+(``PARASIM_JAX_CACHE``), the two schedulers alternated round by round (the machine is shared,
+its speed drifts):
 
 * ``points``: the study's 80 perturbed points of its first SPSA iteration (the batch
   ``benchmarks/numba_reference.py`` times), evaluated as the study does (the work pool), on
@@ -160,7 +165,8 @@ def _med(rows, *path):
 
 def to_markdown(res: dict) -> str:
     m = res["machine"]
-    lines = ["# XLA:CPU's kernel scheduler: memory-optimised (parasim_jax's setting) against XLA's default", "",
+    lines = ["# XLA:CPU's kernel scheduler: XLA's default (parasim_jax's setting) against the memory-optimised order",
+             "",
              f"`python benchmarks/xla_scheduler.py --rounds {res['rounds']}`: each case in a fresh process with an "
              "empty compilation cache, the two schedulers alternated round by round "
              f"(`{SCHEDULERS['default']}` / `{SCHEDULERS['memory_optimised']}`).", "",
@@ -211,8 +217,24 @@ def to_markdown(res: dict) -> str:
               "the ratio default / memory-optimised, which the machine's drift affects least. Cores busy: process "
               "CPU time over wall time during those calls. Study and diagnosis: each scheduler in its own fresh "
               "process (XLA_FLAGS), alternated; between processes this machine's speed drifts by 10-30 %, so only "
-              "differences larger than that, or repeated across rounds, mean anything."]
+              "differences larger than that, or repeated across rounds, mean anything.", "", verdict(res)]
     return "\n".join(lines) + "\n"
+
+
+def verdict(res: dict) -> str:
+    """The conclusion drawn from the numbers (the whole workloads decide, not the points alone)."""
+    runs = res["runs"]
+    parts = []
+    for case, path, label in (("study", ("warm", "wall_s"), "the paper's study warm"),
+                              ("diagnosis", ("warm", "wall_s"), "the diagnosis warm"),
+                              ("study", ("cold", "wall_s"), "the paper's study cold"),
+                              ("diagnosis", ("cold", "wall_s"), "the diagnosis cold")):
+        if case in runs:
+            d, _ = _med(runs[case]["default"], *path)
+            o, _ = _med(runs[case]["memory_optimised"], *path)
+            parts.append(f"{label} {d:.1f} s with the default against {o:.1f} s memory-optimised")
+    return ("Conclusion: " + "; ".join(parts) + ". parasim_jax keeps XLA's default scheduler unless the "
+            "memory-optimised one is faster on the whole workloads, not only on the points.") if parts else ""
 
 
 def main(argv=None) -> int:

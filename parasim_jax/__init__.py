@@ -6,10 +6,9 @@ finite-difference-like optimisers need it); set ``PARASIM_JAX_X64=0`` before imp
 keep JAX's default single precision. On CPU it also asks XLA for one host device per core
 (``PARASIM_JAX_CPU_DEVICES=1`` to opt out) so that :func:`batch_vmap` can use every core, and
 for XLA's classic CPU kernel emitters, which compile this model's programs about a third
-faster at the same run time (``PARASIM_JAX_CPU_FAST_COMPILE=0`` to opt out), and for XLA's
-memory-optimised CPU scheduler, which chains the solvers' many small kernels instead of
-handing them between threads (see :func:`_xla_flags`). They only take effect if
-set before JAX's CPU backend starts, and none overrides a flag already in ``XLA_FLAGS``.
+faster at the same run time (``PARASIM_JAX_CPU_FAST_COMPILE=0`` to opt out; see
+:func:`_xla_flags`). Both only take effect if set before JAX's CPU backend starts, and
+neither overrides a flag already in ``XLA_FLAGS``.
 
 Importing parasim_jax also switches on JAX's persistent compilation cache, in
 ``$XDG_CACHE_HOME/parasim_jax/jax/<machine>`` (``~/.cache/...`` by default), so that a second
@@ -21,13 +20,9 @@ set up for JAX by the user is left alone (see :mod:`parasim_jax._cache`).
 import os as _os
 
 
-# jaxlib releases whose XLA knows --xla_cpu_use_fusion_emitters and --xla_cpu_scheduler_type
-# (an unknown flag aborts the process when the backend starts, so they are only passed to
-# releases they were tested with).
+# jaxlib releases whose XLA knows --xla_cpu_use_fusion_emitters (an unknown flag aborts the
+# process when the backend starts, so it is only passed to releases it was tested with).
 _FAST_COMPILE_JAXLIB = ("0.10.",)
-
-#: XLA's CPU scheduler parasim_jax asks for (see :func:`_xla_flags`)
-_SCHEDULER_FLAG = "--xla_cpu_scheduler_type=CPU_SCHEDULER_TYPE_MEMORY_OPTIMIZED"
 
 
 def _xla_flags(flags: str, environ, cpu_count: int, jaxlib_version: str) -> str:
@@ -41,19 +36,6 @@ def _xla_flags(flags: str, environ, cpu_count: int, jaxlib_version: str) -> str:
       module by the newer emitters; the classic ones compile them in about 0.65x the time
       and run them as fast (``benchmarks/bench_study.py`` runs the study both ways:
       ``benchmarks/results/study.md``). Results agree with the other emitters to ~1e-9 relative.
-    * ``--xla_cpu_scheduler_type=CPU_SCHEDULER_TYPE_MEMORY_OPTIMIZED`` (same releases): the
-      order in which XLA runs a program's kernels. XLA:CPU runs the kernels of a program
-      whose buffers exceed 512 bytes as a dataflow graph over its thread pool, and its
-      default, concurrency-optimised order keeps many independent kernels ready at once, so
-      a solver step's few hundred kernels of about a microsecond are handed back and forth
-      between the pool's threads. The memory-optimised order reuses buffers, which chains the
-      kernels. Measured on the project's 2-core machine (2026-12-25,
-      ``benchmarks/results/xla_scheduler.md``): the study's 80 perturbed points ran 1.10x
-      faster on one device and 1.03x on two (both schedulers compiled in one process, calls
-      alternated); the paper's study compiled in 7.3 s against 10.2 s (fresh processes,
-      alternated; the run itself, and the diagnosis, within the machine's drift). The
-      results are the same bit for bit (only the order of the kernels in time changes).
-      ``XLA_FLAGS=--xla_cpu_scheduler_type=CPU_SCHEDULER_TYPE_DEFAULT`` opts out.
 
     A flag the user already put in ``XLA_FLAGS`` is left as it is.
     """
@@ -65,8 +47,6 @@ def _xla_flags(flags: str, environ, cpu_count: int, jaxlib_version: str) -> str:
     fast = environ.get("PARASIM_JAX_CPU_FAST_COMPILE", "1") != "0"
     if fast and "xla_cpu_use_fusion_emitters" not in flags and jaxlib_version.startswith(_FAST_COMPILE_JAXLIB):
         out.append("--xla_cpu_use_fusion_emitters=false")
-    if "xla_cpu_scheduler_type" not in flags and jaxlib_version.startswith(_FAST_COMPILE_JAXLIB):
-        out.append(_SCHEDULER_FLAG)
     return " ".join(out)
 
 

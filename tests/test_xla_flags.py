@@ -7,38 +7,32 @@ import sys
 from parasim_jax import _xla_flags
 
 FAST = "--xla_cpu_use_fusion_emitters=false"
-SCHED = "--xla_cpu_scheduler_type=CPU_SCHEDULER_TYPE_MEMORY_OPTIMIZED"
 
 
-def test_defaults_add_devices_classic_emitters_and_the_scheduler():
-    assert _xla_flags("", {}, 2, "0.10.2").split() == ["--xla_force_host_platform_device_count=2", FAST, SCHED]
+def test_defaults_add_devices_and_classic_emitters():
+    assert _xla_flags("", {}, 2, "0.10.2").split() == ["--xla_force_host_platform_device_count=2", FAST]
 
 
 def test_single_core_gets_no_device_flag():
-    assert _xla_flags("", {}, 1, "0.10.2").split() == [FAST, SCHED]
+    assert _xla_flags("", {}, 1, "0.10.2") == FAST
 
 
 def test_user_flags_are_kept_and_not_overridden():
-    user = ("--xla_force_host_platform_device_count=8 --xla_cpu_use_fusion_emitters=true "
-            "--xla_cpu_scheduler_type=CPU_SCHEDULER_TYPE_DEFAULT")
+    user = "--xla_force_host_platform_device_count=8 --xla_cpu_use_fusion_emitters=true"
     assert _xla_flags(user, {}, 2, "0.10.2") == user
-    assert _xla_flags("--foo=1", {}, 2, "0.10.2").split() == ["--foo=1", "--xla_force_host_platform_device_count=2",
-                                                              FAST, SCHED]
+    assert _xla_flags("--foo=1", {}, 2, "0.10.2").split() == ["--foo=1", "--xla_force_host_platform_device_count=2", FAST]
 
 
 def test_opt_outs():
     env = {"PARASIM_JAX_CPU_DEVICES": "1", "PARASIM_JAX_CPU_FAST_COMPILE": "0"}
-    assert _xla_flags("", env, 2, "0.10.2") == SCHED  # the scheduler's opt-out is XLA's own flag
-    assert _xla_flags("--xla_cpu_scheduler_type=CPU_SCHEDULER_TYPE_DEFAULT", env, 2, "0.10.2") == (
-        "--xla_cpu_scheduler_type=CPU_SCHEDULER_TYPE_DEFAULT")
+    assert _xla_flags("", env, 2, "0.10.2") == ""
     assert _xla_flags("", {"PARASIM_JAX_CPU_DEVICES": "4"}, 2, "0.10.2").split()[0] == "--xla_force_host_platform_device_count=4"
 
 
-def test_untested_jaxlib_gets_no_emitter_or_scheduler_flag():
-    # an XLA that does not know a flag aborts at backend start, so they are only passed to tested releases
-    for version in ("0.11.0", ""):
-        flags = _xla_flags("", {}, 2, version).split()
-        assert FAST not in flags and SCHED not in flags
+def test_untested_jaxlib_gets_no_emitter_flag():
+    # an XLA that does not know the flag aborts at backend start, so it is only passed to tested releases
+    assert FAST not in _xla_flags("", {}, 2, "0.11.0")
+    assert FAST not in _xla_flags("", {}, 2, "")
 
 
 def test_installed_jax_accepts_the_flags():
@@ -49,5 +43,5 @@ def test_installed_jax_accepts_the_flags():
     out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stderr[-2000:]
     flags, value = out.stdout.split("\n")[:2]
-    assert FAST in flags.split() and SCHED in flags.split()
+    assert FAST in flags.split()
     assert abs(float(value) - 1.682941969615793) < 1e-12
