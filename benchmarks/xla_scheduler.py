@@ -138,15 +138,22 @@ def child_diagnosis() -> dict:
 
 
 def run_child(case: str, scheduler: str) -> dict:
-    env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
-    env["XLA_FLAGS"] = SCHEDULERS[scheduler]
-    with tempfile.TemporaryDirectory(prefix="xla_scheduler_cache_") as cache:
+    return run_fresh(__file__, case, {"XLA_FLAGS": SCHEDULERS[scheduler]}, f"the {scheduler} scheduler")
+
+
+def run_fresh(script: str, case: str, settings: dict, what: str) -> dict:
+    """``python script --child case`` in a fresh process with ``settings`` in its environment
+    and an empty compilation cache; its JSON (last line of stdout) plus the process's wall time
+    and the load average after it."""
+    env = {k: v for k, v in os.environ.items() if k not in settings}
+    env.update(settings)
+    with tempfile.TemporaryDirectory(prefix="bench_fresh_cache_") as cache:
         env["PARASIM_JAX_CACHE"] = cache
         t0 = time.perf_counter()
-        proc = subprocess.run([sys.executable, __file__, "--child", case], capture_output=True, text=True, env=env,
+        proc = subprocess.run([sys.executable, script, "--child", case], capture_output=True, text=True, env=env,
                               cwd=ROOT)
     if proc.returncode != 0:
-        raise RuntimeError(f"{case} with the {scheduler} scheduler failed:\n{proc.stderr[-3000:]}")
+        raise RuntimeError(f"{case} with {what} failed:\n{proc.stderr[-3000:]}")
     out = json.loads(proc.stdout.strip().splitlines()[-1])
     out["process_wall_s"] = time.perf_counter() - t0
     out["load_1min_after"] = os.getloadavg()[0]

@@ -10,6 +10,10 @@ faster at the same run time (``PARASIM_JAX_CPU_FAST_COMPILE=0`` to opt out; see
 :func:`_xla_flags`). Both only take effect if set before JAX's CPU backend starts, and
 neither overrides a flag already in ``XLA_FLAGS``.
 
+It also sets the BLAS under JAX's CPU linear algebra (SciPy's OpenBLAS) to one thread, whose
+idle workers otherwise spin on the cores XLA computes on (``PARASIM_JAX_BLAS_THREADS=0`` to opt
+out; see :mod:`parasim_jax._blas`).
+
 Importing parasim_jax also switches on JAX's persistent compilation cache, in
 ``$XDG_CACHE_HOME/parasim_jax/jax/<machine>`` (``~/.cache/...`` by default), so that a second
 run loads its compiled programs instead of compiling them again; ``PARASIM_JAX_CACHE=0``
@@ -73,6 +77,10 @@ if _os.environ.get("PARASIM_JAX_X64", "1") != "0":
 from . import _cache  # noqa: E402
 
 _cache.configure()
+
+from . import _blas  # noqa: E402
+
+_blas.configure()
 
 from ._interrupt import Interrupted as Interrupted
 from ._parallel import batch_vmap as batch_vmap
