@@ -24,7 +24,7 @@ import pytest
 #: later one. Nodes of one layer are peers (``logs`` and ``estimate`` do not import each other).
 LAYERS: list[tuple[str, ...]] = [
     # top-level utilities: numpy, the standard library and each other only
-    ("_version", "_types", "_checks", "_cache", "_interrupt", "_signal", "_csv", "_io", "_parallel", "datasets"),
+    ("_version", "_types", "_checks", "_cache", "_blas", "_interrupt", "_signal", "_csv", "_io", "_parallel", "datasets"),
     ("model",),  # the equations, the system, the atmosphere, the wind, the effects
     ("_simulate",),  # simulate() -> Trajectory
     ("data",),  # FlightData and its files, synthetic flight tests
