@@ -12,7 +12,6 @@ Usage: ``python benchmarks/blas_threads.py [--rounds 2] [--cases diagnosis study
 
 from __future__ import annotations
 
-import argparse
 import hashlib
 import json
 import sys
@@ -20,7 +19,7 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from xla_scheduler import ROOT, _med, child_diagnosis, run_fresh  # noqa: E402
+from xla_scheduler import ROOT, _med, ab_arguments, child_diagnosis, run_fresh  # noqa: E402
 
 SETTINGS = {"one_thread": {"PARASIM_JAX_BLAS_THREADS": "1"}, "openblas_default": {"PARASIM_JAX_BLAS_THREADS": "0"}}
 CASES = ("diagnosis", "study")
@@ -71,12 +70,7 @@ def to_markdown(res: dict) -> str:
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--rounds", type=int, default=2)
-    ap.add_argument("--cases", nargs="+", choices=CASES, default=list(CASES))
-    ap.add_argument("--child", choices=CASES, help=argparse.SUPPRESS)
-    ap.add_argument("--out", type=Path, default=None, help="results folder (default benchmarks/results)")
-    args = ap.parse_args(argv)
+    args = ab_arguments(__doc__, CASES, argv)
     if args.child:
         print(json.dumps({"diagnosis": child_diagnosis, "study": child_study}[args.child]()))
         return 0

@@ -244,13 +244,19 @@ def verdict(res: dict) -> str:
             "memory-optimised one is faster on the whole workloads, not only on the points.") if parts else ""
 
 
-def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+def ab_arguments(doc: str, cases: tuple, argv=None) -> argparse.Namespace:
+    """The command line of an alternated A/B benchmark: ``--rounds``, ``--cases``, ``--out``
+    and the hidden ``--child CASE`` its fresh processes run."""
+    ap = argparse.ArgumentParser(description=doc.split("\n\n")[0])
     ap.add_argument("--rounds", type=int, default=2)
-    ap.add_argument("--cases", nargs="+", choices=CASES, default=list(CASES))
-    ap.add_argument("--child", choices=CASES, help=argparse.SUPPRESS)
+    ap.add_argument("--cases", nargs="+", choices=cases, default=list(cases))
+    ap.add_argument("--child", choices=cases, help=argparse.SUPPRESS)
     ap.add_argument("--out", type=Path, default=None, help="results folder (default benchmarks/results)")
-    args = ap.parse_args(argv)
+    return ap.parse_args(argv)
+
+
+def main(argv=None) -> int:
+    args = ab_arguments(__doc__, CASES, argv)
     if args.child:
         print(json.dumps({"points": child_points, "study": child_study, "diagnosis": child_diagnosis}[args.child]()))
         return 0
