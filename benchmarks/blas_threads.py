@@ -38,8 +38,6 @@ def child_study() -> dict:
 
 
 def to_markdown(res: dict) -> str:
-    from parasim_jax import _blas  # noqa: F401 - the module documented
-
     m, runs = res["machine"], res["runs"]
     lines = ["# The BLAS under JAX's CPU LAPACK kernels: one thread (parasim_jax's setting) against OpenBLAS's default",
              "", f"`python benchmarks/blas_threads.py --rounds {res['rounds']}`: each case in a fresh process with an "
