@@ -14,8 +14,10 @@ chi2 of the nominal and best models, estimates), compared between the versions.
 
 Targets (issue 18): <= 60 s cold and <= 20 s warm for the default diagnosis.
 
-Usage: ``.venv/bin/python benchmarks/bench_diagnose.py [--data control layer real_log] [--cached-process]``
-(about 15 min per dataset on the loaded 2-core machine). Writes ``benchmarks/results/diagnose.json``
+Usage: ``.venv/bin/python benchmarks/bench_diagnose.py [--data control layer real_log] [--cached-process]
+[--warm-calls N] [--rounds R]`` (about 15 min per dataset on the loaded 2-core machine with one round and one
+warm call; ``--rounds`` alternates that many fresh processes per version, ``--warm-calls`` repeats the warm call
+in each, and the table gives medians). Writes ``benchmarks/results/diagnose.json``
 and ``diagnose.md``.
 """
 
@@ -109,6 +111,12 @@ def run_child(code_dir: Path, name: str, path: Path, cache: Path, calls: int = 2
     return res
 
 
+def _median(xs) -> float:
+    xs = sorted(xs)
+    k = len(xs) // 2
+    return xs[k] if len(xs) % 2 else 0.5 * (xs[k - 1] + xs[k])
+
+
 def git(*args, cwd=REPO) -> str:
     return subprocess.run(["git", *args], cwd=cwd, capture_output=True, text=True, check=True).stdout.strip()
 
@@ -140,7 +148,13 @@ def main() -> None:
     ap.add_argument("--out-name", default="diagnose", help="results file stem under benchmarks/results")
     ap.add_argument("--cached-process", action="store_true",
                     help="also time a fresh process reading the persistent cache the first one filled")
+    ap.add_argument("--warm-calls", type=int, default=1, help="warm calls after the cold one, per process")
+    ap.add_argument("--rounds", type=int, default=1,
+                    help="fresh processes per version and dataset, old and new alternating (the machine's speed "
+                         "drifts by 10-30 %% between processes)")
     args = ap.parse_args()
+    if args.warm_calls < 1 or args.rounds < 1:
+        ap.error("--warm-calls and --rounds must be >= 1")
     info = machine_info()
     base_commit = git("rev-parse", args.new)
     old_from = git("rev-parse", args.old_files_from)
@@ -153,20 +167,27 @@ def main() -> None:
         try:
             for i, name in enumerate(args.data):
                 path = DATASETS[name]
-                run = {}
-                for v, code in (("old", old_dir), ("new", new_dir)):
-                    cache = Path(tmp) / f"cache-{v}-{name}"
-                    run[v] = run_child(code, name, code / path, cache)
-                    if i == 0 and args.cached_process:  # a fresh process reading the cache the first one filled
-                        run[v]["cached_process"] = run_child(code, name, code / path, cache, calls=1)["calls"][0]
-                    c = run[v]["calls"]
-                    print(f"{name} {v}: cold {c[0]['wall_s']:.1f} s, warm {c[1]['wall_s']:.1f} s"
-                          + (f", fresh process with the disk cache {run[v]['cached_process']['wall_s']:.1f} s"
-                             if "cached_process" in run[v] else ""), flush=True)
-                old, new = run["old"], run["new"]
-                rows[name] = {"old": old, "new": new,
-                              "ratio_cold": old["calls"][0]["wall_s"] / new["calls"][0]["wall_s"],
-                              "ratio_warm": old["calls"][1]["wall_s"] / new["calls"][1]["wall_s"],
+                runs = {"old": [], "new": []}
+                for rnd in range(args.rounds):
+                    for v, code in (("old", old_dir), ("new", new_dir)):
+                        cache = Path(tmp) / f"cache-{v}-{name}-{rnd}"
+                        run = run_child(code, name, code / path, cache, calls=1 + args.warm_calls)
+                        if i == 0 and rnd == 0 and args.cached_process:  # a fresh process reading that cache
+                            run["cached_process"] = run_child(code, name, code / path, cache, calls=1)["calls"][0]
+                        runs[v].append(run)
+                        c = run["calls"]
+                        print(f"{name} {v} round {rnd + 1}: cold {c[0]['wall_s']:.1f} s, warm "
+                              + ", ".join(f"{x['wall_s']:.1f}" for x in c[1:]) + " s"
+                              + (f", fresh process with the disk cache {run['cached_process']['wall_s']:.1f} s"
+                                 if "cached_process" in run else ""), flush=True)
+                stats = {v: {"cold_s": [r["calls"][0]["wall_s"] for r in runs[v]],
+                             "warm_s": [c["wall_s"] for r in runs[v] for c in r["calls"][1:]]} for v in runs}
+                for st in stats.values():
+                    st["cold_median_s"], st["warm_median_s"] = _median(st["cold_s"]), _median(st["warm_s"])
+                old, new = runs["old"][0], runs["new"][0]
+                rows[name] = {"old": old, "new": new, "rounds": runs, "stats": stats,
+                              "ratio_cold": stats["old"]["cold_median_s"] / stats["new"]["cold_median_s"],
+                              "ratio_warm": stats["old"]["warm_median_s"] / stats["new"]["warm_median_s"],
                               "answers": same_answers(old["calls"][0], new["calls"][0]),
                               "warm_repeats_cold": {"old": same_answers(old["calls"][0], old["calls"][1]),
                                                     "new": same_answers(new["calls"][0], new["calls"][1])}}
@@ -177,7 +198,10 @@ def main() -> None:
     res = {"benchmark": "diagnose", "new_commit": new_commit, "old_files_from": old_from, "old_files": list(OWN_FILES), "targets_s": {"cold": TARGET_COLD_S, "warm": TARGET_WARM_S},
            "datasets": {k: DATASETS[k] for k in rows}, "results": rows, "machine": info,
            "command": "python benchmarks/bench_diagnose.py --data " + " ".join(args.data)
-                      + (" --cached-process" if args.cached_process else "")}
+                      + (" --cached-process" if args.cached_process else "")
+                      + (f" --old-files-from {args.old_files_from}" if args.old_files_from != OLD_FILES_FROM else "")
+                      + (f" --warm-calls {args.warm_calls}" if args.warm_calls != 1 else "")
+                      + (f" --rounds {args.rounds}" if args.rounds != 1 else "")}
     RESULTS_DIR.mkdir(exist_ok=True)
     (RESULTS_DIR / f"{args.out_name}.json").write_text(json.dumps(res, indent=2, default=float) + "\n")
     md = ["# Default diagnosis: old code against new, same run", "",
@@ -185,19 +209,28 @@ def main() -> None:
           f"(dirty: {info.get('git_dirty')}); new code {new_commit[:10]}, old code the same commit with the "
           f"diagnosis files of {old_from[:10]} ({', '.join(f.split('/')[-1] for f in OWN_FILES)}); "
           f"{info.get('date', '')}. "
-          f"Command: `{res['command']}`. Each version in a fresh process: call 1 cold (compiles included), call 2 "
-          "warm (same process); an empty persistent compilation cache per version (`PARASIM_JAX_CACHE`), and for the "
-          "first dataset a further fresh process reading the cache the first one filled. Load: the 1-minute load "
-          "average at the end of the call (2 cores; other jobs share the machine). Speed-up: old time / new time.", "",
+          f"Command: `{res['command']}`. Each version in a fresh process ({args.rounds} per version and dataset, "
+          f"old and new alternating): call 1 cold (compiles included), then {args.warm_calls} warm call(s) (same "
+          "process); an empty persistent compilation cache per process (`PARASIM_JAX_CACHE`), and for the first "
+          "dataset a further fresh process reading the cache the first one filled. Cold and warm: the median over "
+          "the calls, every call in brackets. Compiles: the first round's cold call. Load: the 1-minute load "
+          "average at the end of the first round's cold call (2 cores; other jobs share the machine). Speed-up: old "
+          "median / new median.", "",
           "| dataset | version | cold s | compiles (s) | warm s | fresh process, disk cache s | load | found | "
           "speed-up cold / warm |", "|---|---|---|---|---|---|---|---|---|"]
+
+    def cell(med, vals):
+        return f"{med:.1f}" + (f" ({', '.join(f'{x:.1f}' for x in vals)})" if len(vals) > 1 else "")
+
     for name, r in rows.items():
         for v in ("old", "new"):
-            c, w = r[v]["calls"]
+            c = r[v]["calls"][0]
+            st = r["stats"][v]
             ratio = f"{r['ratio_cold']:.2f} / {r['ratio_warm']:.2f}" if v == "new" else ""
             cp = r[v].get("cached_process")
             cached = f"{cp['wall_s']:.1f}" if cp else "—"
-            md.append(f"| {name} | {v} | {c['wall_s']:.1f} | {c['compiles']} ({c['compile_s']:.0f}) | {w['wall_s']:.1f} | "
+            md.append(f"| {name} | {v} | {cell(st['cold_median_s'], st['cold_s'])} | {c['compiles']} "
+                      f"({c['compile_s']:.0f}) | {cell(st['warm_median_s'], st['warm_s'])} | "
                       f"{cached} | {c['load']:.1f} | {', '.join(c['found']) or 'nothing'} | {ratio} |")
     md += ["", "Targets: cold <= 60 s, warm <= 20 s.", "", "## Answers, old against new (cold calls)", ""]
     for name, r in rows.items():

@@ -188,6 +188,51 @@ def test_work_pool_fits_each_start_as_a_batch_would():
     np.testing.assert_array_equal(fed.z[n], np.asarray(alone.z)[0])
 
 
+def test_lazy_jacobian_skips_the_rejected_steps_and_keeps_the_iterates():
+    # LeastSquaresFit(lazy_jacobian=True) in a one-lane pool (how the diagnosis fits on a CPU)
+    # evaluates the residuals at a trial point first and the Jacobian only if the trust region
+    # accepts it: every start ends where the eager step leaves it, with fewer Jacobians
+    from parasim_jax.estimate._gradient import fit_pooled
+
+    jacobians = []
+
+    @jax.custom_jvp
+    def rosenbrock(z, a):
+        return jnp.stack([10.0 * (z[1] - z[0] ** 2), a - z[0], 0.5 * jnp.sin(5.0 * (z[1] - z[0] ** 2) * z[0])])
+
+    @rosenbrock.defjvp
+    def _jvp(primals, tangents):
+        z, a = primals
+        tz, ta = tangents
+        jax.debug.callback(lambda _: jacobians.append(1), z)  # traced into every Jacobian evaluation
+        out, dout = jax.jvp(lambda z, a: rosenbrock.fun(z, a), (z, a), (tz, ta))
+        return out, dout
+
+    class Valley(eqx.Module):
+        a: jnp.ndarray
+
+        def __call__(self, z):
+            return rosenbrock(4.0 * z - 2.0, self.a)
+
+    rng = np.random.default_rng(7)
+    n = 5
+    a, z0 = rng.uniform(0.5, 1.5, n), rng.uniform(0.05, 0.3, (n, 2))
+    lo, hi = np.zeros((n, 2)), np.ones((n, 2))
+    out = {}
+    for lazy in (False, True):
+        jacobians.clear()
+        est = ps.LeastSquaresFit(max_iterations=150, lazy_jacobian=lazy)
+        res = fit_pooled(est, Valley(a), z0, lo, hi, fn_axes=Valley(0), lanes=1, chunk_size=4)
+        out[lazy] = (res, len(jacobians))
+    (eager, n_eager), (lazy, n_lazy) = out[False], out[True]
+    np.testing.assert_allclose(lazy.z, eager.z, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(lazy.cost, eager.cost, rtol=1e-12, atol=1e-15)
+    np.testing.assert_array_equal(lazy.n_iterations, eager.n_iterations)
+    np.testing.assert_array_equal(lazy.stop, eager.stop)
+    assert np.all(np.asarray(eager.cost) < 1e-12)  # the valley's floor, from every start
+    assert 0 < n_lazy < n_eager, (n_lazy, n_eager)  # the rejected steps ran no Jacobian
+
+
 def test_work_pool_threads_fit_each_start_as_it_would_alone():
     # workers=2 one-lane threads (each on its own host device, as the diagnosis runs on a CPU):
     # every start ends exactly where a one-start fit_multistart leaves it, whichever thread

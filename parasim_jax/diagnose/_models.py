@@ -416,8 +416,10 @@ class CandidateModels:
             models.extend(added)
             return [row(m) for m in added]
 
+        # one lane per program (a CPU): a step whose trial point the trust region rejects
+        # runs no forward-mode Jacobian (a third of the diagnosis's steps on wind_shear)
         est = LeastSquaresFit(max_iterations=iterations, ftol=self.ftol, patience=self.patience,
-                              patience_counts_rejected=False)
+                              patience_counts_rejected=False, lazy_jacobian=self.lanes == 1)
         axes = _Reduced(cost=None, lower=None, span=None, z_fixed=0, idx=0, active=0)
         w0, wlo, whi = (np.stack([r[j] for r in rows]) for j in range(3))
         t0 = time.perf_counter()

@@ -568,6 +568,27 @@ def _jacobian_in_one_pass(f: Callable) -> Callable:
     return g
 
 
+def _known_residuals(r: Array, jac: Array) -> Callable:
+    """A residual function (of optimistix's ``(u, args)`` form) that returns the residuals
+    ``r`` already computed at the point it is called at, with ``jac`` as its Jacobian, and
+    runs no simulation: what :class:`LeastSquaresFit`'s ``lazy_jacobian`` gives the solver on
+    a step whose trial point its trust region rejects (``jac``: the last accepted point's
+    Jacobian, which a rejected step does not use)."""
+
+    @jax.custom_vjp
+    def g(u):
+        return r
+
+    def fwd(u):
+        return r, None
+
+    def bwd(_, ct):
+        return (jac.T @ ct,)
+
+    g.defvjp(fwd, bwd)
+    return lambda u, args: (g(u), None)
+
+
 class _RobustLMState(eqx.Module):
     """The robust Levenberg-Marquardt iteration's state: the accepted point ``u``, its
     residuals and Jacobian ``dr/du``, the damping ``lam`` and its growth factor ``nu``
@@ -624,6 +645,20 @@ class LeastSquaresFit(AbstractEstimator):
             count, so a fit whose first steps are rejected while the damping adapts is not
             stopped by ``patience`` before it has moved; only accepted steps that gain less
             than ``ftol`` stop it.
+        lazy_jacobian: ``False`` (default): each step of optimistix's solver evaluates the
+            residuals and the whole forward-mode Jacobian at its trial point, whether the
+            trust region then accepts the point or not. ``True``: the step first evaluates
+            the residuals alone and asks the solver's trust region (``solver.search``, given
+            those residuals and the last accepted point's information, all it reads) whether
+            it accepts; only then is the Jacobian computed (``lax.cond``), and a rejected step
+            is handed those residuals, with no simulation. The iterates are the same (the
+            decision is the solver's own, from residuals equal to round-off); an accepted
+            step costs one simulation more (the residuals alone, about a fifth of a
+            23-parameter Jacobian on the diagnosis's fit) and a rejected one a fifth of what
+            it did. It pays only where the step is not vmapped (a vmapped ``cond`` computes
+            both branches): :func:`fit_pooled` with one lane, which is how the diagnosis's
+            fits run on a CPU. optimistix's ``"linear"`` path only; ignored by the robust
+            losses and ``normal_equations``.
         normal_equations: ``False`` (default): the ``"linear"`` loss is solved by ``solver``
             (optimistix). ``True``: by the Levenberg-Marquardt iteration written here for
             the robust losses, with unit weights: one forward-mode Jacobian per step (at the
@@ -657,6 +692,7 @@ class LeastSquaresFit(AbstractEstimator):
     loss: str = eqx.field(static=True, default="linear")
     f_scale: float = eqx.field(static=True, default=1.0)
     patience_counts_rejected: bool = eqx.field(static=True, default=True)
+    lazy_jacobian: bool = eqx.field(static=True, default=False)
     normal_equations: bool = eqx.field(static=True, default=False)
     objective: ClassVar[str] = "residuals"
 
@@ -711,7 +747,10 @@ class LeastSquaresFit(AbstractEstimator):
         res = arrays.f_info.residual  # carried, so the solve is not traced again for its shape
         r_struct = jax.ShapeDtypeStruct(res.shape, res.dtype)
         sstate = self._solver_state(f, u, r_struct, arrays)
-        u_new, sstate, _ = self.solver.step(f, u, None, _SOLVER_OPTIONS, sstate, frozenset())
+        if self.lazy_jacobian:
+            u_new, sstate = self._lazy_solver_step(fn, to_box, f, u, sstate)
+        else:
+            u_new, sstate, _ = self.solver.step(f, u, None, _SOLVER_OPTIONS, sstate, frozenset())
         converged, _ = self.solver.terminate(f, u_new, None, _SOLVER_OPTIONS, sstate, frozenset())
         r = sstate.f_info.residual  # at the last accepted point (the start, after step 1)
         H = jnp.where(jnp.all(jnp.isfinite(r)), jnp.sum(r * r), jnp.inf)
@@ -727,6 +766,24 @@ class LeastSquaresFit(AbstractEstimator):
         )
         state = self._finish(state, converged & (state.iteration > 1), STOP_SOLVER)
         return self._stop_if_stalled(state)
+
+    def _lazy_solver_step(self, fn, to_box, f, u, sstate):
+        """One step of ``solver`` that computes the Jacobian at its trial point only if the
+        trust region accepts the point (see ``lazy_jacobian``)."""
+        r_eval = fn(to_box(sstate.y_eval))
+        old_jac = sstate.f_info.jac.as_matrix()
+        trial = optx.FunctionInfo.ResidualJac(r_eval, sstate.f_info.jac)
+        _, accept, _, _ = self.solver.search.step(sstate.first_step, u, sstate.y_eval, sstate.f_info, trial,
+                                                  sstate.search_state)
+        static = {}
+
+        def run(g):
+            u_new, new, _ = self.solver.step(g, u, None, _SOLVER_OPTIONS, sstate, frozenset())
+            dynamic, static["state"] = eqx.partition((u_new, new), eqx.is_array)
+            return dynamic
+
+        dynamic = jax.lax.cond(accept, lambda: run(f), lambda: run(_known_residuals(r_eval, old_jac)))
+        return eqx.combine(dynamic, static["state"])
 
     # -- robust losses: Levenberg-Marquardt on scipy's rescaled residuals -------------------
     def _residuals_and_jacobian(self, fn, to_box, u):
@@ -1214,8 +1271,23 @@ def pool_shape(batch: int, workers: int | None = None) -> tuple[int, int]:
 def _pool_chunk(est, fn, states, lower, upper, n, fn_axes=None):
     """Up to ``n`` iterations of every lane, ending early once every lane has stopped (a
     stopped lane stays exactly where it is, as in :func:`_chunk_batch`, whose iterates these
-    are; no history rows)."""
-    if fn_axes is None:
+    are; no history rows). One lane is stepped without ``vmap`` (its leaves' lane axis taken
+    off and put back), so that a ``lax.cond`` in the step (``LeastSquaresFit(lazy_jacobian=
+    True)``) runs one branch, not both."""
+    if lower.shape[0] == 1:
+        def first(tree):
+            return jax.tree.map(lambda x: x[0] if eqx.is_array(x) else x, tree)
+
+        # the leaves fn_axes marks 0 carry the lane axis; the others are shared
+        fn_one = fn if fn_axes is None else jax.tree.map(lambda ax, x: x if ax is None else first(x), fn_axes, fn,
+                                                         is_leaf=lambda x: x is None)
+
+        def step(s, lo, hi):
+            one = _chunk_impl(est, fn_one, first(s), lo[0], hi[0], 1)[0]
+            return jax.tree.map(lambda x: x[None] if eqx.is_array(x) else x, one)
+
+        args = ()
+    elif fn_axes is None:
         step = jax.vmap(lambda s, lo, hi: _chunk_impl(est, fn, s, lo, hi, 1)[0])  # one device per pool thread
         args = ()
     else:
