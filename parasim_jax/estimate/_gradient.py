@@ -523,10 +523,11 @@ class BoundedLBFGS(AbstractEstimator):
         return self._stop_if_stalled(state)
 
 
-#: The options :class:`LeastSquaresFit` gives its optimistix solver: ``jac="bwd"``, so that a
-#: Gauss-Newton-type solver materialises the Jacobian (``jax.jacrev``) once per point, which
-#: :func:`_jacobian_in_one_pass` makes one forward-mode pass.
-_SOLVER_OPTIONS = {"jac": "bwd"}
+#: The options :class:`LeastSquaresFit` gives its optimistix solver: ``jac="fwd"``, so that a
+#: Gauss-Newton-type solver linearises the residuals (``jax.linearize``) once per point, and
+#: :func:`_jacobian_in_one_pass` makes that linearisation one forward-mode pass whose linear
+#: part is a matrix product.
+_SOLVER_OPTIONS = {"jac": "fwd"}
 
 
 def _forward_jacobian(f: Callable, u: Array) -> tuple[Array, Array]:
@@ -541,30 +542,34 @@ def _forward_jacobian(f: Callable, u: Array) -> tuple[Array, Array]:
 
 
 def _jacobian_in_one_pass(f: Callable) -> Callable:
-    """``f`` (residuals of a 1-d array) with a custom VJP whose forward pass computes the whole
-    forward-mode Jacobian, one tangent per parameter, alongside the residuals (``jax.jacfwd``,
-    as the ODE's ``diffrax.ForwardMode`` wants), and whose backward pass multiplies by it.
+    """``f`` (residuals of a 1-d array) with a custom JVP that computes the whole forward-mode
+    Jacobian, one tangent per parameter, alongside the residuals (``jax.jacfwd``, as the ODE's
+    ``diffrax.ForwardMode`` wants) and applies it to the tangent as a matrix product.
 
-    Under optimistix's ``jac="bwd"`` (:data:`_SOLVER_OPTIONS`) the solver's ``jax.jacrev`` is
-    then one simulation with all tangents and a matrix product. With the default
-    ``jac="fwd"`` optimistix linearises ``f`` instead; through diffrax's ``while_loop`` the
-    linear function re-runs the simulation each time it is applied, and the damped solve and
-    the trust region apply it (materialise it) more than once per step: measured on the
-    23-parameter diagnosis fit of wind_shear (121 samples, 6 channels), 41.8 ms per step
-    against 28.7 ms this way (best of 12), with a program of 3 while loops instead of 12.
-    The iterates agree to about 1e-10 (the same Jacobian, summed in another order)."""
+    Under optimistix's ``jac="fwd"`` (:data:`_SOLVER_OPTIONS`) the solver's
+    ``jax.linearize`` then computes that Jacobian once, in the part that depends on the point
+    only, and its linear function is the product with it: the damped solve materialises it
+    (one column per parameter) and the trust region and the gradient apply it or its
+    transpose, none of which runs the simulation again. Through the plain function, optimistix's
+    linearisation re-ran the simulation inside diffrax's ``while_loop`` at each use (measured
+    on the 23-parameter diagnosis fit of wind_shear, 121 samples and 6 channels, 41.8 ms per
+    step against 28.7 ms). Until 2026-12-25 this was a custom VJP under ``jac="bwd"``, whose
+    ``jax.jacrev`` materialised the Jacobian as its product with the identity of the residuals'
+    size: negligible for wind_shear's 726 residuals, but for the real log's 4,440 residuals
+    and 27 parameters a 4,440 x 4,440 identity and about 5e8 multiply-adds per step, about
+    50 ms of optimistix's step on this project's 2-core machine (a toy residual function of that
+    size) against 5 ms now."""
 
-    @jax.custom_vjp
+    @jax.custom_jvp
     def g(u):
         return f(u)
 
-    def fwd(u):
-        return _forward_jacobian(f, u)
+    @g.defjvp
+    def _jvp(primals, tangents):
+        (u,), (t,) = primals, tangents
+        r, jac = _forward_jacobian(f, u)
+        return r, jac @ t
 
-    def bwd(jac, ct):
-        return (jac.T @ ct,)
-
-    g.defvjp(fwd, bwd)
     return g
 
 
@@ -575,17 +580,14 @@ def _known_residuals(r: Array, jac: Array) -> Callable:
     a step whose trial point its trust region rejects (``jac``: the last accepted point's
     Jacobian, which a rejected step does not use)."""
 
-    @jax.custom_vjp
+    @jax.custom_jvp
     def g(u):
         return r
 
-    def fwd(u):
-        return r, None
+    @g.defjvp
+    def _jvp(primals, tangents):
+        return r, jac @ tangents[0]
 
-    def bwd(_, ct):
-        return (jac.T @ ct,)
-
-    g.defvjp(fwd, bwd)
     return lambda u, args: (g(u), None)
 
 
@@ -610,10 +612,10 @@ class LeastSquaresFit(AbstractEstimator):
         solver: e.g. ``optimistix.LevenbergMarquardt(rtol, atol)`` (default
             ``rtol = 1e-6, atol = 1e-9``: optimistix's Cauchy termination on the step in ``u``
             and on the change of the residual), ``optimistix.GaussNewton`` or ``Dogleg``.
-            The solver is given ``jac="bwd"`` and residuals whose reverse-mode Jacobian is
-            one forward-mode pass (:func:`_jacobian_in_one_pass`): one simulation with a
-            tangent per parameter per step, where optimistix's default linearisation re-ran
-            it for each use of the Jacobian.
+            The solver is given residuals whose linearisation is one forward-mode pass
+            (:func:`_jacobian_in_one_pass`): one simulation with a tangent per parameter per
+            step, where optimistix's linearisation of the plain function re-ran it for each
+            use of the Jacobian.
         max_iterations: solver steps (accepted or rejected), each one Jacobian.
         ftol, patience: also stop when the cost improved by less than ``ftol`` (relative)
             over ``patience`` steps (the flat directions of an unidentifiable parameter
@@ -924,12 +926,38 @@ def _vmapper(est, shard=True):
     return batch_vmap if (shard and est.shardable) else jax.vmap
 
 
+def _first(tree):
+    """The first (only) lane of ``tree``'s arrays, without the lane axis."""
+    return jax.tree.map(lambda x: x[0] if eqx.is_array(x) else x, tree)
+
+
+def _add_lane(tree):
+    """``tree``'s arrays with a lane axis of length 1 in front."""
+    return jax.tree.map(lambda x: x[None] if eqx.is_array(x) else x, tree)
+
+
+def _first_fn(fn, fn_axes):
+    """``fn`` of the first lane: the leaves ``fn_axes`` marks 0 carry the lane axis, the others
+    are shared (``fn_axes`` None: ``fn`` as it is)."""
+    if fn_axes is None:
+        return fn
+    return jax.tree.map(lambda ax, x: x if ax is None else _first(x), fn_axes, fn, is_leaf=lambda x: x is None)
+
+
+# A batch of one start is stepped without ``vmap`` (its lane axis taken off and put back): a
+# one-lane vmap made the diagnosis's forward-mode Jacobian 1.7 x slower (47.7 ms against
+# 27.5 ms on wind_shear, 2026-12-25) and the simulation alone 1.6 x, and it turns a ``lax.cond``
+# in the step (``LeastSquaresFit(lazy_jacobian=True)``) into a select that runs both branches.
+
+
 @eqx.filter_jit
 def _init_batch(est, fn, z0s, lower, upper, fn_axes=None, shard=True):
     def one(f, z0, lo, hi):
         s = _strong(est.init(f, z0, lo, hi))
         return s, _row(s)
 
+    if z0s.shape[0] == 1:
+        return _add_lane(one(_first_fn(fn, fn_axes), z0s[0], lower[0], upper[0]))
     if fn_axes is None:
         return _vmapper(est, shard)(lambda z0, lo, hi: one(fn, z0, lo, hi))(z0s, lower, upper)
     return eqx.filter_vmap(one, in_axes=(fn_axes, 0, 0, 0))(fn, z0s, lower, upper)
@@ -937,6 +965,8 @@ def _init_batch(est, fn, z0s, lower, upper, fn_axes=None, shard=True):
 
 @eqx.filter_jit
 def _chunk_batch(est, fn, states, lower, upper, n, fn_axes=None):
+    if lower.shape[0] == 1:
+        return _add_lane(_chunk_impl(est, _first_fn(fn, fn_axes), _first(states), lower[0], upper[0], n))
     if fn_axes is None:
         return _vmapper(est)(lambda s, lo, hi: _chunk_impl(est, fn, s, lo, hi, n))(states, lower, upper)
     return eqx.filter_vmap(lambda f, s, lo, hi: _chunk_impl(est, f, s, lo, hi, n),
@@ -1172,7 +1202,8 @@ def fit_pooled(
         lane_fn: instead of ``fn``, ``lane_fn(rows)`` returns the function of the starts
             ``rows`` (an int array, one start per lane, its leaves stacked in that order):
             what lets ``feed`` add starts.
-        lanes: starts run at once (the vmapped width).
+        lanes: starts run at once (the vmapped width; one lane is stepped without ``vmap``,
+            as :func:`_pool_chunk` says).
         chunk_size: iterations between collections.
         feed: called as ``feed(j, z)`` with each start ``j`` as it stops and its best point
             ``z``; returns further starts ``[(z0, lower, upper), ...]`` (numbered on from the
@@ -1271,20 +1302,12 @@ def pool_shape(batch: int, workers: int | None = None) -> tuple[int, int]:
 def _pool_chunk(est, fn, states, lower, upper, n, fn_axes=None):
     """Up to ``n`` iterations of every lane, ending early once every lane has stopped (a
     stopped lane stays exactly where it is, as in :func:`_chunk_batch`, whose iterates these
-    are; no history rows). One lane is stepped without ``vmap`` (its leaves' lane axis taken
-    off and put back), so that a ``lax.cond`` in the step (``LeastSquaresFit(lazy_jacobian=
-    True)``) runs one branch, not both."""
+    are; no history rows). One lane is stepped without ``vmap``, as in :func:`_chunk_batch`."""
     if lower.shape[0] == 1:
-        def first(tree):
-            return jax.tree.map(lambda x: x[0] if eqx.is_array(x) else x, tree)
-
-        # the leaves fn_axes marks 0 carry the lane axis; the others are shared
-        fn_one = fn if fn_axes is None else jax.tree.map(lambda ax, x: x if ax is None else first(x), fn_axes, fn,
-                                                         is_leaf=lambda x: x is None)
+        fn_one = _first_fn(fn, fn_axes)
 
         def step(s, lo, hi):
-            one = _chunk_impl(est, fn_one, first(s), lo[0], hi[0], 1)[0]
-            return jax.tree.map(lambda x: x[None] if eqx.is_array(x) else x, one)
+            return _add_lane(_chunk_impl(est, fn_one, _first(s), lo[0], hi[0], 1)[0])
 
         args = ()
     elif fn_axes is None:
