@@ -231,6 +231,11 @@ def test_lazy_jacobian_skips_the_rejected_steps_and_keeps_the_iterates():
     np.testing.assert_array_equal(lazy.stop, eager.stop)
     assert np.all(np.asarray(eager.cost) < 1e-12)  # the valley's floor, from every start
     assert 0 < n_lazy < n_eager, (n_lazy, n_eager)  # the rejected steps ran no Jacobian
+    # vmapped over several starts the cond runs both branches: slower, but the same iterates
+    batched = ps.fit_multistart(ps.LeastSquaresFit(max_iterations=150, lazy_jacobian=True), Valley(a), z0, lo, hi,
+                                progress=False, fn_axes=Valley(0))
+    np.testing.assert_allclose(batched.z, eager.z, rtol=0, atol=1e-10)
+    np.testing.assert_array_equal(batched.n_iterations, eager.n_iterations)
 
 
 def test_work_pool_threads_fit_each_start_as_it_would_alone():
