@@ -573,12 +573,12 @@ def _jacobian_in_one_pass(f: Callable) -> Callable:
     return g
 
 
-def _known_residuals(r: Array, jac: Array) -> Callable:
+def _known_residuals(r: Array, jac) -> Callable:
     """A residual function (of optimistix's ``(u, args)`` form) that returns the residuals
-    ``r`` already computed at the point it is called at, with ``jac`` as its Jacobian, and
-    runs no simulation: what :class:`LeastSquaresFit`'s ``lazy_jacobian`` gives the solver on
-    a step whose trial point its trust region rejects (``jac``: the last accepted point's
-    Jacobian, which a rejected step does not use)."""
+    ``r`` already computed at the point it is called at, with the linear operator ``jac`` as
+    its Jacobian, and runs no simulation: what :class:`LeastSquaresFit`'s ``lazy_jacobian``
+    gives the solver on a step whose trial point its trust region rejects (``jac``: the last
+    accepted point's Jacobian, which a rejected step does not use)."""
 
     @jax.custom_jvp
     def g(u):
@@ -586,7 +586,7 @@ def _known_residuals(r: Array, jac: Array) -> Callable:
 
     @g.defjvp
     def _jvp(primals, tangents):
-        return r, jac @ tangents[0]
+        return r, jac.mv(tangents[0])
 
     return lambda u, args: (g(u), None)
 
@@ -773,7 +773,6 @@ class LeastSquaresFit(AbstractEstimator):
         """One step of ``solver`` that computes the Jacobian at its trial point only if the
         trust region accepts the point (see ``lazy_jacobian``)."""
         r_eval = fn(to_box(sstate.y_eval))
-        old_jac = sstate.f_info.jac.as_matrix()
         trial = optx.FunctionInfo.ResidualJac(r_eval, sstate.f_info.jac)
         _, accept, _, _ = self.solver.search.step(sstate.first_step, u, sstate.y_eval, sstate.f_info, trial,
                                                   sstate.search_state)
@@ -784,7 +783,7 @@ class LeastSquaresFit(AbstractEstimator):
             dynamic, static["state"] = eqx.partition((u_new, new), eqx.is_array)
             return dynamic
 
-        dynamic = jax.lax.cond(accept, lambda: run(f), lambda: run(_known_residuals(r_eval, old_jac)))
+        dynamic = jax.lax.cond(accept, lambda: run(f), lambda: run(_known_residuals(r_eval, sstate.f_info.jac)))
         return eqx.combine(dynamic, static["state"])
 
     # -- robust losses: Levenberg-Marquardt on scipy's rescaled residuals -------------------
