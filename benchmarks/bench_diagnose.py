@@ -26,6 +26,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import statistics
 import subprocess
 import sys
 import tempfile
@@ -111,12 +112,6 @@ def run_child(code_dir: Path, name: str, path: Path, cache: Path, calls: int = 2
     return res
 
 
-def _median(xs) -> float:
-    xs = sorted(xs)
-    k = len(xs) // 2
-    return xs[k] if len(xs) % 2 else 0.5 * (xs[k - 1] + xs[k])
-
-
 def git(*args, cwd=REPO) -> str:
     return subprocess.run(["git", *args], cwd=cwd, capture_output=True, text=True, check=True).stdout.strip()
 
@@ -183,7 +178,7 @@ def main() -> None:
                 stats = {v: {"cold_s": [r["calls"][0]["wall_s"] for r in runs[v]],
                              "warm_s": [c["wall_s"] for r in runs[v] for c in r["calls"][1:]]} for v in runs}
                 for st in stats.values():
-                    st["cold_median_s"], st["warm_median_s"] = _median(st["cold_s"]), _median(st["warm_s"])
+                    st["cold_median_s"], st["warm_median_s"] = statistics.median(st["cold_s"]), statistics.median(st["warm_s"])
                 old, new = runs["old"][0], runs["new"][0]
                 rows[name] = {"old": old, "new": new, "rounds": runs, "stats": stats,
                               "ratio_cold": stats["old"]["cold_median_s"] / stats["new"]["cold_median_s"],
