@@ -6,9 +6,11 @@ finite-difference-like optimisers need it); set ``PARASIM_JAX_X64=0`` before imp
 keep JAX's default single precision. On CPU it also asks XLA for one host device per core
 (``PARASIM_JAX_CPU_DEVICES=1`` to opt out) so that :func:`batch_vmap` can use every core, and
 for XLA's classic CPU kernel emitters, which compile this model's programs about a third
-faster at the same run time (``PARASIM_JAX_CPU_FAST_COMPILE=0`` to opt out; see
-:func:`_xla_flags`). Both only take effect if set before JAX's CPU backend starts, and
-neither overrides a flag already in ``XLA_FLAGS``.
+faster at the same run time (``PARASIM_JAX_CPU_FAST_COMPILE=0`` to opt out), and for
+while loops compiled into one function each, which runs the solver's steps 2-4x faster
+(``PARASIM_JAX_CPU_FUSED_LOOPS=0`` to opt out; see :func:`_xla_flags`). These only take
+effect if set before JAX's CPU backend starts, and none overrides a flag already in
+``XLA_FLAGS``.
 
 It also sets the BLAS under JAX's CPU linear algebra (SciPy's OpenBLAS) to one thread, whose
 idle workers otherwise spin on the cores XLA computes on (``PARASIM_JAX_BLAS_THREADS=0`` to opt
@@ -27,6 +29,10 @@ import os as _os
 # jaxlib releases whose XLA knows --xla_cpu_use_fusion_emitters (an unknown flag aborts the
 # process when the backend starts, so it is only passed to releases it was tested with).
 _FAST_COMPILE_JAXLIB = ("0.10.",)
+# XLA:CPU compiles a while loop into one function when it touches fewer bytes than this
+# (XLA's default: 1 kB); parasim_jax raises it so that the solver's loops qualify.
+_LOOP_KEY = "xla_cpu_small_while_loop_byte_threshold"
+_LOOP_BYTES = 1_000_000_000
 
 
 def _xla_flags(flags: str, environ, cpu_count: int, jaxlib_version: str) -> str:
@@ -41,6 +47,16 @@ def _xla_flags(flags: str, environ, cpu_count: int, jaxlib_version: str) -> str:
       and run them as fast (``benchmarks/bench_study.py`` runs the study both ways:
       ``benchmarks/results/study.md``). Results agree with the other emitters to ~1e-9 relative.
 
+    * ``--xla_backend_extra_options=xla_cpu_small_while_loop_byte_threshold=1000000000``
+      (unless ``PARASIM_JAX_CPU_FUSED_LOOPS=0``; same releases): XLA:CPU compiles a while loop
+      that calls no library routine (no LAPACK, no host callback) into one function instead
+      of running its body as a few hundred separately dispatched kernels per iteration. Its
+      default does this only for loops that touch under 1 kB; the solver's loops touch more.
+      On the project's machine one 120 s trajectory ran 3-4x faster and the study's
+      simulations about 2x (``benchmarks/numba_reference.py``); results agree with the
+      kernel-by-kernel execution to rounding (states ~1e-15, sensitivities ~1e-13 relative). An ``xla_backend_extra_options`` already in
+      ``XLA_FLAGS`` gets the key appended unless it sets it.
+
     A flag the user already put in ``XLA_FLAGS`` is left as it is.
     """
     out = flags.split()
@@ -51,6 +67,15 @@ def _xla_flags(flags: str, environ, cpu_count: int, jaxlib_version: str) -> str:
     fast = environ.get("PARASIM_JAX_CPU_FAST_COMPILE", "1") != "0"
     if fast and "xla_cpu_use_fusion_emitters" not in flags and jaxlib_version.startswith(_FAST_COMPILE_JAXLIB):
         out.append("--xla_cpu_use_fusion_emitters=false")
+    fused = environ.get("PARASIM_JAX_CPU_FUSED_LOOPS", "1") != "0"
+    if fused and _LOOP_KEY not in flags and jaxlib_version.startswith(_FAST_COMPILE_JAXLIB):
+        opt = "--xla_backend_extra_options="
+        for i, flag in enumerate(out):
+            if flag.startswith(opt):  # the user's backend options: add ours to them
+                out[i] = f"{flag},{_LOOP_KEY}={_LOOP_BYTES}" if flag != opt else f"{opt}{_LOOP_KEY}={_LOOP_BYTES}"
+                break
+        else:
+            out.append(f"{opt}{_LOOP_KEY}={_LOOP_BYTES}")
     return " ".join(out)
 
 
