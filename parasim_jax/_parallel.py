@@ -5,13 +5,15 @@ XLA's CPU backend runs one small-op program on one core. parasim_jax therefore a
 import and only if the CPU backend has not started yet, for one host "device" per core
 (``--xla_force_host_platform_device_count``; opt out with ``PARASIM_JAX_CPU_DEVICES=1``, or
 set the count). :func:`batch_vmap` splits a batch over those devices with ``shard_map``, so
-each core integrates its share with its own adaptive step count. On a single GPU it is plain
-``vmap``.
+each core integrates its share with its own adaptive step count, one member after the other
+(see :func:`batch_vmap`'s ``lanes``). On a single GPU it is plain ``vmap``.
 """
 
 from __future__ import annotations
 
 import functools
+import os
+import re
 
 import jax
 import jax.numpy as jnp
@@ -27,18 +29,60 @@ def _batch_size(args) -> int:
     return sizes.pop()
 
 
-def batch_vmap(fn, devices=None):
+def batch_vmap(fn, devices=None, *, lanes="auto"):
     """Like ``jax.vmap(fn)`` over the leading axis of every argument, split across devices.
 
     The batch is padded (repeating its last member) to a multiple of the device count and
-    the padding is dropped from the result, so any batch size works. Results are identical
-    to ``jax.vmap(fn)``. Wrap the returned function in ``jax.jit`` / ``eqx.filter_jit``.
+    the padding is dropped from the result, so any batch size works. Each device maps ``fn``
+    over its share ``lanes`` members at a time (``jax.lax.map(..., batch_size=lanes)``):
+
+    * ``lanes=None``: the whole share at once, ``jax.vmap`` (results identical to
+      ``jax.vmap(fn)``);
+    * ``lanes=1``: one member after the other, no ``vmap`` at all;
+    * ``"auto"`` (default): 1 on a CPU whose XLA compiles a while loop into one function
+      (:func:`fused_loops`, which parasim_jax switches on at import), else ``None``.
+
+    A vmapped adaptive ODE solve steps its members in lock step until the longest ends, so on
+    a CPU, where a lane costs as much as a core's time, one member at a time is faster: a
+    batch of 40 of the paper's random parameter sets ran in 53 against 112 ms on one core
+    (``benchmarks/numba_reference.py``). On an accelerator, lanes are almost free and
+    ``vmap`` is right. Results agree with ``jax.vmap(fn)`` to rounding (~1e-14 relative).
+    Wrap the returned function in ``jax.jit`` / ``eqx.filter_jit``.
 
     Args:
         fn: a function of array pytrees (all arguments batched along axis 0).
         devices: devices to use (default ``jax.local_devices()``).
+        lanes: members a device computes together: ``None``, a positive int, or ``"auto"``.
     """
-    return functools.wraps(fn)(batch_shard(jax.vmap(fn), devices))
+    if not (lanes is None or lanes == "auto" or (isinstance(lanes, int) and not isinstance(lanes, bool)
+                                                 and lanes >= 1)):
+        raise ValueError(f"batch_vmap: lanes must be None, 'auto' or an int >= 1, got {lanes!r}")
+
+    def mapped(*args):
+        width = lanes
+        if width == "auto":
+            width = 1 if _default_platform(devices) == "cpu" and fused_loops() else None
+        if width is None:
+            return jax.vmap(fn)(*args)
+        return jax.lax.map(lambda a: fn(*a), args, batch_size=width if width > 1 else None)
+
+    return functools.wraps(fn)(batch_shard(mapped, devices))
+
+
+def _default_platform(devices) -> str:
+    devs = list(devices) if devices is not None else jax.local_devices()
+    return devs[0].platform if devs else jax.default_backend()
+
+
+def fused_loops() -> bool:
+    """Whether this process's XLA:CPU compiles a solver's while loop into one function.
+
+    True when ``XLA_FLAGS`` sets ``xla_cpu_small_while_loop_byte_threshold`` to at least
+    1,000,000 bytes (parasim_jax's setting, see :func:`parasim_jax._xla_flags`; XLA's own
+    default, 1 kB, leaves the solver's loops as separately dispatched kernels).
+    """
+    found = re.findall(r"xla_cpu_small_while_loop_byte_threshold=(-?\d+)", os.environ.get("XLA_FLAGS", ""))
+    return bool(found) and int(found[-1]) >= 1_000_000
 
 
 def batch_shard(fn, devices=None):

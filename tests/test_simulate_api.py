@@ -233,8 +233,14 @@ def test_batch_vmap_over_devices_equals_vmap(g12):
         return ps.simulate(g12, y0, ts, params=ps.ModelParams.from_array(th), max_steps=150)
 
     a = jax.jit(jax.vmap(one))(thetas)
-    b = jax.jit(ps.batch_vmap(one))(thetas)  # 5 members: padded to a multiple of the devices
-    np.testing.assert_array_equal(np.asarray(a.status), np.asarray(b.status))
-    np.testing.assert_allclose(np.asarray(a.states), np.asarray(b.states), rtol=0, atol=1e-12)
+    # 5 members: padded to a multiple of the devices; on the CPU "auto" maps one member at a time
+    for lanes in ("auto", None, 1, 2):
+        b = jax.jit(ps.batch_vmap(one, lanes=lanes))(thetas)
+        np.testing.assert_array_equal(np.asarray(a.status), np.asarray(b.status))
+        np.testing.assert_array_equal(np.asarray(a.num_steps), np.asarray(b.num_steps))
+        np.testing.assert_allclose(np.asarray(a.states), np.asarray(b.states), rtol=0, atol=1e-12)
     with pytest.raises(ValueError, match="same leading batch size"):
         ps.batch_vmap(lambda x, y: x + y)(jnp.ones(3), jnp.ones(4))
+    for bad in (0, 1.5, True, "all"):
+        with pytest.raises(ValueError, match="lanes must be"):
+            ps.batch_vmap(one, lanes=bad)

@@ -922,7 +922,7 @@ def _chunk_impl(est, fn, state, lower, upper, n):
 def _vmapper(est, shard=True):
     """``vmap`` over the starts, split across the local devices where ``est`` allows it (not
     in the work pool, whose threads each hold one device)."""
-    return batch_vmap if (shard and est.shardable) else jax.vmap
+    return functools.partial(batch_vmap, lanes=None) if (shard and est.shardable) else jax.vmap
 
 
 def _first(tree):
