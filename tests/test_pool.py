@@ -8,6 +8,7 @@ import dataclasses
 from pathlib import Path
 
 import diffrax
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -83,7 +84,9 @@ def test_failures_and_batch_shapes(setup):
     one = pooled_costs(s["cost"], s["theta"][:1], slots=4)
     np.testing.assert_allclose(np.asarray(one), s["exact"][:1], rtol=1e-10)
     assert pooled_costs(s["cost"], s["theta"][:0]).shape == (0,)
-    assert [default_slots(n, "cpu") for n in (1, 2, 10, 20, 40, 400)] == [1, 2, 2, 4, 8, 8]
+    assert [default_slots(n, "cpu", fused=False) for n in (1, 2, 10, 20, 40, 400)] == [1, 2, 2, 4, 8, 8]
+    assert [default_slots(n, "cpu", fused=True) for n in (1, 2, 10, 40, 400)] == [1, 2, 2, 2, 2]
+    assert default_slots(40, "cpu") == 2  # parasim_jax's import switches the fused loops on
     assert default_slots(40, "gpu") == 40
 
 
@@ -106,6 +109,39 @@ def test_evaluate_batch_pools_or_falls_back_to_vmap(setup):
     for bad in (-1, 2.5, True):
         with pytest.raises(ValueError, match="pool_slots"):
             ps.make_pem_cost(s["data"], s["space"], pool_slots=bad)
+
+
+class _TwoCalls(eqx.Module):
+    """A pooled cost without ``pools``: SPSA then calls its pool twice an iteration."""
+
+    inner: object
+
+    def __call__(self, z):
+        return self.inner(z)
+
+    def evaluate_batch(self, z, threshold=None):
+        return self.inner.evaluate_batch(z, threshold)
+
+
+def test_one_pool_call_an_iteration_gives_the_two_calls_numbers(setup):
+    """SPSA's perturbed points and blocked candidates through one pool call (two passes of a
+    loop) are the numbers of two separate calls."""
+    s = setup
+    space, cost = s["space"], s["cost"]
+    assert cost.normalised.pools and not hasattr(_TwoCalls(cost.normalised), "pools")
+    z0 = jnp.asarray(np.asarray(jax.vmap(space.to_normalised)(s["theta"][np.array([2, 3, 4, 8])])))
+    keys = jax.random.split(jax.random.PRNGKey(1), 4)
+    kw = dict(lower=jnp.zeros(len(space)), upper=jnp.ones(len(space)), spsa=ps.SPSA(ps.GainSchedule(a=0.02), num_iterations=4),
+              chunk_size=4, progress=False)
+    one = ps.multistart(cost.normalised, z0, keys, **kw)
+    two = ps.multistart(_TwoCalls(cost.normalised), z0, keys, **kw)
+    blocked = np.asarray(one.history.blocked)
+    assert 0 < blocked.sum() < blocked[:, 1:].size  # both branches of the blocking test are taken
+    np.testing.assert_array_equal(blocked, np.asarray(two.history.blocked))
+    np.testing.assert_allclose(np.asarray(one.history.z), np.asarray(two.history.z), rtol=0, atol=1e-12)
+    np.testing.assert_allclose(np.asarray(one.history.cost), np.asarray(two.history.cost), rtol=1e-12)
+    np.testing.assert_allclose(np.asarray(one.history.cost_plus), np.asarray(two.history.cost_plus), rtol=1e-12)
+    np.testing.assert_array_equal(np.asarray(one.n_evaluations), np.asarray(two.n_evaluations))
 
 
 @pytest.mark.slow  # the study (test_study.py, test_study_cli.py) runs SPSA through the pool in the default suite

@@ -37,6 +37,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .._parallel import fused_loops
 from .._simulate import output_channels, step_size_controller
 from ..model._dynamics import mass_matrix_margin, vector_field_jit
 from ..model._effects import AbstractEffect
@@ -60,20 +61,32 @@ def can_pool(cost) -> bool:
     return type(_controller(cost)) is diffrax.PIDController
 
 
-def default_slots(n: int, backend: str | None = None) -> int:
+def default_slots(n: int, backend: str | None = None, fused: bool | None = None) -> int:
     """Slots for a batch of ``n`` simulations on one device.
 
-    On the CPU a fifth of the batch, 2 to 8: measured on the bundled flight at the paper's
-    gains (40 simulations per core, from about 250 to 3,100 steps each), the batch's time
-    falls from 1 to 8 slots and rises again beyond, since every lane costs about 6 us a step
-    on top of the loop's fixed 20 us, while the longest simulation bounds the loop from below.
+    On a CPU whose XLA compiles the pool's loop into one function (:func:`fused_loops`,
+    parasim_jax's default), 2: a lane then costs about 3 us a step and the loop's fixed cost
+    is small, so a third lane adds more work than it saves in waiting for the longest
+    simulation. Measured on the bundled flight (the paper's 40 x 100 study, 40 simulations
+    per core per iteration, warm): 9.0-10.5 s with 2 slots, 9.8-10.4 s with 3, 10.6 with
+    4, 12.3-13.4 with 8 and 14-15 with 1; the calibrated study 7.0-7.7, 6.7-6.8 and 7.1-7.3 s
+    with 2, 3 and 8 slots.
+
+    On a CPU that runs the loop kernel by kernel (``PARASIM_JAX_CPU_FUSED_LOOPS=0``), a fifth
+    of the batch, 2 to 8: every lane costs about 6 us a step on top of the loop's fixed
+    20 us, while the longest simulation bounds the loop from below.
+
     On an accelerator, where lanes cost next to nothing and every loop iteration pays for its
     kernel launches, all ``n`` (the pool then saves only the early stops; not measured here,
     as no GPU was available).
+
+    ``backend`` defaults to JAX's, ``fused`` to :func:`fused_loops` of this process.
     """
     backend = jax.default_backend() if backend is None else backend
     if backend != "cpu":
         return int(max(1, n))
+    if fused_loops() if fused is None else fused:
+        return int(max(1, min(n, 2)))
     return int(max(1, min(n, 8, max(2, -(-n // 5)))))
 
 
