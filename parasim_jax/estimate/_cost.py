@@ -187,6 +187,12 @@ class NormalisedCost(eqx.Module):
     def __call__(self, z) -> jnp.ndarray:
         return self.cost(self.cost.space.from_normalised(z))
 
+    @property
+    def pools(self) -> bool:
+        """Whether :meth:`evaluate_batch` uses the work pool (else ``jax.vmap``): a static
+        fact of the cost's configuration."""
+        return self.cost.pool_slots != 0 and can_pool(self.cost)
+
     def evaluate_batch(self, z, threshold=None) -> jnp.ndarray:
         """Costs at normalised points ``z`` ``(m, p)``.
 
@@ -203,7 +209,7 @@ class NormalisedCost(eqx.Module):
                 asks for the exact cost. ``jax.vmap`` always returns the exact cost.
         """
         z = jnp.asarray(z)
-        if self.cost.pool_slots == 0 or not can_pool(self.cost):
+        if not self.pools:
             return jax.vmap(self)(z)
         theta = jax.vmap(self.cost.space.from_normalised)(z)
         return pooled_costs(self.cost, theta, threshold, slots=self.cost.pool_slots)

@@ -701,6 +701,10 @@ class SPSA(eqx.Module):
         points = _perturbed_points(states.z[:, None], scaled, c_k[:, None, None], states.lower[:, None, None],
                                    states.upper[:, None, None])
         n, q, _, p = points.shape
+        if self.blocking is not None and getattr(cost, "pools", False):
+            y, y_new = self._evaluate_in_one_pool(cost, states, a_k, c_k, delta, points)
+            candidate, finite = jax.vmap(self._candidate)(states, a_k, c_k, delta, y)
+            return jax.vmap(self._advance)(states, key, a_k, c_k, y, candidate, finite, y_new)
         y = _evaluate(cost, points.reshape(n, 2 * q, p)).reshape(n, q, 2)
         candidate, finite = jax.vmap(self._candidate)(states, a_k, c_k, delta, y)
         # only "worse than H(theta_k) + tolerance" matters for a candidate, so a cost that can
@@ -708,6 +712,35 @@ class SPSA(eqx.Module):
         y_new = (_evaluate(cost, candidate[:, None], states.cost + self.blocking.tolerance)[:, 0]
                  if self.blocking is not None else None)
         return jax.vmap(self._advance)(states, key, a_k, c_k, y, candidate, finite, y_new)
+
+    def _evaluate_in_one_pool(self, cost, states, a_k, c_k, delta, points):
+        """The iteration's two evaluations, the ``2 q n`` perturbed points and then the ``n``
+        candidates, through one call of the cost's work pool in a loop of two passes.
+
+        The same numbers as two calls, with one compiled copy of the solver instead of two
+        (the study's chunk compiled in about half the time). The second pass keeps the
+        batch's shape: each start's candidate, with the blocking threshold, and ``2 q - 1``
+        copies of it with threshold ``-inf``, which the pool drops after their first step.
+        Returns ``y`` ``(n, q, 2)`` and ``H(candidate)`` ``(n,)`` (where above the threshold,
+        any value above it).
+        """
+        n, q, _, p = points.shape
+        m = 2 * q
+        thr_b = jnp.concatenate([(states.cost + self.blocking.tolerance)[:, None],
+                                 jnp.full((n, m - 1), -jnp.inf, states.cost.dtype)], axis=1).reshape(n * m)
+
+        def one_pass(i, carry):
+            z, thr, y_pts, _ = carry
+            y = cost.evaluate_batch(z, thr)
+            y_pts = jnp.where(i == 0, y, y_pts)
+            candidate, _ = jax.vmap(self._candidate)(states, a_k, c_k, delta, y_pts.reshape(n, q, 2))
+            return jnp.repeat(candidate, m, axis=0), thr_b, y_pts, y.reshape(n, m)[:, 0]
+
+        dtype = states.cost.dtype
+        init = (points.reshape(n * m, p), jnp.full((n * m,), jnp.inf, dtype), jnp.full((n * m,), jnp.nan, dtype),
+                jnp.full((n,), jnp.nan, dtype))
+        _, _, y_pts, y_new = jax.lax.fori_loop(0, 2, one_pass, init)
+        return y_pts.reshape(n, q, 2), y_new
 
     def rescale_batch(self, cost: Cost, states: SPSAState) -> SPSAState:
         """Measure every start's coordinate curvatures and set its scales (:class:`CurvatureScaling`).
