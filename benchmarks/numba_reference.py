@@ -14,9 +14,10 @@ Rows (each measured alternately, numba then JAX, ``--repeats`` times; medians):
 2. one 120 s trajectory with 1201 outputs (numba ``solve``; ``jax.jit`` of a function of
    theta calling ``ps.simulate``; ``ps.simulate`` itself, Python-side checks and dispatch included);
 3. a batch of 40 random theta (theta_1..7 uniform in the paper's bounds, ``_common.random_thetas``)
-   on 1 core (numba: a serial loop; JAX: ``jax.jit(jax.vmap(.))`` on one XLA host device) and on
-   2 cores (numba: ``prange`` over numba's threads, chunks of one member; JAX: ``ps.batch_vmap``, a ``shard_map`` over
-   the XLA host devices, one per core);
+   on 1 core (numba: a serial loop; JAX: ``ps.batch_vmap`` on one XLA host device, which on a
+   CPU maps one member after the other; baseline row: plain ``jax.jit(jax.vmap(.))``, whose
+   members step in lock step) and on 2 cores (numba: ``prange`` over numba's threads, chunks of
+   one member; JAX: ``ps.batch_vmap``, a ``shard_map`` over the XLA host devices, one per core);
 4. the SPSA study's perturbed-point evaluations: 80 points ``P(z_0 +- c_1 Delta)`` as in the
    first iteration of the recommended 40-start study on ``data/synthetic_g12.csv`` (121 samples,
    6 channels): the study's starts ``z_0`` and ``c_1``, a Rademacher ``Delta`` per start drawn
@@ -62,7 +63,7 @@ import jax.numpy as jnp  # noqa: E402
 import numba  # noqa: E402
 
 import parasim_jax as ps  # noqa: E402
-from parasim_jax._parallel import batch_shard  # noqa: E402
+from parasim_jax._parallel import batch_shard, fused_loops  # noqa: E402
 from parasim_jax.estimate._pool import default_slots, pooled_costs  # noqa: E402
 from parasim_jax.estimate._spsa import _evaluate, _perturbed_points  # noqa: E402
 from parasim_jax.estimate._study import StudyConfig, study_setup  # noqa: E402
@@ -198,17 +199,19 @@ def bench_batch(system, wind, atm, model, ts, repeats):
     one = lambda th: ps.simulate(system, y0j, ts, params=ps.ModelParams.from_array(th), wind=wind, atmosphere=atm,
                                  rtol=RTOL, atol=ATOL)
     vm = jax.jit(jax.vmap(one))
+    bv1 = jax.jit(ps.batch_vmap(one, devices=jax.local_devices()[:1]))
     bv = jax.jit(ps.batch_vmap(one))
     thj = jnp.asarray(thetas)
     ys_p, stats_p = np.empty_like(ys), np.empty_like(stats)
     fns1 = {"numba_plain": lambda: nr.solve_batch(ts_np, y0s, thetas, model, RTOL, ATOL, MAX_STEPS, floor, ys, stats),
             "numba_prange": lambda: nr.solve_batch_parallel(ts_np, y0s, thetas, model, RTOL, ATOL, MAX_STEPS, floor,
                                                             ys_p, stats_p),
-            "jax": lambda: vm(thj)}
+            "jax": lambda: bv1(thj), "jax_vmap": lambda: vm(thj)}
     fns2 = {"numba": lambda: nr.solve_batch_parallel(ts_np, y0s, thetas, model, RTOL, ATOL, MAX_STEPS, floor, ys,
                                                      stats),
             "jax": lambda: bv(thj)}
-    compile_s = {"jax_vmap": _clock(fns1["jax"])[0], "jax_batch_vmap": _clock(fns2["jax"])[0]}
+    compile_s = {"jax_batch_vmap_1": _clock(fns1["jax"])[0], "jax_vmap": _clock(fns1["jax_vmap"])[0],
+                 "jax_batch_vmap": _clock(fns2["jax"])[0]}
     numba.set_num_threads(1)
     numba.set_parallel_chunksize(1)  # dynamic scheduling: a thread takes the next member when it is done
     t1 = best_numba(side_by_side(fns1, repeats))
@@ -219,7 +222,8 @@ def bench_batch(system, wind, atm, model, ts, repeats):
     ys_nb, st_nb = ys.copy(), stats.copy()
     fns1["numba_prange"]()
     assert np.array_equal(ys_p, ys_nb) and np.array_equal(stats_p, st_nb), "the numba forms disagree"
-    tr = vm(thj)
+    tr = bv1(thj)
+    tr_vm = vm(thj)
     n_jax = np.asarray(tr.num_steps)
     diffs = [_rel_diff(ys_nb[i], np.asarray(tr.states[i])) for i in range(BATCH)]
     worst = max(range(BATCH), key=lambda i: diffs[i]["max_rel"])
@@ -232,6 +236,9 @@ def bench_batch(system, wind, atm, model, ts, repeats):
         "numba_status": sorted({int(s) for s in st_nb[:, 0]}), "jax_status": sorted({int(s) for s in np.asarray(tr.status)}),
         "worst_member": int(worst), "worst_member_diff": diffs[worst],
         "max_abs_position_diff_m": max(d["max_abs_position_m"] for d in diffs),
+        "batch_vmap_vs_vmap_max_rel": max(_rel_diff(np.asarray(tr.states[i]), np.asarray(tr_vm.states[i]))["max_rel"]
+                                          for i in range(BATCH)),
+        "batch_vmap_vs_vmap_steps_equal": bool(np.array_equal(n_jax, np.asarray(tr_vm.num_steps))),
     }
     return t1, t2, agree, compile_s
 
@@ -338,7 +345,8 @@ def build_rows(res):
              s["ps_simulate"]["median_s"], 1e3, "ms", f"numba solve ({s['numba']['form']}) vs ps.simulate called from "
              "Python"),
         _row("batch of 40 random theta, 1 core", b1["numba"]["median_s"], b1["jax"]["median_s"], 1e3, "ms",
-             f"numba on 1 thread ({b1['numba']['form']}) vs jax.jit(jax.vmap) on 1 XLA device"),
+             f"numba on 1 thread ({b1['numba']['form']}) vs ps.batch_vmap on 1 XLA device (lanes 'auto': "
+             f"{'one member at a time' if res['fused_loops'] else 'vmap'})"),
         _row("batch of 40 random theta, 2 cores", b2["numba"]["median_s"], b2["jax"]["median_s"], 1e3, "ms",
              "prange on 2 threads vs ps.batch_vmap over 2 XLA devices"),
         _row("study perturbed points, per simulation, 1 core", st1["numba"]["median_s"] / 80,
@@ -347,9 +355,13 @@ def build_rows(res):
         _row("study perturbed points, per simulation, 2 cores", st2["numba"]["median_s"] / 80,
              st2["jax"]["median_s"] / 80, 1e3, "ms", "prange on 2 threads vs batch_shard(_evaluate) over 2 devices, "
              "as the study runs it"),
+        _row("baseline: batch of 40, 1 core, plain jax.vmap (lock step)", b1["numba"]["median_s"],
+             b1["jax_vmap"]["median_s"], 1e3, "ms", f"numba on 1 thread ({b1['numba']['form']}) vs "
+             "jax.jit(jax.vmap) on 1 XLA device"),
     ]
     cpu = [(rh["numba"], rh["jax"]), (s["numba"], s["jax_jit"]), (s["numba"], s["ps_simulate"]), (b1["numba"], b1["jax"]),
-           (b2["numba"], b2["jax"]), (st1["numba"], st1["jax"]), (st2["numba"], st2["jax"])]
+           (b2["numba"], b2["jax"]), (st1["numba"], st1["jax"]), (st2["numba"], st2["jax"]),
+           (b1["numba"], b1["jax_vmap"])]
     for r, (a, b) in zip(rows, cpu):
         r["cpu_over_wall"] = [a["cpu_over_wall"], b["cpu_over_wall"]]
     return rows
@@ -379,6 +391,8 @@ def to_markdown(res) -> str:
         f"diffrax {m['diffrax']}, numba {res['numba_version']} (threading layer {res['numba_threading_layer']}); "
         f"commit {m['git_commit'][:10]}{' (library files modified)' if m['git_dirty'] else ''}; {m['date']}"
         f"{' (QUICK run)' if res['quick'] else ''}.",
+        f"XLA_FLAGS: `{res['xla_flags']}` (while loops compiled into one function each: "
+        f"{'yes' if res['fused_loops'] else 'no'}; see `parasim_jax._xla_flags`).",
         f"Load average (1 min): {res['load_start']:.2f} at the start, {res['load_end']:.2f} at the end "
         f"(per section: {', '.join(f'{k} {v:.2f}' for k, v in res['load_sections'].items())}). "
         "The machine is shared: other people's work runs beside this benchmark, so absolute times are "
@@ -413,7 +427,9 @@ def to_markdown(res) -> str:
         f"{a_b['vmap_lane_utilisation']:.2f}); largest position difference {a_b['max_abs_position_diff_m']:.2g} m; "
         f"worst member's relative difference {a_b['worst_member_diff']['max_rel']:.2g} "
         f"({a_b['worst_member_diff']['max_rel_state']}). Status codes numba {a_b['numba_status']}, "
-        f"JAX {a_b['jax_status']}.",
+        f"JAX {a_b['jax_status']}. ps.batch_vmap against plain jax.vmap: step counts "
+        f"{'equal' if a_b['batch_vmap_vs_vmap_steps_equal'] else 'NOT equal'}, largest relative difference "
+        f"{a_b['batch_vmap_vs_vmap_max_rel']:.2g}.",
         f"- Study points ({a_st['n_points']} simulations of {a_st['n_samples']} samples, channels "
         f"{', '.join(a_st['channels'])}): step counts equal to the work pool's in {a_st['steps_equal']}/"
         f"{a_st['n_points']} (total {a_st['steps_sum']}, max {a_st['steps_max']}, median {a_st['steps_median']:g}); "
@@ -447,6 +463,7 @@ def main(argv=None) -> int:
                      f"batch of {BATCH} theta uniform in the paper's bounds (seed of _common)."),
         "quick": bool(args.quick), "machine": machine_info(), "numba_version": numba.__version__,
         "jax_devices": len(jax.local_devices()), "load_start": load_start, "load_sections": {},
+        "xla_flags": os.environ.get("XLA_FLAGS", ""), "fused_loops": fused_loops(),
     }
     print(f"numba reference benchmark ({'quick' if args.quick else 'full'}): {os.cpu_count()} CPUs, "
           f"{len(jax.local_devices())} XLA devices, load {load_start:.2f}", flush=True)
