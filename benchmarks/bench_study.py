@@ -10,7 +10,9 @@ to the box corners, where the apparent-mass scales make the ODE stiff) and with 
 calibrated gains (``--calibrate``), which is what we recommend; the calibrated study once
 more with XLA's default CPU kernel emitters (``PARASIM_JAX_CPU_FAST_COMPILE=0``), the baseline
 of parasim_jax's compile setting; and both studies with SPSA's batches integrated by plain
-``vmap`` (``pool_slots=0``), the baseline of the work pool (``estimate/_pool.py``). Each study
+``vmap`` (``pool_slots=0``), the baseline of the work pool (``estimate/_pool.py``); and the
+paper's study with XLA:CPU running while loops kernel by kernel
+(``PARASIM_JAX_CPU_FUSED_LOOPS=0``), the baseline of parasim_jax's fused-loop setting. Each study
 runs in a fresh Python process, so every compile counts, as it does for
 ``python -m parasim_jax.run``.
 
@@ -50,7 +52,7 @@ TARGET_S = 30.0
 #: counted) and warm (a second study in the same process)
 TARGET_COLD_S, TARGET_WARM_S = 15.0, 8.0
 #: the runs timed a second time in the same process (warm: every program compiled)
-WARM_RUNS = ("paper_gains", "calibrated_gains")
+WARM_RUNS = ("paper_gains", "calibrated_gains", "paper_gains_kernel_by_kernel")
 
 
 def time_study(data, cfg) -> dict:
@@ -100,11 +102,14 @@ CONFIGS = {
     # baselines of the work pool that integrates SPSA's batches: the same studies with plain vmap
     "paper_gains_vmap": {"pool_slots": 0},
     "calibrated_gains_vmap": {"calibrate": True, "pool_slots": 0},
+    # baseline of parasim_jax's fused-loop setting: XLA:CPU running the loops kernel by kernel
+    "paper_gains_kernel_by_kernel": {},
 }
 # Environment of each study's process: the last run is the baseline of parasim_jax's CPU
 # compile setting (XLA's classic kernel emitters, parasim_jax/__init__.py): the same study
 # with XLA's default emitters.
-ENV = {"calibrated_gains_new_emitters": {"PARASIM_JAX_CPU_FAST_COMPILE": "0"}}
+ENV = {"calibrated_gains_new_emitters": {"PARASIM_JAX_CPU_FAST_COMPILE": "0"},
+       "paper_gains_kernel_by_kernel": {"PARASIM_JAX_CPU_FUSED_LOOPS": "0"}}
 
 
 def child(name: str, n_starts: int, n_it: int) -> int:
@@ -173,7 +178,8 @@ def main(argv=None) -> int:
     rows = [("study (paper gains a=1, c=0.01)", res["paper_gains"]), ("study (calibrated gains)", res["calibrated_gains"]),
             ("baseline: paper gains, batches by plain vmap (pool_slots=0)", res["paper_gains_vmap"]),
             ("baseline: calibrated gains, batches by plain vmap (pool_slots=0)", res["calibrated_gains_vmap"]),
-            ("baseline: calibrated gains, XLA's default CPU emitters (PARASIM_JAX_CPU_FAST_COMPILE=0)", res["calibrated_gains_new_emitters"])]
+            ("baseline: calibrated gains, XLA's default CPU emitters (PARASIM_JAX_CPU_FAST_COMPILE=0)", res["calibrated_gains_new_emitters"]),
+            ("baseline: paper gains, XLA:CPU loops kernel by kernel (PARASIM_JAX_CPU_FUSED_LOOPS=0)", res["paper_gains_kernel_by_kernel"])]
     lines = ["# SPSA study benchmark", "",
              f"{n_starts} starts x {n_it} iterations on `{DATA.name}` (121 samples, 1 Hz), {res['devices']} device(s); "
              f"{res['machine']['platform']}, {res['machine']['cpu_count']} CPUs, {res['machine']['date']}"
@@ -208,7 +214,15 @@ def main(argv=None) -> int:
               f"{res['calibrated_gains']['wall_s']:.1f} s vs {res['calibrated_gains_new_emitters']['wall_s']:.1f} s "
               f"(x{res['calibrated_gains_new_emitters']['wall_s'] / res['calibrated_gains']['wall_s']:.2f}); compile "
               f"{res['calibrated_gains']['compile_s']:.1f} s vs {res['calibrated_gains_new_emitters']['compile_s']:.1f} s; iterations "
-              f"{res['calibrated_gains']['run_s']:.1f} s vs {res['calibrated_gains_new_emitters']['run_s']:.1f} s."]
+              f"{res['calibrated_gains']['run_s']:.1f} s vs {res['calibrated_gains_new_emitters']['run_s']:.1f} s.", "",
+              "parasim_jax's fused-loop setting (each while loop compiled into one function) vs XLA:CPU's "
+              "kernel-by-kernel loops, paper gains: cold "
+              f"{res['paper_gains']['wall_s']:.1f} s vs {res['paper_gains_kernel_by_kernel']['wall_s']:.1f} s, warm "
+              f"{res['paper_gains']['warm']['wall_s']:.1f} s vs {res['paper_gains_kernel_by_kernel']['warm']['wall_s']:.1f} s "
+              f"(x{res['paper_gains_kernel_by_kernel']['warm']['wall_s'] / res['paper_gains']['warm']['wall_s']:.2f}); median "
+              f"cost / floor {res['paper_gains']['median_final_cost_over_noise_floor']:.4f} vs "
+              f"{res['paper_gains_kernel_by_kernel']['median_final_cost_over_noise_floor']:.4f}, evaluations "
+              f"{res['paper_gains']['n_evaluations']} vs {res['paper_gains_kernel_by_kernel']['n_evaluations']}."]
     md = "\n".join(lines) + "\n"
     write_results(args.out, "study", res, md, args.quick)
     return 0
