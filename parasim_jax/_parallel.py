@@ -14,11 +14,12 @@ from __future__ import annotations
 import functools
 import os
 import re
+import threading
 
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jax.sharding import Mesh, PartitionSpec
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 
 def _batch_size(args) -> int:
@@ -112,3 +113,48 @@ def batch_shard(fn, devices=None):
         return out
 
     return wrapped
+
+
+def batch_like(shapes, devices=None):
+    """Zero arrays shaped and placed as :func:`batch_shard` returns a batch of ``shapes``.
+
+    ``shapes`` is a pytree of ``jax.ShapeDtypeStruct`` whose leaves share a leading batch
+    axis (``eqx.filter_eval_shape`` of a sharded function). A jitted function lowered on the
+    result compiles the program its later calls on the real batch use: same shapes, same
+    shardings. ``None`` where the placement is not known in advance (a batch padded to the
+    device count comes back sliced).
+    """
+    devs = list(devices) if devices is not None else jax.local_devices()
+    leaves = jax.tree_util.tree_leaves(shapes)
+    if not leaves:
+        return None
+    n = int(leaves[0].shape[0])
+    if len(devs) == 1:
+        return jax.tree_util.tree_map(lambda s: jnp.zeros(s.shape, s.dtype), shapes)
+    if n % len(devs):
+        return None
+    sharding = NamedSharding(Mesh(np.array(devs), ("batch",)), PartitionSpec("batch"))
+    return jax.tree_util.tree_map(lambda s: jax.device_put(jnp.zeros(s.shape, s.dtype), sharding), shapes)
+
+
+def compile_in_background(compile_fn) -> threading.Thread:
+    """Run ``compile_fn()`` (e.g. ``lambda: jitted.lower(*args).compile()``) in a daemon thread.
+
+    XLA compiles outside Python's global interpreter lock, so a program compiled this way is
+    built on an idle core while the caller traces, compiles or runs another; the jitted
+    function's later call with the same shapes and shardings finds it compiled. Join the
+    returned thread before that call (two threads compiling the same program both do the
+    work). An exception in the thread is dropped (the later call compiles, and raises, as
+    usual); the study's first chunk compiled this way while the starts' initial costs were
+    compiled and run: ``benchmarks/results/study.md``.
+    """
+
+    def work():
+        try:
+            compile_fn()
+        except Exception:  # noqa: BLE001 - the real call raises it again
+            pass
+
+    thread = threading.Thread(target=work, name="parasim_jax-compile", daemon=True)
+    thread.start()
+    return thread

@@ -605,3 +605,43 @@ def test_the_old_theta_names_still_read_with_a_deprecation_warning():
         spsa.init(skewed_quartic, jnp.ones(P), jr.key(1), theta0=jnp.ones(P))
     with pytest.raises(TypeError, match="'key'"):
         spsa.init(skewed_quartic, jnp.ones(P))
+
+
+def _chunk_compiles(records):
+    """The threads in which ``_chunk_batch`` was compiled, from JAX's compile log."""
+    return [r.threadName for r in records if "Compiling jit(_chunk_batch)" in r.getMessage()]
+
+
+@pytest.mark.parametrize("n_starts", [6, 7])  # 7: padded to the device count, so no precompile on 2+ devices
+def test_first_chunk_compiled_in_the_background_gives_the_same_run(n_starts, caplog, monkeypatch):
+    """multistart compiles its first chunk in a background thread while the starts are
+    initialised; the first chunk then runs that program (no second compile on the main
+    thread) and the run is the one without it, bit for bit. The cost's shapes (p = 5 and
+    these start counts) are this test's own, so the program is compiled here."""
+    import logging
+
+    import parasim_jax.estimate._spsa as spsa_mod
+
+    def cost(t):
+        return jnp.sum((t - 0.3) ** 2 * jnp.arange(1.0, 6.0)) + 0.1 * jnp.sin(7.0 * t[0])
+
+    spsa = SPSA(gains=GainSchedule(a=0.1, c=0.05, A=5.0), num_iterations=7, blocking=True)
+    keys = jr.split(jr.key(11), n_starts)
+    z0 = jnp.linspace(0.1, 0.9, n_starts * 5).reshape(n_starts, 5)
+    caplog.set_level(logging.WARNING, logger="jax._src.interpreters.pxla")
+    # the global setting, not the jax.log_compiles() context: that one is the calling thread's
+    was = jax.config.jax_log_compiles
+    jax.config.update("jax_log_compiles", True)
+    try:
+        res = multistart(cost, z0, keys, 0.0, 1.0, spsa=spsa, chunk_size=3, progress=False)
+    finally:
+        jax.config.update("jax_log_compiles", was)
+    threads = _chunk_compiles(caplog.records)
+    background = len(jax.local_devices()) == 1 or n_starts % len(jax.local_devices()) == 0
+    # chunks of 3, 3 and 1 iterations: two programs, the first of them compiled in the background
+    assert threads == (["parasim_jax-compile", "MainThread"] if background else ["MainThread", "MainThread"])
+    monkeypatch.setattr(spsa_mod, "PRECOMPILE_CHUNK", False)
+    ref = multistart(cost, z0, keys, 0.0, 1.0, spsa=spsa, chunk_size=3, progress=False)
+    as_np = lambda a: np.asarray(jr.key_data(a) if jnp.issubdtype(a.dtype, jax.dtypes.prng_key) else a)  # noqa: E731
+    for a, b in zip(jax.tree.leaves(res), jax.tree.leaves(ref)):
+        np.testing.assert_array_equal(as_np(a), as_np(b))

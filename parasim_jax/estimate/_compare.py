@@ -26,7 +26,7 @@ import numpy as np
 
 from ..data._flightdata import PAPER_CHANNELS
 from ._gradient import BoundedLBFGS, LeastSquaresFit, ProjectedAdam, fit_multistart
-from ._spsa import SPSA, _chunk_batch, _drive, _finalise_batch, _init_batch
+from ._spsa import SPSA, _chunk_batch, _drive, _finalise_batch, _init_batch_compiling_chunk
 from ._study import StudyConfig, study_setup
 
 METHODS = ("spsa-paper", "spsa-calibrated", "adam", "lbfgs", "lm")
@@ -235,7 +235,8 @@ def _run_spsa(method, config, cost, z0, keys, progress) -> MethodRun:
     lower, upper = jnp.zeros(z0.shape[1]), jnp.ones(z0.shape[1])
     t_start = time.perf_counter()
     t0 = time.perf_counter()
-    states, row0 = _init_batch(spsa, objective, jnp.asarray(z0), keys, lower, upper)
+    states, row0 = _init_batch_compiling_chunk(spsa, objective, jnp.asarray(z0), keys, lower, upper,
+                                               config.chunk_size)
     jax.block_until_ready(states.z)
     chunk_times = [(0, time.perf_counter() - t0)]
     states, hist, completed = _drive(spsa, objective, states, row0, _chunk_batch, config.chunk_size, progress,

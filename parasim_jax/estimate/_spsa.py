@@ -73,7 +73,7 @@ import jax.random as jr
 import numpy as np
 from jaxtyping import Array, ArrayLike, Bool, Float, Int, PRNGKeyArray
 from .._interrupt import Interrupted
-from .._parallel import batch_shard
+from .._parallel import batch_like, batch_shard, compile_in_background
 from ._driver import drive
 
 __all__ = [
@@ -1054,6 +1054,34 @@ def _finalise_batch(spsa, cost, states, histories):
     return batch_shard(lambda s, h: spsa.finalise_batch(cost, s, h))(states, histories)
 
 
+#: compile the first chunk in a background thread while the starts are initialised
+#: (``_init_batch_compiling_chunk``); off only to measure what it saves
+PRECOMPILE_CHUNK = True
+
+
+def _init_batch_compiling_chunk(spsa, cost, z0s, keys, lower, upper, chunk_size):
+    """``_init_batch(...)``, while a background thread compiles the first chunk of
+    ``min(chunk_size, spsa.num_iterations)`` iterations (:func:`compile_in_background`).
+
+    The two programs hold a copy of the solver each and compile for seconds (the paper's
+    study on the project's 2-core machine: 3.5 s and 4.7 s); the chunk's input is the
+    initial states, whose shapes and shardings are known before they are computed, so its
+    compile overlaps the initial costs' compile and run. The result is the same: the first
+    chunk then runs the program compiled here.
+    """
+    n_it = min(int(chunk_size), int(spsa.num_iterations))
+    job = None
+    if PRECOMPILE_CHUNK and n_it > 0:
+        like = batch_like(eqx.filter_eval_shape(_init_batch, spsa, cost, z0s, keys, lower, upper)[0])
+        if like is not None:
+            job = compile_in_background(lambda: _chunk_batch.lower(spsa, cost, like, n_it).compile())
+    out = _init_batch(spsa, cost, z0s, keys, lower, upper)
+    if job is not None:
+        jax.block_until_ready(out)
+        job.join()
+    return out
+
+
 def _spsa_postfix(spsa):
     """The progress bar's postfix after a chunk: the best (and median) current cost, known
     only with blocking (without it the iterate's cost is never evaluated)."""
@@ -1235,7 +1263,7 @@ def multistart(
         raise ValueError(f"z0s must have shape (n_starts, p), got {z0s.shape}")
     if jax.tree.leaves(keys)[0].shape[0] != z0s.shape[0]:
         raise ValueError(f"need one key per start: {z0s.shape[0]} starts")
-    states, row0 = _init_batch(spsa, cost, z0s, keys, lower, upper)
+    states, row0 = _init_batch_compiling_chunk(spsa, cost, z0s, keys, lower, upper, chunk_size)
     states, history, completed = _drive(spsa, cost, states, row0, _chunk_batch, chunk_size, progress,
                                         desc or f"SPSA x{z0s.shape[0]}", axis=1)
     return _interrupted_if_short(_finalise_batch(spsa, cost, states, history), completed, spsa.num_iterations)

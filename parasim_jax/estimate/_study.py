@@ -20,7 +20,7 @@ from ._pool import check_pool_slots
 from .._interrupt import Interrupted
 from ._gradient import STOP_INTERRUPTED, FitResult, LeastSquaresFit, fit_multistart
 from ._spsa import (FLAT_OPTIONS, SPSA, GainSchedule, SPSAResult, _chunk_batch, _drive, _finalise_batch,
-                    _init_batch, _interrupted_if_short, spsa_options)
+                    _init_batch_compiling_chunk, _interrupted_if_short, spsa_options)
 
 TABLE1_LABELS = {
     "cd_offset": "C_d offset",
@@ -376,7 +376,8 @@ def run_study(
     objective = cost.normalised
 
     t0 = time.perf_counter()
-    states, row0 = _init_batch(spsa, objective, jnp.asarray(z0), keys, lower, upper)
+    states, row0 = _init_batch_compiling_chunk(spsa, objective, jnp.asarray(z0), keys, lower, upper,
+                                               config.chunk_size)
     jax.block_until_ready(states.z)
     t_init = time.perf_counter() - t0
     chunk_times: list = []
