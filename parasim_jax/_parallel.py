@@ -138,7 +138,7 @@ def batch_like(shapes, devices=None):
 
 
 def compile_in_background(compile_fn) -> threading.Thread:
-    """Run ``compile_fn()`` (e.g. ``lambda: jitted.lower(*args).compile()``) in a daemon thread.
+    """Run ``compile_fn()`` (e.g. ``lambda: jitted.lower(*args).compile()``) in a thread.
 
     XLA compiles outside Python's global interpreter lock, so a program compiled this way is
     built on an idle core while the caller traces, compiles or runs another; the jitted
@@ -147,6 +147,10 @@ def compile_in_background(compile_fn) -> threading.Thread:
     work). An exception in the thread is dropped (the later call compiles, and raises, as
     usual); the study's first chunk compiled this way while the starts' initial costs were
     compiled and run: ``benchmarks/results/study.md``.
+
+    The thread is not a daemon: a process that ends (an error, Ctrl-C) while XLA is still
+    compiling waits for it, since XLA aborts the process (exit code 134) if the interpreter
+    shuts down under a running compile.
     """
 
     def work():
@@ -155,6 +159,6 @@ def compile_in_background(compile_fn) -> threading.Thread:
         except Exception:  # noqa: BLE001 - the real call raises it again
             pass
 
-    thread = threading.Thread(target=work, name="parasim_jax-compile", daemon=True)
+    thread = threading.Thread(target=work, name="parasim_jax-compile", daemon=False)
     thread.start()
     return thread

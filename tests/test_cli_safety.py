@@ -315,7 +315,7 @@ def test_study_interrupted_before_the_first_chunk_leaves_a_summary(short_data, t
     def stop(*a, **k):
         raise KeyboardInterrupt
 
-    monkeypatch.setattr(_study, "_init_batch", stop)
+    monkeypatch.setattr(_study, "_init_batch_compiling_chunk", stop)
     out = tmp_path / "run"
     rc = _no_escape(cli.main, ["--data", str(short_data[0]), "--starts", "2", "--iterations", "2", "--quiet",
                                "--output", str(out)])
