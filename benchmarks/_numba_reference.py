@@ -535,10 +535,12 @@ def solve_batch_parallel(ts, y0s, ths, model, rtol, atol, max_steps, t_end_floor
 
 # --- the PEM cost as the estimation work pool computes it ------------------------------------
 @njit(**_JIT)
-def pem_cost(ts, y0, th, model, rtol, atol, max_steps, t_end_floor, y_meas, mask, weights, channels):
-    """``PEMCost(theta)`` by ``pooled_costs``: sample by sample, ``+inf`` on a failure.
+def pem_cost(ts, y0, th, model, rtol, atol, max_steps, t_end_floor, y_meas, mask, weights, channels, thr):
+    """``PEMCost(theta)`` by ``pooled_costs``: sample by sample, ``+inf`` on a failure, and
+    stopped after the step at which the partial cost passes ``thr`` (``+inf``: never), as
+    the pool stops a candidate that blocking will reject.
 
-    Returns ``(cost, num_steps)``."""
+    Returns ``(cost, num_steps)``: where stopped, the partial cost (above ``thr``)."""
     n_ts = ts.shape[0]
     t0, t_end = ts[0], ts[n_ts - 1]
     datum = model[0][_DATUM]
@@ -588,24 +590,27 @@ def pem_cost(ts, y0, th, model, rtol, atol, max_steps, t_end_floor, y_meas, mask
             y[:] = y1
             f0[:] = ftmp
         tp, tn = ntp, ntn
+        if acc > thr and j < n_ts:
+            return acc, n_steps
     return acc, n_steps
 
 
 @njit(**_JIT)
-def pem_costs(ts, y0s, ths, model, rtol, atol, max_steps, t_end_floor, y_meas, mask, weights, channels, costs, steps):
-    """:func:`pem_cost` for every row, one after the other (one core)."""
+def pem_costs(ts, y0s, ths, model, rtol, atol, max_steps, t_end_floor, y_meas, mask, weights, channels, thrs, costs,
+              steps):
+    """:func:`pem_cost` for every row (thresholds ``thrs``), one after the other (one core)."""
     for b in range(ths.shape[0]):
         costs[b], steps[b] = pem_cost(ts, y0s[b], ths[b], model, rtol, atol, max_steps, t_end_floor, y_meas, mask,
-                                      weights, channels)
+                                      weights, channels, thrs[b])
 
 
 @njit(parallel=True, **_JIT)
 def pem_costs_parallel(ts, y0s, ths, model, rtol, atol, max_steps, t_end_floor, y_meas, mask, weights, channels,
-                       costs, steps):
+                       thrs, costs, steps):
     """:func:`pem_costs` with the batch split over numba's threads (``prange``)."""
     for b in prange(ths.shape[0]):
         costs[b], steps[b] = pem_cost(ts, y0s[b], ths[b], model, rtol, atol, max_steps, t_end_floor, y_meas, mask,
-                                      weights, channels)
+                                      weights, channels, thrs[b])
 
 
 # --- conveniences ----------------------------------------------------------------------------

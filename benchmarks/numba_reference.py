@@ -286,8 +286,9 @@ def bench_study(repeats):
     floor = nr.end_floor(ts[-1])
     costs = np.empty(n * m)
     steps = np.empty(n * m, dtype=np.int64)
-    args = (ts, y0s, ths, model, cost.rtol, cost.atol, cost.max_steps, floor, y_meas, mask, weights, channels, costs,
-            steps)
+    thrs = np.full(n * m, np.inf)  # the perturbed points: exact costs
+    args = (ts, y0s, ths, model, cost.rtol, cost.atol, cost.max_steps, floor, y_meas, mask, weights, channels, thrs,
+            costs, steps)
     costs_p, steps_p = np.empty_like(costs), np.empty_like(steps)
     args_p = args[:-2] + (costs_p, steps_p)
     fns1 = {"numba_plain": lambda: nr.pem_costs(*args), "numba_prange": lambda: nr.pem_costs_parallel(*args_p),

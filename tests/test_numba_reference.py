@@ -57,3 +57,42 @@ def test_numba_port_takes_the_steps_of_simulate(k):
     scale = np.maximum(np.abs(ref).max(axis=0), 1e-3)  # per state; angles and rates near 0 by their own size
     rel = np.abs(ys - ref).max(axis=0) / scale
     assert rel.max() < 1e-9, dict(zip(ps.STATE_NAMES, rel))
+
+
+def test_numba_pem_cost_stops_where_the_pool_stops():
+    """The port's PEM cost with thresholds (benchmarks/study_reference.py replays the study's
+    candidates with them) stops after the same step as the work pool, above the threshold,
+    and gives the exact cost under it."""
+    import jax
+
+    from parasim_jax.estimate._pool import pooled_costs
+    from parasim_jax.estimate._study import study_setup
+
+    data = ps.read_flight_data(Path(__file__).resolve().parents[1] / "data" / "synthetic_g12.csv").subset(t_max=20.0)
+    space, cost, _, _ = study_setup(data, ps.PAPER_CHANNELS, 1, 0)
+    rng = np.random.default_rng(5)
+    z = np.tile(np.asarray(space.to_normalised(space.nominal)), (6, 1))
+    z[:, :7] = rng.uniform(size=(6, 7))
+    theta = jax.vmap(space.from_normalised)(jnp.asarray(z))
+    exact = np.asarray(pooled_costs(cost, theta))
+    thr = np.array([np.inf, 0.5 * exact[1], 0.9 * exact[2], 2.0 * exact[3], -np.inf, 0.1 * exact[5]])
+    y_pool, s_pool = (np.asarray(a) for a in pooled_costs(cost, theta, jnp.asarray(thr), slots=2, return_steps=True))
+
+    def assemble(th):
+        params, y0, _ = space.assemble(th, cost.fixed, cost.effects)
+        return params.to_array(), y0
+
+    ths, y0s = (np.ascontiguousarray(np.asarray(a)) for a in jax.vmap(assemble)(theta))
+    ts = np.ascontiguousarray(np.asarray(cost.ts))
+    channels = np.array([ps.OUTPUT_NAMES.index(c) for c in cost.channels], dtype=np.int64)
+    costs, steps = np.empty(6), np.empty(6, dtype=np.int64)
+    nr.pem_costs(ts, y0s, ths, nr.pack_model(cost.system, cost.wind, cost.atmosphere), cost.rtol, cost.atol,
+                 cost.max_steps, nr.end_floor(ts[-1]), np.ascontiguousarray(np.asarray(cost.y)),
+                 np.ascontiguousarray(np.asarray(cost.mask)), np.ascontiguousarray(np.asarray(cost.weights)), channels,
+                 thr, costs, steps)
+    np.testing.assert_array_equal(steps, s_pool)
+    stopped = thr < exact
+    assert stopped.tolist() == [False, True, True, False, True, True]
+    assert np.all(costs[stopped] > thr[stopped]) and np.all(costs[stopped] < exact[stopped])
+    assert steps[4] == 1  # -inf: one step
+    np.testing.assert_allclose(costs, y_pool, rtol=1e-10)
