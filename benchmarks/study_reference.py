@@ -197,10 +197,12 @@ def main(argv=None) -> int:
         f"{', '.join(f'{w:.2f}' for w in walls['numba_1_thread'])} |",
         f"| numba reference, the same, 2 threads (`prange`, one simulation at a time per thread) | "
         f"{med['numba_2_threads']:.2f} | {', '.join(f'{w:.2f}' for w in walls['numba_2_threads'])} |", "",
-        f"parasim_jax's warm study / the reference on the same 2 cores: **{res['ratio_2_cores']:.2f}x**. "
-        f"Issue 20's target for the warm study, {TARGET_WARM_S:g} s: "
-        f"{'MET' if med['parasim_jax_study_warm'] <= TARGET_WARM_S else 'NOT MET'} "
-        f"({med['parasim_jax_study_warm']:.2f} s); the compiled reference's simulations alone take "
+        f"parasim_jax's warm study / the reference on the same 2 cores: **{res['ratio_2_cores']:.2f}x**. " +
+        (f"Issue 20's target for the warm study, {TARGET_WARM_S:g} s: "
+         f"{'MET' if med['parasim_jax_study_warm'] <= TARGET_WARM_S else 'NOT MET'} "
+         f"({med['parasim_jax_study_warm']:.2f} s). " if not args.quick else
+         f"(A quick run: issue 20's {TARGET_WARM_S:g} s target is for 40 x 100.) ") +
+        f"The compiled reference's simulations alone take "
         f"{med['numba_2_threads']:.2f} s on 2 threads ({med['numba_1_thread']:.2f} s on one, "
         f"{per_step_us:.2f} us per solver step).", "",
         "## Agreement", "",
