@@ -105,7 +105,8 @@ def build_parser() -> argparse.ArgumentParser:
                     "estimates as they are (default: 5; with --paper 0)")
     st.add_argument("--pool-slots", type=_number(int, minimum=0), default=None, metavar="N",
                     help="solver lanes per device that integrate SPSA's batches, each taking a new simulation "
-                    "as soon as its own ends (default: a fifth of the batch, 2 to 8); 0: plain vmap, where a "
+                    "as soon as its own ends (default on a CPU: 2, or with PARASIM_JAX_CPU_FUSED_LOOPS=0 a fifth of "
+                    "the batch, 2 to 8; on an accelerator the whole batch); 0: plain vmap, where a "
                     "batch waits for its slowest simulation. The estimates are the same")
     st.add_argument("--quiet", action="store_true", help="no progress bar")
     g = p.add_argument_group("SPSA gains (a_k = a / (A + k)^alpha, c_k = c / k^gamma)")
