@@ -920,9 +920,13 @@ def _chunk_impl(est, fn, state, lower, upper, n):
 
 
 def _vmapper(est, shard=True):
-    """``vmap`` over the starts, split across the local devices where ``est`` allows it (not
-    in the work pool, whose threads each hold one device)."""
-    return functools.partial(batch_vmap, lanes=None) if (shard and est.shardable) else jax.vmap
+    """A map over the starts, split across the local devices where ``est`` allows it (not
+    in the work pool, whose threads each hold one device): :func:`batch_vmap`, which on a
+    CPU with fused loops takes each device's starts one after the other instead of stepping
+    them in lock step (the default study's polish of 40 starts, alternated fresh processes:
+    the study 24.7 and 31.2 s cold, 8.7 and 11.1 s warm, against 37.4 / 45.8 and 14.7 / 16.1 s
+    with ``vmap``; the same costs to 2e-13)."""
+    return batch_vmap if (shard and est.shardable) else jax.vmap
 
 
 def _first(tree):
