@@ -233,8 +233,8 @@ def test_batch_vmap_over_devices_equals_vmap(g12):
         return ps.simulate(g12, y0, ts, params=ps.ModelParams.from_array(th), max_steps=150)
 
     a = jax.jit(jax.vmap(one))(thetas)
-    # 5 members: padded to a multiple of the devices; on the CPU "auto" maps one member at a time
-    for lanes in ("auto", None, 1, 2):
+    # 5 members: padded to a multiple of the devices; on a fused-loop CPU "auto" is lanes=1
+    for lanes in ("auto", None, 2):
         b = jax.jit(ps.batch_vmap(one, lanes=lanes))(thetas)
         np.testing.assert_array_equal(np.asarray(a.status), np.asarray(b.status))
         np.testing.assert_array_equal(np.asarray(a.num_steps), np.asarray(b.num_steps))
