@@ -57,13 +57,13 @@ def record_study(data, cfg):
     records = []
     original = cost_module.pooled_costs
 
-    def keep(theta, thr, out):
-        records.append((np.array(theta), np.array(thr), np.array(out)))
+    def keep(theta, thr, out, steps):
+        records.append((np.array(theta), np.array(thr), np.array(out), np.array(steps)))
 
     def recording(cost, theta, threshold=None, **kw):
-        out = original(cost, theta, threshold, **kw)
+        out, steps = original(cost, theta, threshold, **kw, return_steps=True)
         thr = jnp.full(theta.shape[:1], jnp.inf, theta.dtype) if threshold is None else jnp.asarray(threshold)
-        jax.debug.callback(keep, theta, thr, out)
+        jax.debug.callback(keep, theta, thr, out, steps)
         return out
 
     cost_module.pooled_costs = recording
@@ -78,7 +78,8 @@ def record_study(data, cfg):
     theta = np.concatenate([r[0] for r in records])
     thr = np.concatenate([r[1] for r in records])
     out = np.concatenate([r[2] for r in records])
-    return theta, thr, out, result
+    steps = np.concatenate([r[3] for r in records])
+    return theta, thr, out, steps, result
 
 
 def numba_inputs(cost, theta):
@@ -109,7 +110,7 @@ def main(argv=None) -> int:
     cfg = ps.StudyConfig.paper(n_starts=n_starts, n_iterations=n_it)
 
     t0 = time.perf_counter()
-    theta, thr, out_pool, rec_result = record_study(data, cfg)
+    theta, thr, out_pool, steps_pool, rec_result = record_study(data, cfg)
     t_record = time.perf_counter() - t0
     needed = thr > -np.inf  # the second pass's placeholders are not the study's work
     cost = rec_result.cost
@@ -152,16 +153,21 @@ def main(argv=None) -> int:
 
     # agreement: the reference against the pool's recorded costs (exact where the threshold
     # is +inf or the cost stayed under it; else both above the threshold)
-    pool = out_pool[needed]
+    pool, s_pool = out_pool[needed], steps_pool[needed]
     exact = (thrs == np.inf) | (pool <= thrs)
     fin = exact & np.isfinite(pool) & np.isfinite(costs)
     rel = np.abs(costs[fin] - pool[fin]) / np.abs(pool[fin])
+    same = fin & (steps == s_pool)
+    rel_same = np.abs(costs[same] - pool[same]) / np.abs(pool[same])
     stopped = ~exact & np.isfinite(pool)
     agree = {
         "simulations": n_sim, "placeholders_skipped": int((~needed).sum()),
         "exact": int(exact.sum()), "stopped_early": int(stopped.sum()),
         "finite_exact_pool": int((exact & np.isfinite(pool)).sum()), "finite_exact_numba": int((exact & np.isfinite(costs)).sum()),
         "cost_max_rel_diff": float(rel.max()) if rel.size else None,
+        "steps_equal": int(np.sum(steps == s_pool)),
+        "cost_max_rel_diff_steps_equal": float(rel_same.max()) if rel_same.size else None,
+        "cost_max_rel_diff_steps_differ": float(rel[~(steps == s_pool)[fin]].max()) if np.any(~(steps == s_pool)[fin]) else None,
         "stopped_both_above_threshold": int(np.sum(stopped & (costs > thrs) & (pool > thrs))),
         "numba_steps_total": int(steps.sum()), "numba_steps_median": float(np.median(steps)),
         "numba_steps_max": int(steps.max()),
@@ -208,10 +214,14 @@ def main(argv=None) -> int:
         "## Agreement", "",
         f"- {n_sim} simulations ({agree['placeholders_skipped']} placeholders of the pool's second pass skipped): "
         f"{agree['numba_steps_total']} solver steps in the reference (median {agree['numba_steps_median']:.0f}, "
-        f"max {agree['numba_steps_max']}).",
+        f"max {agree['numba_steps_max']}); the same step count as the pool's in {agree['steps_equal']}.",
         f"- {agree['exact']} evaluated exactly (threshold +inf, or a candidate under it): finite in the pool "
         f"{agree['finite_exact_pool']}, in the reference {agree['finite_exact_numba']}; largest relative "
-        f"difference of the costs {agree['cost_max_rel_diff']:.1e}." if agree["cost_max_rel_diff"] is not None else
+        f"difference of the costs {agree['cost_max_rel_diff']:.1e} (where the step counts agree "
+        f"{agree['cost_max_rel_diff_steps_equal']:.1e}"
+        + (f"; where they differ {agree['cost_max_rel_diff_steps_differ']:.1e}"
+           if agree["cost_max_rel_diff_steps_differ"] is not None else "") + ")."
+        if agree["cost_max_rel_diff"] is not None else
         f"- {agree['exact']} evaluated exactly.",
         f"- {agree['stopped_early']} candidates stopped early by the pool (partial cost above the threshold): the "
         f"reference above the threshold too in {agree['stopped_both_above_threshold']}.",
