@@ -52,8 +52,8 @@ def _xla_flags(flags: str, environ, cpu_count: int, jaxlib_version: str) -> str:
       that calls no library routine (no LAPACK, no host callback) into one function instead
       of running its body as a few hundred separately dispatched kernels per iteration. Its
       default does this only for loops that touch under 1 kB; the solver's loops touch more.
-      On the project's machine one 120 s trajectory ran 3-4x faster and the study's
-      simulations about 2x (``benchmarks/numba_reference.py``); results agree with the
+      On the project's machine one 120 s trajectory ran about 5x faster (3.7 to 0.7-0.8 ms)
+      and the paper's study about 2x warm (``benchmarks/results/numba_reference.md``, ``study.md``); results agree with the
       kernel-by-kernel execution to rounding (states ~1e-15, sensitivities ~1e-13 relative). An ``xla_backend_extra_options`` already in
       ``XLA_FLAGS`` gets the key appended unless it sets it.
 

@@ -45,8 +45,8 @@ def batch_vmap(fn, devices=None, *, lanes="auto"):
 
     A vmapped adaptive ODE solve steps its members in lock step until the longest ends, so on
     a CPU, where a lane costs as much as a core's time, one member at a time is faster: a
-    batch of 40 of the paper's random parameter sets ran in 53 against 112 ms on one core
-    (``benchmarks/numba_reference.py``). On an accelerator, lanes are almost free and
+    batch of 40 of the paper's random parameter sets ran in 55 against 154 ms on one core
+    (``benchmarks/results/numba_reference.md``). On an accelerator, lanes are almost free and
     ``vmap`` is right. Results agree with ``jax.vmap(fn)`` to rounding (~1e-14 relative).
     Wrap the returned function in ``jax.jit`` / ``eqx.filter_jit``.
 

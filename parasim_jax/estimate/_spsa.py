@@ -718,7 +718,7 @@ class SPSA(eqx.Module):
         candidates, through one call of the cost's work pool in a loop of two passes.
 
         The same numbers as two calls, with one compiled copy of the solver instead of two
-        (the study's chunk compiled in about half the time). The second pass keeps the
+        (the study's chunk compiled in 3.7 s instead of 5.7 s). The second pass keeps the
         batch's shape: each start's candidate, with the blocking threshold, and ``2 q - 1``
         copies of it with threshold ``-inf``, which the pool drops after their first step.
         Returns ``y`` ``(n, q, 2)`` and ``H(candidate)`` ``(n,)`` (where above the threshold,
