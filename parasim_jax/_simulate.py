@@ -116,7 +116,9 @@ class _Dynamics(eqx.Module):
 def _solve(system, y0, ts, t0, params, wind, atmosphere, effects, solver, controller, adjoint, max_steps, dt0):
     """The compiled solve. It holds no host callback (so JAX's persistent cache can keep it):
     :func:`simulate` checked its inputs before, and a bad traced input that reaches it (from
-    a cost function, which does not raise on traced values) gives status ``INVALID_INPUT``."""
+    a cost function, which does not raise on traced values) gives status ``INVALID_INPUT``.
+    ``t0=None``: the first sample time (taken here, not by an eager op per call)."""
+    t0 = ts[0] if t0 is None else t0
     inputs_ok = system.valid() & jnp.all(jnp.isfinite(y0))
     inputs_ok = inputs_ok & atmosphere.in_range(jnp.where(inputs_ok, atmosphere.altitude(y0[11]), 0.0))
     y0_run = jnp.where(inputs_ok, y0, jnp.zeros_like(y0))  # a finite state to freeze
@@ -272,7 +274,7 @@ def _simulate(system, y0, ts, *, params, wind, atmosphere, effects, t0, solver, 
     if raise_traced or is_concrete(system):
         system = system.checked()  # concrete: ValueError now; traced: error_if in the caller's program
     y0, ts = _check_inputs(y0, ts, t0, atmosphere, raise_traced)
-    t0 = ts[0] if t0 is None else jnp.asarray(t0, dtype=ts.dtype)
+    t0 = None if t0 is None else jnp.asarray(t0, dtype=ts.dtype)
     controller = step_size_controller(solver, stepsize_controller, rtol, atol)
     if isinstance(controller, diffrax.ConstantStepSize) and dt0 is None:
         raise ValueError(f"constant steps (solver {type(solver).__name__}) need a step: give dt0 [s]")
