@@ -105,9 +105,9 @@ def batch_shard(fn, devices=None):
         pad = (-n) % n_dev
         if pad:
             args = jax.tree_util.tree_map(lambda a: jnp.concatenate([a, jnp.repeat(a[-1:], pad, axis=0)]), args)
-        mesh = Mesh(np.array(devs), ("batch",))
-        spec = PartitionSpec("batch")
-        out = jax.shard_map(fn, mesh=mesh, in_specs=spec, out_specs=spec, check_vma=False)(*args)
+        sharding = _batch_sharding(devs)
+        out = jax.shard_map(fn, mesh=sharding.mesh, in_specs=sharding.spec, out_specs=sharding.spec,
+                            check_vma=False)(*args)
         if pad:
             out = jax.tree_util.tree_map(lambda a: a[:n], out)
         return out
@@ -133,8 +133,13 @@ def batch_like(shapes, devices=None):
         return jax.tree_util.tree_map(lambda s: jnp.zeros(s.shape, s.dtype), shapes)
     if n % len(devs):
         return None
-    sharding = NamedSharding(Mesh(np.array(devs), ("batch",)), PartitionSpec("batch"))
+    sharding = _batch_sharding(devs)
     return jax.tree_util.tree_map(lambda s: jax.device_put(jnp.zeros(s.shape, s.dtype), sharding), shapes)
+
+
+def _batch_sharding(devs) -> NamedSharding:
+    """The leading axis split over ``devs``: :func:`batch_shard`'s mesh and spec."""
+    return NamedSharding(Mesh(np.array(devs), ("batch",)), PartitionSpec("batch"))
 
 
 def compile_in_background(compile_fn) -> threading.Thread:

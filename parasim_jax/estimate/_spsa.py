@@ -702,15 +702,14 @@ class SPSA(eqx.Module):
                                    states.upper[:, None, None])
         n, q, _, p = points.shape
         if self.blocking is not None and getattr(cost, "pools", False):
-            y, y_new = self._evaluate_in_one_pool(cost, states, a_k, c_k, delta, points)
+            y, candidate, finite, y_new = self._evaluate_in_one_pool(cost, states, a_k, c_k, delta, points)
+        else:
+            y = _evaluate(cost, points.reshape(n, 2 * q, p)).reshape(n, q, 2)
             candidate, finite = jax.vmap(self._candidate)(states, a_k, c_k, delta, y)
-            return jax.vmap(self._advance)(states, key, a_k, c_k, y, candidate, finite, y_new)
-        y = _evaluate(cost, points.reshape(n, 2 * q, p)).reshape(n, q, 2)
-        candidate, finite = jax.vmap(self._candidate)(states, a_k, c_k, delta, y)
-        # only "worse than H(theta_k) + tolerance" matters for a candidate, so a cost that can
-        # stop a simulation early (evaluate_batch's threshold) may do so once it is known
-        y_new = (_evaluate(cost, candidate[:, None], states.cost + self.blocking.tolerance)[:, 0]
-                 if self.blocking is not None else None)
+            # only "worse than H(theta_k) + tolerance" matters for a candidate, so a cost that can
+            # stop a simulation early (evaluate_batch's threshold) may do so once it is known
+            y_new = (_evaluate(cost, candidate[:, None], states.cost + self.blocking.tolerance)[:, 0]
+                     if self.blocking is not None else None)
         return jax.vmap(self._advance)(states, key, a_k, c_k, y, candidate, finite, y_new)
 
     def _evaluate_in_one_pool(self, cost, states, a_k, c_k, delta, points):
@@ -721,8 +720,9 @@ class SPSA(eqx.Module):
         (the study's chunk compiled in 3.7 s instead of 5.7 s). The second pass keeps the
         batch's shape: each start's candidate, with the blocking threshold, and ``2 q - 1``
         copies of it with threshold ``-inf``, which the pool drops after their first step.
-        Returns ``y`` ``(n, q, 2)`` and ``H(candidate)`` ``(n,)`` (where above the threshold,
-        any value above it).
+        Returns ``y`` ``(n, q, 2)``, the candidates ``(n, p)`` and whether their gradient
+        estimates were finite ``(n,)`` (``_candidate``, from the first pass), and
+        ``H(candidate)`` ``(n,)`` (where above the threshold, any value above it).
         """
         n, q, _, p = points.shape
         m = 2 * q
@@ -730,17 +730,19 @@ class SPSA(eqx.Module):
                                  jnp.full((n, m - 1), -jnp.inf, states.cost.dtype)], axis=1).reshape(n * m)
 
         def one_pass(i, carry):
-            z, thr, y_pts, _ = carry
+            z, thr, y_pts, candidate, finite, _ = carry
             y = cost.evaluate_batch(z, thr)
-            y_pts = jnp.where(i == 0, y, y_pts)
-            candidate, _ = jax.vmap(self._candidate)(states, a_k, c_k, delta, y_pts.reshape(n, q, 2))
-            return jnp.repeat(candidate, m, axis=0), thr_b, y_pts, y.reshape(n, m)[:, 0]
+            # the first pass: the perturbed points' costs, and from them the candidates
+            y_pts, candidate, finite = jax.lax.cond(
+                i == 0, lambda: (y, *jax.vmap(self._candidate)(states, a_k, c_k, delta, y.reshape(n, q, 2))),
+                lambda: (y_pts, candidate, finite))
+            return jnp.repeat(candidate, m, axis=0), thr_b, y_pts, candidate, finite, y.reshape(n, m)[:, 0]
 
         dtype = states.cost.dtype
         init = (points.reshape(n * m, p), jnp.full((n * m,), jnp.inf, dtype), jnp.full((n * m,), jnp.nan, dtype),
-                jnp.full((n,), jnp.nan, dtype))
-        _, _, y_pts, y_new = jax.lax.fori_loop(0, 2, one_pass, init)
-        return y_pts.reshape(n, q, 2), y_new
+                jnp.zeros((n, p), dtype), jnp.zeros((n,), bool), jnp.full((n,), jnp.nan, dtype))
+        _, _, y_pts, candidate, finite, y_new = jax.lax.fori_loop(0, 2, one_pass, init)
+        return y_pts.reshape(n, q, 2), candidate, finite, y_new
 
     def rescale_batch(self, cost: Cost, states: SPSAState) -> SPSAState:
         """Measure every start's coordinate curvatures and set its scales (:class:`CurvatureScaling`).
