@@ -13,6 +13,9 @@ import pytest
 
 numba = pytest.importorskip("numba")
 
+# benchmark tooling, not the library: numba compiles for about 20 s on a fresh clone
+pytestmark = pytest.mark.slow
+
 import diffrax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
@@ -59,7 +62,6 @@ def test_numba_port_takes_the_steps_of_simulate(k):
     assert rel.max() < 1e-9, dict(zip(ps.STATE_NAMES, rel))
 
 
-@pytest.mark.slow  # benchmark tooling (study_reference.py's replay), ~18 s of numba compile on a fresh clone
 def test_numba_pem_cost_stops_where_the_pool_stops():
     """The port's PEM cost with thresholds (benchmarks/study_reference.py replays the study's
     candidates with them) stops after the same step as the work pool, above the threshold,

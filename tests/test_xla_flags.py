@@ -59,21 +59,31 @@ def test_installed_jax_accepts_the_flags():
     assert abs(float(value) - 1.682941969615793) < 1e-12
 
 
-_SIM = """
-import sys, diffrax, numpy as np, jax, jax.numpy as jnp, parasim_jax as ps
-y0 = jnp.array([0.0, 0.0, 8.0, 0.0, 0.0, 0.0, 0.0, 0.05, 0.0, 0.0, 0.0, -1000.0])
-ts = jnp.linspace(0.0, 20.0, 41)
-f = lambda th: ps.simulate(ps.G12(), y0, ts, params=ps.ModelParams.from_array(th),
-                           adjoint=diffrax.ForwardMode()).states[:, [0, 2, 5, 11]]
-th = ps.ModelParams().to_array()
-np.save(sys.argv[1], np.concatenate([jax.jit(f)(th).ravel(), jax.jit(jax.jacfwd(f))(th).ravel()]))
+# states and their sensitivities of a short descent: run in this process (which has
+# parasim_jax's flags) and in a fresh one with the loop flag off
+_VALUES = """
+import diffrax, numpy as np, jax, jax.numpy as jnp, parasim_jax as ps
+def values():
+    y0 = jnp.array([0.0, 0.0, 8.0, 0.0, 0.0, 0.0, 0.0, 0.05, 0.0, 0.0, 0.0, -1000.0])
+    ts = jnp.linspace(0.0, 20.0, 41)
+    f = lambda th: ps.simulate(ps.G12(), y0, ts, params=ps.ModelParams.from_array(th),
+                               adjoint=diffrax.ForwardMode()).states[:, [0, 2, 5, 11]]
+    th = ps.ModelParams().to_array()
+    return np.concatenate([jax.jit(f)(th).ravel(), jax.jit(jax.jacfwd(f))(th).ravel()])
 """
+_SIM = _VALUES + "import sys\nnp.save(sys.argv[1], values())\n"
 
 
 def test_fused_loops_agree_with_kernel_by_kernel_execution(tmp_path):
     """The loop flag changes how XLA runs the solver's loop, not what it computes."""
     out = {}
-    for setting in ("1", "0"):
+    from parasim_jax._parallel import fused_loops
+
+    if fused_loops():  # this process has the setting on: its own run is the fused one
+        ns = {}
+        exec(_VALUES, ns)
+        out["1"] = ns["values"]()
+    for setting in [s for s in ("1", "0") if s not in out]:
         env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
         env["PARASIM_JAX_CPU_FUSED_LOOPS"] = setting
         path = tmp_path / f"loops{setting}.npy"
