@@ -626,6 +626,28 @@ def simulate(system, y0, ts, theta, wind, atmosphere, rtol=1e-6, atol=1e-6, max_
     return (ys, *s)
 
 
+def pem_arguments(cost, theta):
+    """:func:`pem_costs`' arguments up to ``channels`` for a ``PEMCost`` at physical parameter
+    vectors ``theta`` ``(N, p)``: each row's theta_1..7 and initial state (``space.assemble``),
+    the packed model and the cost's samples, mask, weights and channels. Append ``thrs``,
+    ``costs`` and ``steps``."""
+    import jax
+    import jax.numpy as jnp
+
+    from parasim_jax import OUTPUT_NAMES
+
+    def assemble(th):
+        params, y0, _ = cost.space.assemble(th, cost.fixed, cost.effects)
+        return params.to_array(), y0
+
+    ths, y0s = (np.ascontiguousarray(np.asarray(a)) for a in jax.jit(jax.vmap(assemble))(jnp.asarray(theta)))
+    ts = np.ascontiguousarray(np.asarray(cost.ts))
+    channels = np.array([OUTPUT_NAMES.index(c) for c in cost.channels], dtype=np.int64)
+    return (ts, y0s, ths, pack_model(cost.system, cost.wind, cost.atmosphere), cost.rtol, cost.atol, cost.max_steps,
+            end_floor(ts[-1]), np.ascontiguousarray(np.asarray(cost.y)), np.ascontiguousarray(np.asarray(cost.mask)),
+            np.ascontiguousarray(np.asarray(cost.weights)), channels)
+
+
 def threading_layer() -> str:
     """numba's threading layer in use (after a parallel function ran)."""
     try:

@@ -271,24 +271,13 @@ def bench_study(repeats):
     def study_2(obj, pts):
         return batch_shard(lambda q: _evaluate(obj, q))(pts)
 
-    # the numba inputs: each point's physical theta_1..7 and initial state (space.assemble)
-    def assemble(z):
-        params, y0, _ = space.assemble(space.from_normalised(z), cost.fixed, cost.effects)
-        return params.to_array(), y0
-
-    ths, y0s = (np.ascontiguousarray(np.asarray(a)) for a in jax.vmap(assemble)(flat))
-    model = nr.pack_model(cost.system, cost.wind, cost.atmosphere)
-    ts = np.ascontiguousarray(np.asarray(cost.ts))
-    y_meas = np.ascontiguousarray(np.asarray(cost.y))
-    mask = np.ascontiguousarray(np.asarray(cost.mask))
-    weights = np.ascontiguousarray(np.asarray(cost.weights))
-    channels = np.array([ps.OUTPUT_NAMES.index(c) for c in cost.channels], dtype=np.int64)
-    floor = nr.end_floor(ts[-1])
+    theta_flat = jax.vmap(space.from_normalised)(flat)
+    pem_args = nr.pem_arguments(cost, theta_flat)
+    ts = pem_args[0]
     costs = np.empty(n * m)
     steps = np.empty(n * m, dtype=np.int64)
     thrs = np.full(n * m, np.inf)  # the perturbed points: exact costs
-    args = (ts, y0s, ths, model, cost.rtol, cost.atol, cost.max_steps, floor, y_meas, mask, weights, channels, thrs,
-            costs, steps)
+    args = pem_args + (thrs, costs, steps)
     costs_p, steps_p = np.empty_like(costs), np.empty_like(steps)
     args_p = args[:-2] + (costs_p, steps_p)
     fns1 = {"numba_plain": lambda: nr.pem_costs(*args), "numba_prange": lambda: nr.pem_costs_parallel(*args_p),
@@ -307,7 +296,7 @@ def bench_study(repeats):
     fns1["numba_prange"]()
     assert np.array_equal(costs_p, c_nb) and np.array_equal(steps_p, s_nb), "the numba forms disagree"
     c_jax = np.asarray(study_2(objective, points)).ravel()
-    c_pool, s_pool = pooled_costs(cost, jax.vmap(space.from_normalised)(flat), return_steps=True)
+    c_pool, s_pool = pooled_costs(cost, theta_flat, return_steps=True)
     c_pool, s_pool = np.asarray(c_pool), np.asarray(s_pool)
     fin = np.isfinite(c_jax) & np.isfinite(c_nb)
     rel = np.abs(c_nb[fin] - c_jax[fin]) / np.abs(c_jax[fin])

@@ -82,23 +82,6 @@ def record_study(data, cfg):
     return theta, thr, out, steps, result
 
 
-def numba_inputs(cost, theta):
-    """The reference's arguments for physical parameter vectors ``theta`` ``(N, p)``."""
-    space = cost.space
-
-    def assemble(th):
-        params, y0, _ = space.assemble(th, cost.fixed, cost.effects)
-        return params.to_array(), y0
-
-    ths, y0s = (np.ascontiguousarray(np.asarray(a)) for a in jax.jit(jax.vmap(assemble))(jnp.asarray(theta)))
-    model = nr.pack_model(cost.system, cost.wind, cost.atmosphere)
-    ts = np.ascontiguousarray(np.asarray(cost.ts))
-    channels = np.array([ps.OUTPUT_NAMES.index(c) for c in cost.channels], dtype=np.int64)
-    return (ts, y0s, ths, model, cost.rtol, cost.atol, cost.max_steps, nr.end_floor(ts[-1]),
-            np.ascontiguousarray(np.asarray(cost.y)), np.ascontiguousarray(np.asarray(cost.mask)),
-            np.ascontiguousarray(np.asarray(cost.weights)), channels)
-
-
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--repeats", type=int, default=3)
@@ -114,7 +97,7 @@ def main(argv=None) -> int:
     t_record = time.perf_counter() - t0
     needed = thr > -np.inf  # the second pass's placeholders are not the study's work
     cost = rec_result.cost
-    nargs = numba_inputs(cost, theta[needed])
+    nargs = nr.pem_arguments(cost, theta[needed])
     n_sim = int(needed.sum())
     thrs = np.ascontiguousarray(thr[needed])
     costs, steps = np.empty(n_sim), np.empty(n_sim, dtype=np.int64)

@@ -81,18 +81,8 @@ def test_numba_pem_cost_stops_where_the_pool_stops():
     thr = np.array([np.inf, 0.5 * exact[1], 0.9 * exact[2], 2.0 * exact[3], -np.inf, 0.1 * exact[5]])
     y_pool, s_pool = (np.asarray(a) for a in pooled_costs(cost, theta, jnp.asarray(thr), slots=2, return_steps=True))
 
-    def assemble(th):
-        params, y0, _ = space.assemble(th, cost.fixed, cost.effects)
-        return params.to_array(), y0
-
-    ths, y0s = (np.ascontiguousarray(np.asarray(a)) for a in jax.vmap(assemble)(theta))
-    ts = np.ascontiguousarray(np.asarray(cost.ts))
-    channels = np.array([ps.OUTPUT_NAMES.index(c) for c in cost.channels], dtype=np.int64)
     costs, steps = np.empty(6), np.empty(6, dtype=np.int64)
-    nr.pem_costs(ts, y0s, ths, nr.pack_model(cost.system, cost.wind, cost.atmosphere), cost.rtol, cost.atol,
-                 cost.max_steps, nr.end_floor(ts[-1]), np.ascontiguousarray(np.asarray(cost.y)),
-                 np.ascontiguousarray(np.asarray(cost.mask)), np.ascontiguousarray(np.asarray(cost.weights)), channels,
-                 thr, costs, steps)
+    nr.pem_costs(*nr.pem_arguments(cost, theta), thr, costs, steps)
     np.testing.assert_array_equal(steps, s_pool)
     stopped = thr < exact
     assert stopped.tolist() == [False, True, True, False, True, True]
